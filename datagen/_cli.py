@@ -1,0 +1,155 @@
+"""Config dataclasses to argparse, config files, and the one-line error wrapper shared by the CLIs.
+
+Every command has one dataclass config. Each field has a default and a docstring-like ``help``
+in its metadata; :func:`add_config_args` turns the fields into ``--flags`` (``--rays``,
+``--lr-decay``) whose help shows the default, and :func:`config_from_args` builds the config from
+defaults, then an optional JSON config file (``--config FILE``), then the flags given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import traceback
+import typing
+from pathlib import Path
+from typing import Any, Callable
+
+from datagen.errors import UserError
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _field_type(cls, f: dataclasses.Field):
+    hints = typing.get_type_hints(cls)
+    t = hints[f.name]
+    origin = typing.get_origin(t)
+    if origin is typing.Union or (origin is not None and str(origin) == "types.UnionType"):
+        args = [a for a in typing.get_args(t) if a is not type(None)]
+        t = args[0]
+    return t
+
+
+def _parse_bool(s: str) -> bool:
+    v = s.strip().lower()
+    if v in ("1", "true", "yes", "on"):
+        return True
+    if v in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true/false, got {s!r}")
+
+
+def _parse_tuple_of(elem):
+    def parse(s: str):
+        parts = [p for p in s.replace(" ", "").split(",") if p]
+        try:
+            return tuple(elem(p) for p in parts)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {s!r}")
+
+    return parse
+
+
+def add_config_args(parser: argparse.ArgumentParser, cls, skip: tuple[str, ...] = ()) -> None:
+    """Add one ``--flag`` per field of the dataclass ``cls``; the default is None (= not given)."""
+    for f in dataclasses.fields(cls):
+        if f.name in skip or f.metadata.get("cli") is False:
+            continue
+        t = _field_type(cls, f)
+        default = f.default if f.default is not dataclasses.MISSING else (
+            f.default_factory() if f.default_factory is not dataclasses.MISSING else None
+        )
+        help_text = f.metadata.get("help", "")
+        shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
+        kw: dict[str, Any] = dict(default=None, help=f"{help_text} (default: {shown})")
+        if "choices" in f.metadata:
+            kw["choices"] = f.metadata["choices"]
+        if t is bool:
+            kw["type"] = _parse_bool
+            kw["metavar"] = "BOOL"
+        elif typing.get_origin(t) is tuple:
+            elem = typing.get_args(t)[0]
+            kw["type"] = _parse_tuple_of(elem)
+            kw["metavar"] = "A,B,..."
+        elif t in (int, float, str):
+            kw["type"] = t
+        elif t is Path:
+            kw["type"] = Path
+        else:
+            kw["type"] = str
+        parser.add_argument(_flag(f.name), dest=f.name, **kw)
+
+
+def config_from_dict(cls, values: dict, source: str, base=None):
+    """Build ``cls`` from ``base`` (or defaults) updated with ``values``; unknown keys are errors."""
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = dataclasses.asdict(base) if base is not None else {}
+    for key, val in values.items():
+        k = key.replace("-", "_")
+        if k not in names:
+            raise UserError(f"{source}: unknown config key {key!r}")
+        t = _field_type(cls, names[k])
+        try:
+            if t is bool and not isinstance(val, bool):
+                val = _parse_bool(str(val))
+            elif typing.get_origin(t) is tuple and isinstance(val, (list, tuple)):
+                val = tuple(val)
+            elif t is float and isinstance(val, int) and not isinstance(val, bool):
+                val = float(val)
+            elif t is Path and isinstance(val, str):
+                val = Path(val)
+            elif t in (int, float, str) and not isinstance(val, t):
+                raise TypeError
+        except (TypeError, argparse.ArgumentTypeError):
+            raise UserError(f"{source}: {key}: expected {getattr(t, '__name__', t)}, got {val!r}")
+        kwargs[k] = val
+    return cls(**kwargs)
+
+
+def load_config_file(path: Path) -> dict:
+    try:
+        data = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise UserError(f"{path}: config file not found")
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise UserError(f"{path}: not valid JSON ({e})")
+    if not isinstance(data, dict):
+        raise UserError(f"{path}: expected a JSON object of config fields")
+    return data
+
+
+def config_from_args(cls, args: argparse.Namespace, base=None, config_file: Path | None = None):
+    """Defaults (or ``base``) <- config file <- flags that were given on the command line."""
+    cfg = base if base is not None else cls()
+    if config_file is not None:
+        cfg = config_from_dict(cls, load_config_file(config_file), str(config_file), base=cfg)
+    given = {
+        f.name: getattr(args, f.name)
+        for f in dataclasses.fields(cls)
+        if getattr(args, f.name, None) is not None
+    }
+    return config_from_dict(cls, given, "command line", base=cfg)
+
+
+def run_main(fn: Callable[[list[str] | None], int | None], argv: list[str] | None = None) -> int:
+    """Run a CLI entry point: a :class:`UserError` becomes one line on stderr and exit status 2."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    if debug:
+        argv.remove("--debug")
+    try:
+        rc = fn(argv)
+        return int(rc or 0)
+    except UserError as e:
+        if debug:
+            traceback.print_exc()
+        msg = " ".join(str(e).split("\n"))
+        print(f"error: {msg}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130

@@ -1,0 +1,65 @@
+"""``datagen`` command line: ``make-scene`` and ``list-presets``. Parses, then calls the library."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from datagen._cli import add_config_args, config_from_args, run_main
+from datagen.errors import UserError
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse whose usage errors become one-line :class:`UserError` (exit 2, no usage dump)."""
+
+    def error(self, message: str):
+        raise UserError(message)
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    from datagen.make_scene import MakeSceneConfig
+
+    parser = _Parser(prog="datagen", description="Posed synthetic datasets from meshes.")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks of errors")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    ms = sub.add_parser(
+        "make-scene",
+        help="render a NeRF-synthetic-style dataset",
+        description="Render a posed dataset (transforms_*.json, RGBA PNGs, "
+        "z-depth .npy, mesh.ply, scene.json) from a mesh or preset.",
+    )
+    ms.add_argument("--config", default=None, help="JSON file of config fields (flags win)")
+    ms.add_argument("--quiet", action="store_true", help="no progress bar or throughput line")
+    add_config_args(ms, MakeSceneConfig)
+    sub.add_parser("list-presets", help="list the built-in scenes")
+    return parser
+
+
+def _main(argv: list[str] | None) -> int:
+    parser = _build_parser()
+    args = parser.parse_args(argv)
+    if args.command == "list-presets":
+        from datagen.presets import DEFAULT_PRESET, PRESETS
+
+        width = max(len(n) for n in PRESETS)
+        for name, (desc, _) in PRESETS.items():
+            mark = " [default]" if name == DEFAULT_PRESET else ""
+            print(f"{name:<{width}}  {desc}{mark}")
+        return 0
+    from datagen.make_scene import MakeSceneConfig, describe_throughput, make_scene
+
+    cfg = config_from_args(MakeSceneConfig, args, config_file=args.config)
+    stats: dict = {}
+    out = make_scene(cfg, progress=not args.quiet, stats=stats)
+    if not args.quiet:
+        print(f"{describe_throughput(stats)}; wrote {out}", file=sys.stderr)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``datagen`` command; returns the exit status."""
+    return run_main(_main, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,459 @@
+"""``datagen make-scene``: render a posed NeRF-synthetic-style dataset from a mesh or a preset.
+
+The output folder follows :mod:`datagen.dataset`. Everything is written into a temporary folder
+next to ``--out`` and moved into place only when complete; on any error (or Ctrl-C) the
+temporary folder is removed and an existing ``--out`` is left untouched. The same config (seed
+included) gives byte-identical files.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import platform
+import shutil
+import signal
+import sys
+import threading
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from datagen import cameras, dataset
+from datagen.errors import UserError
+
+OUTPUT_CHOICES = ("rgb", "depth", "normal")
+BACKGROUND_CHOICES = ("white", "black", "transparent")
+LIGHT_CHOICES = ("default", "flat", "single")
+SAMPLING_CHOICES = ("fibonacci", "random")
+PATH_CHOICES = ("none", "orbit", "spiral")
+UP_CHOICES = ("z", "y")
+
+
+@dataclass
+class MakeSceneConfig:
+    """Settings of one generated scene; every field is also a ``--flag``."""
+
+    mesh: str | None = field(
+        default=None,
+        metadata={
+            "help": "mesh file (OBJ+MTL, PLY, STL, OFF, GLB/GLTF); leave out to use --preset"
+        },
+    )
+    preset: str | None = field(
+        default=None,
+        metadata={
+            "help": "built-in scene (see `datagen list-presets`); 'primitives' when no --mesh"
+        },
+    )
+    out: str = field(default="out/scene", metadata={"help": "output dataset folder"})
+    views: int = field(default=100, metadata={"help": "number of training views"})
+    val_views: int = field(default=10, metadata={"help": "number of validation views"})
+    test_views: int = field(default=20, metadata={"help": "number of test views"})
+    size: int = field(default=128, metadata={"help": "image width and height in pixels"})
+    fov: float = field(default=40.0, metadata={"help": "field of view in degrees (both axes)"})
+    supersample: int = field(
+        default=3,
+        metadata={"help": "subsamples per pixel side (anti-aliasing; alpha = subsample coverage)"},
+    )
+    background: str = field(
+        default="white",
+        metadata={
+            "help": "RGB stored where alpha is 0 and the colour trainers should composite onto: "
+            "white|black|transparent (transparent: RGB 0, no preferred colour); the PNG is "
+            "RGBA with straight alpha in every case"
+        },
+    )
+    hemisphere: bool = field(
+        default=False, metadata={"help": "cameras on the upper (z > 0) hemisphere only"}
+    )
+    sampling: str = field(
+        default="fibonacci",
+        metadata={"help": "view directions: fibonacci (spread evenly) or random (uniform)"},
+    )
+    jitter: float = field(
+        default=0.25,
+        metadata={
+            "help": "random displacement of Fibonacci directions, as a fraction of their spacing"
+        },
+    )
+    radius: float = field(
+        default=0.0,
+        metadata={
+            "help": "camera distance from the origin; 0 = chosen from --fov so the object fills "
+            "about 90%% of the frame"
+        },
+    )
+    up: str = field(default="z", metadata={"help": "mesh axis that points up: z or y"})
+    seed: int = field(default=0, metadata={"help": "seed of the camera sampling"})
+    outputs: str = field(
+        default="rgb,depth",
+        metadata={"help": "comma-separated outputs: rgb (required), depth, normal"},
+    )
+    lights: str = field(
+        default="default",
+        metadata={
+            "help": "world-fixed lights: default (ambient + 3 directional), single (ambient + 1), "
+            "flat (unlit colours and textures)"
+        },
+    )
+    ambient: float = field(
+        default=0.35, metadata={"help": "ambient light intensity (default and single lights)"}
+    )
+    path: str = field(
+        default="none",
+        metadata={
+            "help": "also render a smooth camera path to transforms_path.json: none|orbit|spiral"
+        },
+    )
+    path_views: int = field(default=60, metadata={"help": "number of views on --path"})
+    overwrite: bool = field(
+        default=False,
+        metadata={"help": "replace an existing --out (only once the new dataset is complete)"},
+    )
+
+
+def _versions() -> dict:
+    import importlib.metadata as md
+
+    out = {"python": platform.python_version()}
+    for name in ("nerfkit", "numpy", "trimesh", "pyrender", "PyOpenGL", "pillow"):
+        try:
+            out[name] = md.version(name)
+        except md.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def parse_outputs(text: str) -> tuple[str, ...]:
+    """``"rgb,depth"`` -> ``("rgb", "depth")``; unknown names or no rgb are a UserError."""
+    items = [s.strip().lower() for s in str(text).split(",") if s.strip()]
+    bad = [s for s in items if s not in OUTPUT_CHOICES]
+    if bad:
+        raise UserError(
+            f"--outputs: unknown output {bad[0]!r} (valid: {', '.join(OUTPUT_CHOICES)})"
+        )
+    if "rgb" not in items:
+        raise UserError("--outputs: must include rgb (the dataset's images)")
+    return tuple(s for s in OUTPUT_CHOICES if s in items)
+
+
+def validate(cfg: MakeSceneConfig) -> None:
+    """Raise a :class:`UserError` naming the flag for any invalid setting."""
+    from datagen.presets import PRESETS
+
+    def positive(name, value):
+        if isinstance(value, bool) or not value > 0:
+            raise UserError(f"--{name.replace('_', '-')}: must be positive, got {value}")
+
+    def non_negative(name, value):
+        if not value >= 0:
+            raise UserError(f"--{name.replace('_', '-')}: must be >= 0, got {value}")
+
+    def choice(name, value, choices):
+        if value not in choices:
+            raise UserError(
+                f"--{name.replace('_', '-')}: unknown value {value!r} (valid: {', '.join(choices)})"
+            )
+
+    if cfg.mesh is not None and cfg.preset is not None:
+        raise UserError("--mesh and --preset: give one of them, not both")
+    if cfg.preset is not None:
+        choice("preset", cfg.preset, tuple(PRESETS))
+    for name in ("views", "size", "supersample"):
+        positive(name, getattr(cfg, name))
+    for name in ("val_views", "test_views", "ambient", "jitter", "radius"):
+        non_negative(name, getattr(cfg, name))
+    if not 0 < cfg.fov < 180:
+        raise UserError(f"--fov: must be between 0 and 180 degrees, got {cfg.fov}")
+    if cfg.size * cfg.supersample > 8192:
+        raise UserError(f"--size x --supersample: {cfg.size * cfg.supersample} px is over 8192")
+    choice("background", cfg.background, BACKGROUND_CHOICES)
+    choice("sampling", cfg.sampling, SAMPLING_CHOICES)
+    choice("lights", cfg.lights, LIGHT_CHOICES)
+    choice("path", cfg.path, PATH_CHOICES)
+    choice("up", cfg.up, UP_CHOICES)
+    if cfg.path != "none":
+        positive("path_views", cfg.path_views)
+    parse_outputs(cfg.outputs)
+    if not str(cfg.out).strip() or not Path(cfg.out).name or Path(cfg.out).name in (".", ".."):
+        raise UserError(f"--out: {cfg.out!r} is not a folder name")
+
+
+@contextmanager
+def _deferred_interrupt():
+    """Hold back Ctrl-C while inside OpenGL; ``check()`` raises it between views.
+
+    A KeyboardInterrupt raised inside a PyOpenGL call can surface as another exception (or be
+    lost). The first SIGINT only sets a flag; a second one interrupts at once.
+    """
+    state = {"hit": False}
+
+    def check() -> None:
+        if state["hit"]:
+            raise KeyboardInterrupt
+
+    if threading.current_thread() is not threading.main_thread():
+        yield check
+        return
+    previous = signal.getsignal(signal.SIGINT)
+
+    def handler(signum, frame):
+        if state["hit"]:
+            raise KeyboardInterrupt
+        state["hit"] = True
+
+    signal.signal(signal.SIGINT, handler)
+    try:
+        yield check
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    check()
+
+
+def _check_out(out: Path, overwrite: bool) -> None:
+    for parent in out.parents:
+        if parent.exists() and not parent.is_dir():
+            raise UserError(f"--out: {parent} is not a folder")
+    if out.exists() or out.is_symlink():
+        if not overwrite:
+            raise UserError(f"--out: {out} already exists (use --overwrite to replace it)")
+        if not out.is_dir() or out.is_symlink():
+            raise UserError(f"--out: {out} exists and is not a folder; not replacing it")
+
+
+def _geometry(cfg: MakeSceneConfig):
+    """World-frame meshes, source_to_world, and a description of the source."""
+    from datagen import presets, scene
+
+    if cfg.mesh is not None:
+        meshes = scene.load_mesh(cfg.mesh)
+        source = {"mesh": str(cfg.mesh), "preset": None}
+    else:
+        name = cfg.preset or presets.DEFAULT_PRESET
+        meshes = presets.build_preset(name)
+        source = {"mesh": None, "preset": name}
+    lo, hi = scene.mesh_bounds(meshes)
+    source["bounds"] = [lo.tolist(), hi.tolist()]
+    source["n_parts"] = len(meshes)
+    source["n_vertices"] = int(sum(len(m.vertices) for m in meshes))
+    source["n_faces"] = int(sum(len(m.faces) for m in meshes))
+    s2w = scene.normalization(meshes, up=cfg.up)
+    return scene.transformed(meshes, s2w), s2w, source
+
+
+def _write_view(root: Path, name: str, view: dict, outputs: tuple[str, ...]) -> dict:
+    from PIL import Image
+
+    from datagen.render import to_uint8
+
+    frame = {"file_path": name}
+    rgba = view["rgba"]
+    Image.fromarray(to_uint8(rgba), "RGBA").save(root / f"{name}.png")
+    if "depth" in outputs:
+        np.save(root / f"{name}_depth.npy", view["depth"].astype(np.float32))
+        frame["depth_path"] = f"{name}_depth.npy"
+    if "normal" in outputs:
+        n = view["normal"]
+        rgb = np.where(np.any(n != 0, -1, keepdims=True), (n + 1) / 2, 0.0)
+        img = np.concatenate([to_uint8(rgb), to_uint8(rgba[..., 3:])], -1)
+        Image.fromarray(img, "RGBA").save(root / f"{name}_normal.png")
+        frame["normal_path"] = f"{name}_normal.png"
+    return frame
+
+
+def make_scene(cfg: MakeSceneConfig, progress: bool = True, stats: dict | None = None) -> Path:
+    """Generate the dataset described by ``cfg``; returns the output folder.
+
+    Parameters
+    ----------
+    cfg : MakeSceneConfig
+    progress : bool
+        Show a tqdm progress bar on stderr while rendering.
+    stats : dict or None
+        If given, filled with ``views`` (rendered), ``render_s`` and ``total_s``.
+
+    Raises
+    ------
+    UserError
+        Invalid settings (naming the flag), bad mesh files (:class:`MeshError`, naming the
+        file), an existing ``--out`` without ``--overwrite``, or no OpenGL context.
+    """
+    from tqdm import tqdm
+
+    from datagen import scene
+    from datagen.render import Intrinsics, MeshRenderer
+
+    t_start = time.perf_counter()
+    validate(cfg)
+    out = Path(cfg.out)
+    _check_out(out, cfg.overwrite)
+    outputs = parse_outputs(cfg.outputs)
+    meshes, s2w, source = _geometry(cfg)
+
+    # cameras: the object's bounding sphere (about the origin) fills ~90% of the field of view
+    verts = np.concatenate([np.asarray(m.vertices) for m in meshes])
+    r_object = float(np.max(np.linalg.norm(verts, axis=1)))
+    lo, hi = scene.mesh_bounds(meshes)
+    r_box = float(0.5 * np.linalg.norm(hi - lo))  # bounding sphere of the normalised box
+    if cfg.radius > 0:
+        if cfg.radius <= r_object:
+            raise UserError(
+                f"--radius: {cfg.radius} puts the cameras inside the object (its bounding "
+                f"sphere has radius {r_object:.3f})"
+            )
+        radius = float(cfg.radius)
+    else:
+        radius = cameras.camera_radius(r_object, cfg.fov, fill=0.9)
+    near = max(radius - 1.05 * r_box, 0.05 * radius)
+    far = radius + 1.05 * r_box
+    pad = 0.05 * float(np.max(hi - lo))
+    aabb = np.stack([lo - pad, hi + pad])
+    f = cameras.focal_from_fov(cfg.size, cfg.fov)
+    k = Intrinsics(cfg.size, cfg.size, f, f, cfg.size / 2.0, cfg.size / 2.0)
+    rng = np.random.default_rng(cfg.seed)
+    poses = cameras.split_cameras(
+        cfg.views,
+        cfg.val_views,
+        cfg.test_views,
+        radius,
+        cfg.hemisphere,
+        cfg.sampling,
+        cfg.jitter,
+        rng,
+    )
+    if cfg.path != "none":
+        poses["path"] = cameras.path_cameras(cfg.path, cfg.path_views, radius, cfg.hemisphere)
+    poses = {s: c for s, c in poses.items() if len(c)}
+    n_total = sum(len(c) for c in poses.values())
+
+    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    except OSError as e:
+        raise UserError(f"--out: cannot create {tmp} ({e.strerror or e.__class__.__name__})")
+    try:
+        tmp.mkdir()
+        scene.export_mesh(meshes, tmp / "mesh.ply")
+        znear = max(0.5 * (radius - r_object), 1e-3)
+        zfar = radius + 2.0 * r_box
+        t_render = time.perf_counter()
+        renderer = MeshRenderer(
+            meshes,
+            k,
+            znear,
+            zfar,
+            cfg.supersample,
+            outputs,
+            cfg.lights,
+            cfg.ambient,
+            cfg.background,
+        )  # before the bar: may fail (no GL)
+        bar = tqdm(
+            total=n_total,
+            desc="rendering",
+            unit="view",
+            file=sys.stderr,
+            disable=not progress,
+            dynamic_ncols=True,
+        )
+        with renderer, bar, _deferred_interrupt() as check_interrupt:
+            for split, c2w in poses.items():
+                (tmp / split).mkdir()
+                digits = max(3, len(str(len(c2w) - 1)))
+                frames = []
+                for i, pose in enumerate(c2w):
+                    check_interrupt()
+                    name = f"{split}/r_{i:0{digits}d}"
+                    frame = _write_view(tmp, name, renderer.render(pose), outputs)
+                    frame["transform_matrix"] = pose
+                    frames.append(frame)
+                    bar.update(1)
+                meta = dataset.split_json(
+                    frames, k.width, k.height, k.fx, k.fy, k.cx, k.cy, aabb, near, far, "mesh.ply"
+                )
+                dataset.write_json(tmp / f"transforms_{split}.json", meta)
+        render_s = time.perf_counter() - t_render
+        settings = {
+            key: val
+            for key, val in dataclasses.asdict(cfg).items()
+            if key not in ("out", "overwrite")
+        }  # so the same scene elsewhere is identical
+        info = {
+            "generator": "datagen make-scene",
+            "settings": settings,
+            "seed": cfg.seed,
+            "source": source,
+            "normalization": {
+                "source_to_world": s2w.tolist(),
+                "world_to_source": np.linalg.inv(s2w).tolist(),
+                "scale": float(np.cbrt(np.linalg.det(s2w[:3, :3]))),
+                "up": cfg.up,
+                "description": "world = source rotated (up axis -> +z), centred on its bounding "
+                "box and scaled so the largest side spans [-1, 1]",
+            },
+            "camera": {
+                "radius": radius,
+                "fov_deg": cfg.fov,
+                "fl_x": k.fx,
+                "fl_y": k.fy,
+                "cx": k.cx,
+                "cy": k.cy,
+                "w": k.width,
+                "h": k.height,
+                "convention": "opengl",
+                "world_up": [0.0, 0.0, 1.0],
+            },
+            "bounding_sphere_radius": r_object,
+            "near": near,
+            "far": far,
+            "aabb": aabb.tolist(),
+            "background": cfg.background,
+            "depth_type": "z",
+            "outputs": list(outputs),
+            "splits": {s: len(c) for s, c in poses.items()},
+            "gl_platform": os.environ.get("PYOPENGL_PLATFORM", ""),
+            "versions": _versions(),
+        }
+        (tmp / "scene.json").write_text(json.dumps(info, indent=2) + "\n")
+        _move_into_place(tmp, out, cfg.overwrite)
+    except OSError as e:  # disk full, permissions: name the file, keep the one-line contract
+        shutil.rmtree(tmp, ignore_errors=True)
+        where = e.filename or tmp
+        raise UserError(f"--out: cannot write {where} ({e.strerror or e})") from e
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if stats is not None:
+        stats.update(views=n_total, render_s=render_s, total_s=time.perf_counter() - t_start)
+    return out
+
+
+def _move_into_place(tmp: Path, out: Path, overwrite: bool) -> None:
+    if out.exists():
+        if not overwrite:  # appeared while we were rendering
+            raise UserError(f"--out: {out} already exists (use --overwrite to replace it)")
+        old = out.parent / f".{out.name}.old-{os.getpid()}"
+        os.replace(out, old)
+        try:
+            os.replace(tmp, out)
+        except BaseException:
+            os.replace(old, out)
+            raise
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, out)
+
+
+def describe_throughput(stats: dict) -> str:
+    """One line: views rendered, seconds and views/s."""
+    v, t = stats["views"], stats["render_s"]
+    rate = v / t if t > 0 else math.inf
+    return f"rendered {v} views in {t:.2f} s ({rate:.1f} views/s); total {stats['total_s']:.2f} s"

@@ -1,0 +1,336 @@
+"""Rasterise world-frame meshes with pyrender (OSMesa by default): RGBA, z-depth, normals.
+
+One :class:`MeshRenderer` holds one ``pyrender.OffscreenRenderer`` and the scene, and renders
+any number of views. Each view is rendered at ``supersample`` times the size and box-filtered:
+
+* alpha = fraction of subsamples that hit a surface (depth > 0);
+* RGB = mean colour over the covered subsamples only (straight, not premultiplied, alpha);
+  pixels with no coverage get the background colour;
+* depth = mean z-depth (distance along the camera's -z axis) over covered subsamples, 0 where
+  nothing was hit;
+* normal = mean world-frame unit normal over covered subsamples (facing the camera), renormalised.
+
+Lights are fixed in the world (not attached to the camera), so shading is consistent across views.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from datagen import _gl
+from datagen.scene import NEUTRAL_GREY
+
+LIGHTS = ("default", "flat", "single")
+BACKGROUNDS = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0), "transparent": (0.0, 0.0, 0.0)}
+OUTPUTS = ("rgb", "depth", "normal")
+
+# world-frame light directions (pointing from the light towards the scene) and intensities
+_LIGHT_SETS = {
+    "default": [((-0.5, -0.4, -1.0), 2.6), ((0.8, -0.5, -0.3), 1.3), ((-0.3, 0.9, 0.4), 0.8)],
+    "single": [((-0.5, -0.4, -1.0), 3.0)],
+    "flat": [],
+}
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole camera in pixels; pixel (i, j) has its centre at (i + 0.5, j + 0.5)."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+
+def srgb_to_linear(c: np.ndarray) -> np.ndarray:
+    """sRGB values in [0, 1] to linear (the renderer's shader works in linear and re-encodes)."""
+    c = np.asarray(c, dtype=np.float64)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def _light_pose(direction) -> np.ndarray:
+    """A pose whose -z axis points along ``direction`` (pyrender lights shine down their -z)."""
+    from datagen.cameras import look_at_c2w
+
+    d = np.asarray(direction, dtype=np.float64)
+    d = d / np.linalg.norm(d)
+    return look_at_c2w(-d[None] * 10.0, (0.0, 0.0, 0.0))[0]
+
+
+def _primitive(mesh, for_normals: bool):
+    """A pyrender Primitive with a material that shows the mesh's texture or colours as intended.
+
+    Textured meshes use their texture; vertex-coloured meshes their (linearised) vertex colours;
+    meshes of one colour a base colour; meshes without colour a neutral grey. With
+    ``for_normals`` the colours are the world-frame vertex normals as (n + 1) / 2.
+    """
+    import pyrender
+
+    m = mesh.smooth_shaded  # split vertices at sharp edges so vertex normals are right
+    positions = np.asarray(m.vertices, np.float32)
+    normals = np.asarray(m.vertex_normals, np.float32)
+    indices = np.asarray(m.faces, np.uint32)
+    kw = {"positions": positions, "normals": normals, "indices": indices}
+    mat = {
+        "metallicFactor": 0.0,
+        "roughnessFactor": 0.9,
+        "alphaMode": "OPAQUE",
+        "doubleSided": True,
+    }
+    if for_normals:
+        kw["color_0"] = np.concatenate([(normals + 1) / 2, np.ones((len(normals), 1))], 1)
+        return pyrender.Primitive(
+            **kw,
+            material=pyrender.MetallicRoughnessMaterial(
+                baseColorFactor=[1.0, 1.0, 1.0, 1.0], **mat
+            ),
+        )
+    vis = m.visual
+    image = getattr(getattr(vis, "material", None), "image", None)
+    if image is None and vis.kind == "texture":
+        image = getattr(getattr(vis, "material", None), "baseColorTexture", None)
+    if vis.kind == "texture" and image is not None and getattr(vis, "uv", None) is not None:
+        img = np.asarray(image.convert("RGBA") if hasattr(image, "convert") else image)
+        kw["texcoord_0"] = np.asarray(vis.uv, np.float32)
+        factor = getattr(vis.material, "baseColorFactor", None)
+        factor = np.ones(4) if factor is None else np.asarray(factor).ravel()[:4]
+        if np.issubdtype(factor.dtype, np.integer):
+            factor = factor / 255.0
+        factor = [float(f) for f in factor]  # floats: pyrender divides integer colours by 255
+        material = pyrender.MetallicRoughnessMaterial(
+            baseColorFactor=factor,
+            baseColorTexture=pyrender.Texture(source=img, source_channels="RGBA"),
+            **mat,
+        )
+        return pyrender.Primitive(**kw, material=material)
+    colors = None
+    if vis.kind in ("vertex", "face"):
+        colors = np.asarray(vis.vertex_colors, np.float64)[:, :4] / 255.0
+    elif vis.kind == "texture":  # a material without an image: its diffuse colour
+        diffuse = getattr(vis.material, "diffuse", None)
+        if diffuse is not None:
+            colors = np.tile(np.asarray(diffuse, np.float64)[:4] / 255.0, (len(positions), 1))
+    if colors is None:
+        colors = np.tile(np.asarray(NEUTRAL_GREY, np.float64) / 255.0, (len(positions), 1))
+    linear = srgb_to_linear(colors[:, :3])
+    if np.allclose(linear, linear[:1]):
+        factor = [*linear[0].tolist(), 1.0]
+        material = pyrender.MetallicRoughnessMaterial(baseColorFactor=factor, **mat)
+    else:
+        kw["color_0"] = np.concatenate([linear, np.ones((len(linear), 1))], 1).astype(np.float32)
+        material = pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], **mat)
+    return pyrender.Primitive(**kw, material=material)
+
+
+def build_scene(meshes: list, lights: str, ambient: float, for_normals: bool = False):
+    """A pyrender Scene of world-frame ``meshes`` with world-fixed lights (see ``LIGHTS``).
+
+    ``flat`` lighting is ambient 1 with no directional light, i.e. the unlit colours.
+    """
+    import pyrender
+
+    if lights not in _LIGHT_SETS:
+        raise ValueError(f"lights: expected one of {LIGHTS}, got {lights!r}")
+    amb = 0.0 if for_normals else (1.0 if lights == "flat" else ambient)
+    scene = pyrender.Scene(ambient_light=[amb] * 3, bg_color=[0.0, 0.0, 0.0, 0.0])
+    for m in meshes:
+        scene.add(pyrender.Mesh(primitives=[_primitive(m, for_normals)]))
+    if not for_normals:
+        for direction, intensity in _LIGHT_SETS[lights]:
+            scene.add(
+                pyrender.DirectionalLight(color=np.ones(3), intensity=intensity),
+                pose=_light_pose(direction),
+            )
+    return scene
+
+
+def _install_program_cache(gl_renderer) -> None:
+    """Give the renderer a shader cache that actually hits under OSMesa.
+
+    pyrender keys its shader programs on ``OpenGL.contextdata.getContext()``, which under OSMesa
+    is a new ctypes pointer object on every call, so every frame recompiled (and leaked) every
+    shader. One MeshRenderer owns one context, so the key without the context is unique.
+    """
+    from pyrender.shader_program import ShaderProgramCache
+
+    class _Cache(ShaderProgramCache):
+        def get_program(self, vertex_shader, fragment_shader, geometry_shader=None, defines=None):
+            key = (
+                vertex_shader,
+                fragment_shader,
+                geometry_shader,
+                tuple(sorted((defines or {}).items())),
+            )
+            prog = self._stable.get(key)
+            if prog is None:
+                prog = super().get_program(vertex_shader, fragment_shader, geometry_shader, defines)
+                self._stable[key] = prog
+            return prog
+
+        def clear(self):
+            super().clear()
+            self._stable = {}
+
+    cache = _Cache()
+    cache._stable = {}
+    inner = getattr(gl_renderer, "_renderer", None)
+    if inner is not None and isinstance(getattr(inner, "_program_cache", None), ShaderProgramCache):
+        inner._program_cache.clear()
+        inner._program_cache = cache
+
+
+def box_filter(a: np.ndarray, s: int) -> np.ndarray:
+    """Sum over ``s x s`` blocks: ``(h*s, w*s, ...) -> (h, w, ...)`` float32."""
+    h, w = a.shape[0] // s, a.shape[1] // s
+    return a.reshape(h, s, w, s, *a.shape[2:]).sum(axis=(1, 3), dtype=np.float32)
+
+
+class MeshRenderer:
+    """Renders world-frame meshes from any camera with one reused OffscreenRenderer.
+
+    Parameters
+    ----------
+    meshes : list of trimesh.Trimesh
+        In the world frame.
+    intrinsics : Intrinsics
+        Of the output images.
+    znear, zfar : float
+        Clip planes (world units along the camera's -z).
+    supersample : int
+        Subsamples per pixel side.
+    outputs : tuple of str
+        Subset of ``OUTPUTS``; normals cost a second pass and are only drawn when asked for.
+    lights : str
+        One of ``LIGHTS``: ``default`` (ambient + 3 directional), ``single`` (ambient + 1),
+        ``flat`` (unlit: ambient 1, the base colours and textures as they are).
+    ambient : float
+        Ambient light intensity (not used by ``flat``).
+    background : str
+        One of ``BACKGROUNDS``: the RGB stored where alpha is 0.
+    """
+
+    def __init__(
+        self,
+        meshes: list,
+        intrinsics: Intrinsics,
+        znear: float,
+        zfar: float,
+        supersample: int = 2,
+        outputs: tuple[str, ...] = ("rgb", "depth"),
+        lights: str = "default",
+        ambient: float = 0.35,
+        background: str = "white",
+    ):
+        unknown = set(outputs) - set(OUTPUTS)
+        if unknown:
+            raise ValueError(f"outputs: unknown {sorted(unknown)}, expected a subset of {OUTPUTS}")
+        if background not in BACKGROUNDS:
+            raise ValueError(f"background: expected one of {list(BACKGROUNDS)}, got {background!r}")
+        if supersample < 1:
+            raise ValueError(f"supersample: must be >= 1, got {supersample}")
+        self.intrinsics = intrinsics
+        self.supersample = int(supersample)
+        self.outputs = tuple(outputs)
+        self.background = np.asarray(BACKGROUNDS[background], np.float64)
+        s = self.supersample
+        k = intrinsics
+        self._gl = _gl.offscreen_renderer(k.width * s, k.height * s)  # fails fast without GL
+        _install_program_cache(self._gl)
+        try:
+            pyrender = _gl.import_pyrender()
+            self._scene = build_scene(meshes, lights, ambient)
+            self._normal_scene = (
+                build_scene(meshes, lights, 0.0, True) if "normal" in outputs else None
+            )
+            self._camera = pyrender.IntrinsicsCamera(
+                k.fx * s, k.fy * s, k.cx * s, k.cy * s, znear=znear, zfar=zfar
+            )
+            self._cam_node = self._scene.add(self._camera, pose=np.eye(4))
+            if self._normal_scene is not None:
+                self._ncam_node = self._normal_scene.add(self._camera, pose=np.eye(4))
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        if self._gl is not None:
+            self._gl.delete()
+            self._gl = None
+
+    def __enter__(self) -> MeshRenderer:  # noqa: PYI034
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def render(self, c2w: np.ndarray) -> dict[str, np.ndarray]:
+        """Render one view.
+
+        Parameters
+        ----------
+        c2w : (4, 4) float
+            Camera-to-world, OpenGL axes.
+
+        Returns
+        -------
+        views : dict
+            ``rgba`` (h, w, 4) float32 straight alpha (always); ``depth`` (h, w) float32 z-depth,
+            0 where empty (when asked for); ``normal`` (h, w, 3) float32 world-frame unit
+            normals, 0 where empty (when asked for).
+        """
+        import pyrender
+
+        s = self.supersample
+        c2w = np.asarray(c2w, dtype=np.float64)
+        self._scene.set_pose(self._cam_node, c2w)
+        color, depth = self._gl.render(self._scene, flags=pyrender.RenderFlags.NONE)
+        hit = depth > 0
+        count = box_filter(hit.astype(np.float32), s)
+        covered = count > 0
+        denom = np.maximum(count, 1.0)
+        alpha = count / (s * s)
+        rgb = box_filter(color[..., :3].astype(np.float32) * hit[..., None], s) / (
+            255.0 * denom[..., None]
+        )
+        rgb = np.where(covered[..., None], rgb, self.background)
+        out = {"rgba": np.concatenate([rgb, alpha[..., None]], -1).astype(np.float32)}
+        if "depth" in self.outputs:
+            d = box_filter(np.where(hit, depth, 0.0), s) / denom
+            out["depth"] = np.where(covered, d, 0.0).astype(np.float32)
+        if "normal" in self.outputs:
+            self._normal_scene.set_pose(self._ncam_node, c2w)
+            ncol, ndepth = self._gl.render(self._normal_scene, flags=pyrender.RenderFlags.FLAT)
+            n = ncol[..., :3].astype(np.float32) / 255.0 * 2.0 - 1.0
+            n = self._facing(n, c2w) * (ndepth > 0)[..., None]
+            n = box_filter(n, s)
+            norm = np.linalg.norm(n, axis=-1, keepdims=True)
+            out["normal"] = np.where(norm > 1e-6, n / np.maximum(norm, 1e-6), 0.0).astype(
+                np.float32
+            )
+        return out
+
+    def _facing(self, n: np.ndarray, c2w: np.ndarray) -> np.ndarray:
+        """Flip normals of back faces (seen through double-sided rendering) towards the camera."""
+        s = self.supersample
+        k = self.intrinsics
+        h, w = n.shape[:2]
+        u = (np.arange(w) + 0.5 - k.cx * s) / (k.fx * s)
+        v = -(np.arange(h) + 0.5 - k.cy * s) / (k.fy * s)
+        dirs_cam = np.stack(np.broadcast_arrays(u[None, :], v[:, None], -np.ones((h, 1))), -1)
+        dirs = dirs_cam @ c2w[:3, :3].T
+        flip = np.sum(n * dirs, -1, keepdims=True) > 0
+        return np.where(flip, -n, n)
+
+
+def to_uint8(a: np.ndarray) -> np.ndarray:
+    """[0, 1] floats to uint8 with rounding."""
+    return np.clip(np.round(np.asarray(a) * 255.0), 0, 255).astype(np.uint8)
+
+
+def fov_to_focal(size: int, fov_deg: float) -> float:
+    return 0.5 * size / math.tan(0.5 * math.radians(fov_deg))

@@ -1,0 +1,339 @@
+"""Geometry metrics between a predicted and a ground-truth mesh (Chamfer, F-score, normals).
+
+Both surfaces are sampled uniformly by area (``trimesh.sample.sample_surface`` with a seed,
+each point keeping its face normal) and matched to their nearest neighbour on the other surface
+(``scipy.spatial.cKDTree``).
+
+* accuracy: mean distance pred -> GT; completeness: mean distance GT -> pred.
+* Chamfer-L1: (accuracy + completeness) / 2; Chamfer-L2: (mean d_pg^2 + mean d_gp^2) / 2.
+* precision(tau): fraction of pred points within tau of GT; recall(tau): GT points within tau of
+  pred; F-score = 2 P R / (P + R) (0 when both are 0).
+* normal consistency: mean over both directions of ``|dot(n, n_nearest)|`` (orientation-free).
+
+Thresholds default to fractions of the GT bounding-box diagonal: the headline ``tau`` is 1%, and
+the table holds 0.5%, 1%, 2% and 5%.
+
+Visible-only mode: with ``gt_visible_points`` (surface points back-projected from the training
+depth maps), a GT sample counts only when it lies within ``visible_radius`` of one of them, and a
+pred sample only when its nearest GT sample counts; distances are still to the whole other
+surface.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from datagen.errors import MeshError, UserError
+
+DEFAULT_TAU_FRACTIONS = (0.005, 0.01, 0.02, 0.05)
+
+
+def load_mesh(path: str | Path):
+    """Load a triangle mesh file as one ``trimesh.Trimesh``; MeshError naming the file otherwise."""
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise MeshError(f"{path}: mesh file not found")
+    try:
+        m = trimesh.load(path, force="mesh", process=False)
+    except Exception as e:  # noqa: BLE001 - any loader failure is a bad file
+        raise MeshError(f"{path}: cannot load mesh ({e.__class__.__name__}: {e})")
+    if not isinstance(m, trimesh.Trimesh) or len(m.faces) == 0 or not m.area > 0:
+        raise MeshError(f"{path}: mesh has no faces (or zero area)")
+    return m
+
+
+def sample_surface(mesh, n_points: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Uniform area-weighted samples with their face normals.
+
+    Returns
+    -------
+    points : (n_points, 3) float64
+    normals : (n_points, 3) float64, unit
+    """
+    import trimesh
+
+    if len(mesh.faces) == 0 or not mesh.area > 0:
+        raise MeshError("mesh has no faces (or zero area); cannot sample its surface")
+    pts, fi = trimesh.sample.sample_surface(mesh, int(n_points), seed=seed)
+    return np.asarray(pts, np.float64), np.asarray(mesh.face_normals[fi], np.float64)
+
+
+def _prf(d_pg: np.ndarray, d_gp: np.ndarray, tau: float) -> tuple[float, float, float]:
+    p = float(np.mean(d_pg < tau)) if len(d_pg) else 0.0
+    r = float(np.mean(d_gp < tau)) if len(d_gp) else 0.0
+    f = 2 * p * r / (p + r) if p + r > 0 else 0.0
+    return p, r, f
+
+
+def match_points(pred_pts, pred_nrm, gt_pts, gt_nrm) -> dict:
+    """Nearest-neighbour distances and normal agreement both ways.
+
+    Returns
+    -------
+    dict with ``d_pg (n_pred,)``, ``d_gp (n_gt,)``, ``i_pg (n_pred,)`` (index of the nearest GT
+    point), ``dot_pg (n_pred,)``, ``dot_gp (n_gt,)`` (absolute normal dots).
+    """
+    from scipy.spatial import cKDTree
+
+    d_pg, i_pg = cKDTree(gt_pts).query(pred_pts, workers=-1)
+    d_gp, i_gp = cKDTree(pred_pts).query(gt_pts, workers=-1)
+    dot_pg = np.abs(np.sum(pred_nrm * gt_nrm[i_pg], 1))
+    dot_gp = np.abs(np.sum(gt_nrm * pred_nrm[i_gp], 1))
+    return dict(d_pg=d_pg, d_gp=d_gp, i_pg=i_pg, dot_pg=dot_pg, dot_gp=dot_gp)
+
+
+def compare_meshes(
+    pred,
+    gt,
+    n_points: int = 200_000,
+    taus=None,
+    seed: int = 0,
+    tau: float | None = None,
+    gt_visible_points: np.ndarray | None = None,
+    visible_radius: float | None = None,
+    return_samples: bool = False,
+) -> dict:
+    """Accuracy, completeness, Chamfer, F-score and normal consistency of ``pred`` vs ``gt``.
+
+    Parameters
+    ----------
+    pred, gt : trimesh.Trimesh
+        In the same frame and units.
+    n_points : int
+        Samples on each surface.
+    taus : sequence of float or None
+        Absolute F-score thresholds; None: 0.5%, 1%, 2%, 5% of the GT bbox diagonal.
+    seed : int
+        Sampling seed, the same for both surfaces (so a mesh compared with itself gives
+        distance 0 and F-score 1 exactly).
+    tau : float or None
+        Headline threshold; None: 1% of the GT bbox diagonal.
+    gt_visible_points : (m, 3) float or None
+        Observed surface points (see the module docstring); None uses the whole GT surface.
+    visible_radius : float or None
+        Distance to an observed point within which a GT sample is visible; None: ``tau``.
+    return_samples : bool
+        Also return ``"samples"``: pred points (n, 3) and their distance to GT (n,).
+
+    Returns
+    -------
+    dict of floats (and the ``thresholds`` list of dicts).
+    """
+    diag = float(np.linalg.norm(gt.bounds[1] - gt.bounds[0]))
+    tau = 0.01 * diag if tau is None else float(tau)
+    if taus is None:
+        taus = [f * diag for f in DEFAULT_TAU_FRACTIONS]
+    pp, pn = sample_surface(pred, n_points, seed)
+    gp, gn = sample_surface(gt, n_points, seed)
+    mt = match_points(pp, pn, gp, gn)
+    d_pg, d_gp, dot_pg, dot_gp = mt["d_pg"], mt["d_gp"], mt["dot_pg"], mt["dot_gp"]
+    keep_p = np.ones(len(pp), bool)
+    keep_g = np.ones(len(gp), bool)
+    if gt_visible_points is not None:
+        from scipy.spatial import cKDTree
+
+        vis = np.asarray(gt_visible_points, np.float64).reshape(-1, 3)
+        if len(vis) == 0:
+            raise UserError("visible-only: no observed surface points (depth maps are empty)")
+        rad = tau if visible_radius is None else float(visible_radius)
+        dv, _ = cKDTree(vis).query(gp, workers=-1, distance_upper_bound=rad)
+        keep_g = np.isfinite(dv)
+        keep_p = keep_g[mt["i_pg"]]
+        if not keep_g.any():
+            raise UserError("visible-only: no GT surface lies near the observed depth points")
+    dpg, dgp = d_pg[keep_p], d_gp[keep_g]
+    acc = float(dpg.mean()) if len(dpg) else float("nan")
+    comp = float(dgp.mean())
+    p, r, f = _prf(dpg, dgp, tau)
+    out = {
+        "accuracy": acc,
+        "completeness": comp,
+        "chamfer_l1": 0.5 * (acc + comp),
+        "chamfer_l2": 0.5 * (float(np.mean(dpg**2)) if len(dpg) else float("nan"))
+        + 0.5 * float(np.mean(dgp**2)),
+        "normal_consistency": 0.5 * (float(dot_pg[keep_p].mean()) if keep_p.any() else 0.0)
+        + 0.5 * float(dot_gp[keep_g].mean()),
+        "tau": tau,
+        "precision": p,
+        "recall": r,
+        "fscore": f,
+        "thresholds": [
+            dict(zip(("tau", "tau_fraction_of_diagonal", "precision", "recall", "fscore"),
+                     (float(t), float(t) / diag, *_prf(dpg, dgp, float(t)))))
+            for t in taus
+        ],
+        "gt_diagonal": diag,
+        "n_points": int(n_points),
+        "n_pred_used": int(keep_p.sum()),
+        "n_gt_used": int(keep_g.sum()),
+        "seed": int(seed),
+        "visible_only": gt_visible_points is not None,
+    }
+    if return_samples:
+        out["samples"] = (pp[keep_p], dpg)
+    return out
+
+
+def depth_points(frames, stride: int = 4) -> np.ndarray:
+    """Back-project z-depth maps to world points (pixels with depth 0 are skipped).
+
+    Parameters
+    ----------
+    frames : datagen.dataset.Frames
+        With ``depth (n, h, w)``, ``c2w (n, 4, 4)`` OpenGL, and the intrinsics.
+    stride : int
+        Use every ``stride``-th pixel along each axis.
+
+    Returns
+    -------
+    (m, 3) float64 world points.
+    """
+    if frames.depth is None:
+        raise UserError(f"{frames.json_path}: visible-only needs depth maps; this split has none")
+    out = []
+    h, w = frames.depth.shape[1:]
+    jj, ii = np.meshgrid(np.arange(0, h, stride), np.arange(0, w, stride), indexing="ij")
+    u, v = ii + 0.5, jj + 0.5
+    for k in range(frames.depth.shape[0]):
+        d = frames.depth[k][jj, ii].astype(np.float64)
+        hit = d > 0
+        fx, fy, cx, cy = frames.intrinsics(k)
+        x = (u[hit] - cx) / fx * d[hit]
+        y = -(v[hit] - cy) / fy * d[hit]
+        cam = np.stack([x, y, -d[hit], np.ones_like(x)], 0)
+        out.append((frames.c2w[k].astype(np.float64) @ cam)[:3].T)
+    return np.concatenate(out, 0) if out else np.zeros((0, 3))
+
+
+def plot_distances(points: np.ndarray, dist: np.ndarray, path: str | Path, vmax: float,
+                   max_points: int = 60_000, seed: int = 0) -> Path:
+    """Three orthographic views (XY, XZ, ZY) of ``points`` colored by ``dist`` (0..vmax), PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rng = np.random.default_rng(seed)
+    if len(points) > max_points:
+        sel = rng.choice(len(points), max_points, replace=False)
+        points, dist = points[sel], dist[sel]
+    order = np.argsort(dist)  # far points drawn last (on top)
+    points, dist = points[order], dist[order]
+    fig, axs = plt.subplots(1, 3, figsize=(15, 5.2), constrained_layout=True)
+    sc = None
+    for ax, (a, b, name) in zip(axs, ((0, 1, "XY"), (0, 2, "XZ"), (2, 1, "ZY"))):
+        sc = ax.scatter(points[:, a], points[:, b], c=dist, s=0.5, cmap="viridis", vmin=0,
+                        vmax=vmax, linewidths=0)
+        ax.set_aspect("equal")
+        ax.set_title(name)
+        ax.set_xlabel("xyz"[a])
+        ax.set_ylabel("xyz"[b])
+    fig.colorbar(sc, ax=axs, shrink=0.8, label="distance to GT")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+# ----------------------------------------------------------------------------- command
+
+
+def _f(default, help: str, **kw):
+    """A config field with a default and its one-line ``--help`` text (and ``choices``)."""
+    return field(default=default, metadata={"help": help, **kw})
+
+
+@dataclass
+class GeometryConfig:
+    """``eval geometry``: compare a predicted mesh with the ground truth."""
+
+    mesh: str = _f("", "predicted mesh file (or use --run)")
+    gt: str = _f("", "ground-truth mesh; default: the dataset's mesh_path")
+    run: str = _f("", "run directory: uses RUN/mesh.ply, extracting it if absent")
+    data: str = _f("", "dataset directory; default: the run's dataset")
+    out: str = _f("", "output folder; default: the run dir or the mesh's folder")
+    n_points: int = _f(200_000, "surface samples per mesh")
+    seed: int = _f(0, "sampling seed")
+    tau_fraction: float = _f(0.01, "headline F-score tau as a fraction of the GT bbox diagonal")
+    tau_fractions: tuple[float, ...] = _f(
+        DEFAULT_TAU_FRACTIONS, "F-score table taus (fractions of the diagonal)"
+    )
+    visible_only: bool = _f(False, "count only GT surface seen in the training depth maps")
+    depth_stride: int = _f(4, "pixel stride when back-projecting depth for --visible-only")
+    res: int = _f(256, "grid resolution if the run's mesh must be extracted")
+
+
+def eval_geometry(cfg: GeometryConfig) -> dict:
+    """Run ``eval geometry``: resolve meshes, compare, write ``geometry.json`` and ``geometry.png``."""
+    if bool(cfg.mesh) == bool(cfg.run):
+        raise UserError("give exactly one of --mesh MESH or --run RUN")
+    if cfg.n_points < 1:
+        raise UserError(f"--n-points: must be >= 1, got {cfg.n_points}")
+    data_dir = Path(cfg.data) if cfg.data else None
+    if cfg.run:
+        run_dir = Path(cfg.run)
+        mesh_path = run_dir / "mesh.ply"
+        if data_dir is None or not mesh_path.is_file():
+            from eval.mesh import load_run_checked
+
+            run = load_run_checked(run_dir)
+            data_dir = data_dir or Path(run.data_dir)
+            if not mesh_path.is_file():
+                from eval.mesh import MeshConfig, export_mesh, mesh_from_run
+
+                export_mesh(mesh_from_run(run, MeshConfig(run=str(run_dir), res=cfg.res)), mesh_path)
+        out_dir = Path(cfg.out) if cfg.out else run_dir
+    else:
+        mesh_path = Path(cfg.mesh)
+        out_dir = Path(cfg.out) if cfg.out else mesh_path.parent
+    ds = None
+    if data_dir is not None and (not cfg.gt or cfg.visible_only):
+        from datagen.dataset import load_dataset
+
+        ds = load_dataset(data_dir, splits=("train",), load_depth=cfg.visible_only)
+    if cfg.gt:
+        gt_path = Path(cfg.gt)
+    elif ds is not None and ds.mesh_path is not None:
+        gt_path = Path(ds.mesh_path)
+    else:
+        raise UserError("--gt: required (no dataset with a mesh_path to take it from)")
+    if cfg.visible_only and ds is None:
+        raise UserError("--visible-only: needs the dataset (--data DIR or --run RUN)")
+    pred, gt = load_mesh(mesh_path), load_mesh(gt_path)
+    diag = float(np.linalg.norm(gt.bounds[1] - gt.bounds[0]))
+    vis = depth_points(ds.splits["train"], cfg.depth_stride) if cfg.visible_only else None
+    res = compare_meshes(
+        pred, gt, n_points=cfg.n_points, taus=[f * diag for f in cfg.tau_fractions],
+        seed=cfg.seed, tau=cfg.tau_fraction * diag, gt_visible_points=vis, return_samples=True,
+    )
+    pts, dist = res.pop("samples")
+    res.update(pred_mesh=str(mesh_path), gt_mesh=str(gt_path))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "geometry.json").write_text(json.dumps(_jsonable(res), indent=2))
+    plot_distances(pts, dist, out_dir / "geometry.png", vmax=5 * res["tau"], seed=cfg.seed)
+    print(
+        f"accuracy {res['accuracy']:.5f}  completeness {res['completeness']:.5f}  "
+        f"chamfer-L1 {res['chamfer_l1']:.5f}  F@{res['tau']:.4g} {res['fscore']:.4f}  "
+        f"normal consistency {res['normal_consistency']:.4f}"
+    )
+    print(f"wrote {out_dir / 'geometry.json'} and {out_dir / 'geometry.png'}")
+    return res
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    if isinstance(x, np.generic):
+        return _jsonable(x.item())
+    return x

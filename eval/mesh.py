@@ -1,0 +1,461 @@
+"""Mesh extraction from a density field: marching cubes on a grid over the scene box.
+
+Choices
+-------
+Grid
+    ``res`` points per axis from ``aabb[0]`` to ``aabb[1]`` inclusive, so the voxel size is
+    ``(aabb[1] - aabb[0]) / (res - 1)`` per axis. With ``pad=True`` one layer of zero density is
+    added on every side, so a surface that touches the box is closed (watertight).
+Default level
+    The density at which one voxel of material has opacity ``1 - exp(-sigma * voxel) = 0.5``:
+    ``sigma = ln 2 / voxel``, where ``voxel`` is the mean of the three voxel edge lengths (world
+    units). Pass ``level`` to override.
+NaN / Inf densities
+    NaN and -Inf are treated as 0 (empty) and +Inf as 1e30, with a ``RuntimeWarning`` giving the
+    count; the extraction goes on.
+No surface
+    An empty or constant grid, or a level outside the open interval (min, max) of the grid,
+    raises :class:`~datagen.errors.UserError` ``"no surface at level L: density range [a, b] ..."``.
+Orientation
+    Faces are wound so that normals point from high density to low (outward for an object).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from datagen.errors import UserError
+
+
+def default_level(aabb, res: int) -> float:
+    """``ln 2 / voxel``: the density whose one-voxel opacity is 0.5.
+
+    Parameters
+    ----------
+    aabb : (2, 3) float
+        Grid box in world units.
+    res : int
+        Grid points per axis.
+    """
+    aabb = np.asarray(aabb, dtype=np.float64)
+    voxel = float(np.mean((aabb[1] - aabb[0]) / (res - 1)))
+    return math.log(2.0) / voxel
+
+
+def _check_aabb(aabb) -> np.ndarray:
+    if hasattr(aabb, "detach"):
+        aabb = aabb.detach().cpu().numpy()
+    a = np.asarray(aabb, dtype=np.float64)
+    if a.shape != (2, 3) or not np.all(np.isfinite(a)) or not np.all(a[1] > a[0]):
+        raise ValueError(f"aabb must be a finite (2, 3) [min, max] box with max > min, got {a.tolist()}")
+    return a
+
+
+def occupancy_mask(occupancy, axes: list[np.ndarray]) -> np.ndarray:
+    """Grid points that can hold surface: inside an occupied cell dilated by one cell.
+
+    Parameters
+    ----------
+    occupancy : OccupancyGrid
+        ``.aabb (2, 3)``, ``.binary (R, R, R)`` bool indexed ``[ix, iy, iz]``.
+    axes : list of three (res,) float arrays
+        Grid coordinates along x, y, z (world units).
+
+    Returns
+    -------
+    (res_x, res_y, res_z) bool
+    """
+    from scipy import ndimage
+
+    b = occupancy.binary
+    b = b.detach().cpu().numpy() if hasattr(b, "detach") else np.asarray(b)
+    b = ndimage.binary_dilation(b.astype(bool), structure=np.ones((3, 3, 3), bool))
+    oa = _check_aabb(occupancy.aabb)
+    idx, valid = [], []
+    for d in range(3):
+        r = b.shape[d]
+        cell = (oa[1, d] - oa[0, d]) / r
+        f = (axes[d] - oa[0, d]) / cell
+        ok = (f >= -1e-6) & (f <= r + 1e-6)
+        i = np.clip(np.floor(f).astype(np.int64), 0, r - 1)
+        idx.append(i)
+        valid.append(ok)
+    m = b[np.ix_(idx[0], idx[1], idx[2])]
+    m &= valid[0][:, None, None] & valid[1][None, :, None] & valid[2][None, None, :]
+    return m
+
+
+def _query(fn: Callable, pts: np.ndarray, device) -> np.ndarray:
+    import torch
+
+    with torch.no_grad():
+        x = torch.from_numpy(np.ascontiguousarray(pts, dtype=np.float32)).to(device)
+        out = fn(x)
+    out = out.detach().float().cpu().numpy() if hasattr(out, "detach") else np.asarray(out)
+    out = out.reshape(-1) if out.ndim == 2 and out.shape[1] == 1 else out
+    if out.shape != (len(pts),):
+        raise ValueError(f"density_fn returned shape {out.shape} for {len(pts)} points; expected ({len(pts)},)")
+    return out
+
+
+def density_grid(
+    density_fn: Callable,
+    aabb,
+    res: int = 256,
+    chunk: int = 2**18,
+    occupancy=None,
+    progress: bool = True,
+    device="cpu",
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Query the density on a ``res^3`` grid of points over ``aabb`` (corners included).
+
+    Parameters
+    ----------
+    density_fn : callable
+        ``(N, 3) float32 tensor xyz_world -> (N,) sigma``.
+    aabb : (2, 3) float
+    res : int
+        Points per axis (>= 2).
+    chunk : int
+        Points per call of ``density_fn``.
+    occupancy : OccupancyGrid or None
+        When given, only points in occupied cells (dilated by one) are queried; others are 0.
+
+    Returns
+    -------
+    grid : (res, res, res) float32
+        Indexed ``[ix, iy, iz]``; NaN/Inf replaced (see the module docstring).
+    axes : list of three (res,) float64
+    """
+    from tqdm import tqdm
+
+    aabb = _check_aabb(aabb)
+    if int(res) < 2:
+        raise ValueError(f"res must be >= 2, got {res}")
+    res = int(res)
+    axes = [np.linspace(aabb[0, d], aabb[1, d], res) for d in range(3)]
+    grid = np.zeros((res, res, res), np.float32)
+    if occupancy is not None:
+        todo = np.flatnonzero(occupancy_mask(occupancy, axes))
+    else:
+        todo = None
+    n = res**3 if todo is None else len(todo)
+    with tqdm(total=n, desc="density", unit="pt", disable=not progress, leave=False) as bar:
+        flat = grid.reshape(-1)
+        for s in range(0, n, chunk):
+            ids = np.arange(s, min(s + chunk, n)) if todo is None else todo[s : s + chunk]
+            i, j, k = np.unravel_index(ids, grid.shape)
+            pts = np.stack([axes[0][i], axes[1][j], axes[2][k]], -1)
+            flat[ids] = _query(density_fn, pts, device)
+            bar.update(len(ids))
+    bad_nan = ~np.isfinite(grid)
+    if bad_nan.any():
+        warnings.warn(
+            f"density grid has {int(bad_nan.sum())} NaN/Inf values; NaN and -Inf treated as 0, "
+            "+Inf as 1e30",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        np.nan_to_num(grid, copy=False, nan=0.0, posinf=1e30, neginf=0.0)
+    return grid, axes
+
+
+def marching_cubes_grid(
+    grid: np.ndarray, axes: list[np.ndarray], level: float, pad: bool = True
+):
+    """Marching cubes on a density grid, vertices in world coordinates, normals outward.
+
+    Parameters
+    ----------
+    grid : (nx, ny, nz) float
+        Density at the points ``axes[0][i], axes[1][j], axes[2][k]``.
+    axes : list of three evenly spaced (n,) float arrays
+    level : float
+    pad : bool
+        Surround the grid with zero density first (closes surfaces at the box).
+
+    Returns
+    -------
+    trimesh.Trimesh
+    """
+    import trimesh
+    from skimage.measure import marching_cubes
+
+    spacing = tuple(float(a[1] - a[0]) for a in axes)
+    origin = np.array([a[0] for a in axes], dtype=np.float64)
+    vol = grid
+    if pad:
+        vol = np.pad(grid, 1, mode="constant", constant_values=0.0)
+        origin = origin - np.array(spacing)
+    lo, hi = float(vol.min()), float(vol.max())
+    if not (math.isfinite(level) and lo < level < hi):
+        raise UserError(
+            f"no surface at level {level:.6g}: density range [{lo:.6g}, {hi:.6g}] "
+            "(pass --level inside the range, or check the field/box)"
+        )
+    try:
+        verts, faces, _, _ = marching_cubes(
+            vol, level=level, spacing=spacing, gradient_direction="ascent"
+        )
+    except (ValueError, RuntimeError) as e:
+        raise UserError(f"no surface at level {level:.6g}: density range [{lo:.6g}, {hi:.6g}] ({e})")
+    if len(faces) == 0:
+        raise UserError(f"no surface at level {level:.6g}: density range [{lo:.6g}, {hi:.6g}]")
+    verts = verts.astype(np.float64) + origin
+    return trimesh.Trimesh(verts, faces, process=False)
+
+
+def extract_mesh(
+    density_fn: Callable,
+    aabb,
+    res: int = 256,
+    level: float | None = None,
+    chunk: int = 2**18,
+    pad: bool = True,
+    occupancy=None,
+    progress: bool = True,
+    device="cpu",
+):
+    """Extract the ``level`` iso-surface of a density field over ``aabb``.
+
+    Parameters
+    ----------
+    density_fn : callable
+        ``(N, 3) float32 tensor xyz_world -> (N,) sigma >= 0`` (e.g. ``model.fine.density``).
+    aabb : (2, 3) float
+        World box ``[min, max]``.
+    res : int
+        Grid points per axis.
+    level : float or None
+        Iso-level; None is :func:`default_level` (``ln 2 / voxel``).
+    chunk : int
+        Points per density call.
+    pad : bool
+        Add a zero-density border so that surfaces touching the box are closed.
+    occupancy : OccupancyGrid or None
+        Query only cells that can hold surface (occupied, dilated by one); others are 0.
+    progress : bool
+        tqdm bar over the density queries.
+
+    Returns
+    -------
+    trimesh.Trimesh
+        Vertices in world coordinates, faces wound so normals point from high to low density.
+
+    Raises
+    ------
+    UserError
+        No crossing of ``level`` in the grid (message gives the density range).
+    """
+    aabb = _check_aabb(aabb)
+    lvl = default_level(aabb, res) if level is None else float(level)
+    grid, axes = density_grid(density_fn, aabb, res, chunk, occupancy, progress, device)
+    return marching_cubes_grid(grid, axes, lvl, pad=pad)
+
+
+def clean_mesh(
+    mesh,
+    keep_largest: bool = False,
+    min_component_faces: int = 0,
+    min_component_fraction: float = 0.0,
+):
+    """Drop small connected components (floaters).
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+    keep_largest : bool
+        Keep only the component with the most faces.
+    min_component_faces : int
+        Drop components with fewer faces than this.
+    min_component_fraction : float
+        Drop components with fewer than this fraction of all faces.
+
+    Returns
+    -------
+    trimesh.Trimesh
+        A new mesh (unreferenced vertices removed); the input when nothing is dropped.
+    """
+    import trimesh
+
+    nf = len(mesh.faces)
+    if nf == 0 or not (keep_largest or min_component_faces > 0 or min_component_fraction > 0):
+        return mesh
+    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=nf)
+    counts = np.bincount(labels)
+    if keep_largest:
+        keep = labels == int(np.argmax(counts))
+    else:
+        thresh = max(int(min_component_faces), math.ceil(min_component_fraction * nf))
+        keep = counts[labels] >= thresh
+    if keep.all():
+        return mesh
+    if not keep.any():
+        raise UserError(
+            f"cleaning removed every face (largest component has {int(counts.max())} of {nf} faces)"
+        )
+    out = trimesh.Trimesh(mesh.vertices, mesh.faces[keep], process=False)
+    if mesh.visual.kind == "vertex":
+        out.visual.vertex_colors = mesh.visual.vertex_colors
+    out.remove_unreferenced_vertices()
+    return out
+
+
+def color_vertices(mesh, field_fn: Callable, eps: float, chunk: int = 2**16, device="cpu"):
+    """Vertex colors from a radiance field: the color seen looking at each vertex from outside.
+
+    Queries ``field_fn(v + eps * n, -n)`` where ``n`` is the unit vertex normal.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+        Modified in place (``visual.vertex_colors`` set, RGBA uint8) and returned.
+    field_fn : callable
+        ``(xyz_world (N, 3), dirs_world (N, 3) unit) -> (sigma (N,), rgb (N, 3) in [0, 1])``.
+    eps : float
+        Offset along the normal in world units (e.g. one voxel).
+    """
+    import torch
+
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    n = np.asarray(mesh.vertex_normals, dtype=np.float64)
+    rgb = np.zeros((len(v), 3), np.float32)
+    with torch.no_grad():
+        for s in range(0, len(v), chunk):
+            x = torch.from_numpy((v[s : s + chunk] + eps * n[s : s + chunk]).astype(np.float32))
+            d = torch.from_numpy((-n[s : s + chunk]).astype(np.float32))
+            _, c = field_fn(x.to(device), d.to(device))
+            rgb[s : s + chunk] = c.detach().float().cpu().numpy()
+    rgb = np.nan_to_num(rgb, nan=0.0)
+    rgba = np.concatenate([rgb, np.ones((len(v), 1), np.float32)], 1)
+    mesh.visual.vertex_colors = np.round(np.clip(rgba, 0, 1) * 255).astype(np.uint8)
+    return mesh
+
+
+def export_mesh(mesh, path: str | Path) -> Path:
+    """Write ``mesh`` with vertex normals (and colors where set): PLY (binary), OBJ or GLB.
+
+    The format follows the extension; anything but ``.ply``, ``.obj``, ``.glb`` is a UserError.
+    """
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext not in (".ply", ".obj", ".glb"):
+        raise UserError(f"{path}: unsupported mesh extension {ext!r} (use .ply, .obj or .glb)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _ = mesh.vertex_normals  # computed now so the exporters write them
+    if ext == ".ply":
+        from trimesh.exchange.ply import export_ply
+
+        path.write_bytes(export_ply(mesh, encoding="binary", vertex_normal=True))
+    elif ext == ".obj":
+        from trimesh.exchange.obj import export_obj
+
+        path.write_text(export_obj(mesh, include_normals=True, include_color=True))
+    else:
+        mesh.export(path, file_type="glb")
+    return path
+
+
+# ----------------------------------------------------------------------------- command
+
+
+def _f(default, help: str, **kw):
+    """A config field with a default and its one-line ``--help`` text (and ``choices``)."""
+    return field(default=default, metadata={"help": help, **kw})
+
+
+@dataclass
+class MeshConfig:
+    """``eval mesh``: extract a colored mesh from a trained run."""
+
+    run: str = _f("", "run directory (newest checkpoint is used)")
+    out: str = _f("", "output mesh (.ply/.obj/.glb); empty: RUN/mesh.ply")
+    res: int = _f(256, "grid points per axis over the model's aabb")
+    level: float | None = _f(None, "density iso-level; default ln2/voxel (opacity 0.5 per voxel)")
+    network: str = _f("fine", "which field to extract", choices=["fine", "coarse"])
+    chunk: int = _f(2**18, "points per density query")
+    pad: bool = _f(True, "zero-density border so surfaces close")
+    use_occupancy: bool = _f(True, "query only occupied cells (dilated) when the run has a grid")
+    keep_largest: bool = _f(False, "keep only the largest component")
+    min_component_faces: int = _f(0, "drop components with fewer faces")
+    min_component_fraction: float = _f(
+        0.0, "drop components with fewer than this fraction of faces"
+    )
+    colors: bool = _f(True, "vertex colors from the radiance field")
+    units: str = _f(
+        "world",
+        "vertex units: world, or source (dataset.world_to_source)",
+        choices=["world", "source"],
+    )
+    progress: bool = _f(True, "show a progress bar")
+
+
+def load_run_checked(run_dir: str | Path):
+    """``nerf.checkpoint.load_run`` with a UserError for a missing folder or a missing nerf API."""
+    p = Path(run_dir)
+    if not p.is_dir():
+        raise UserError(f"{p}: run directory not found")
+    try:
+        from nerf.checkpoint import load_run
+    except ImportError as e:
+        raise UserError(f"{p}: cannot load runs: nerf.checkpoint is not available ({e})")
+    return load_run(p)
+
+
+def _pick_field(model, network: str):
+    f = getattr(model, network, None)
+    if f is None:
+        f = getattr(model, "coarse", None)
+    if f is None:
+        raise UserError(f"model has no {network!r} field")
+    return f
+
+
+def mesh_from_run(run, cfg: MeshConfig):
+    """Extract (and clean, color) the mesh of a loaded run, in world units."""
+    model = run.model
+    fld = _pick_field(model, cfg.network)
+    occ = getattr(model, "occupancy", None) if cfg.use_occupancy else None
+    aabb = model.aabb
+    device = aabb.device if hasattr(aabb, "device") else "cpu"
+    m = extract_mesh(
+        fld.density, aabb, res=cfg.res, level=cfg.level, chunk=cfg.chunk, pad=cfg.pad,
+        occupancy=occ, progress=cfg.progress, device=device,
+    )
+    m = clean_mesh(m, cfg.keep_largest, cfg.min_component_faces, cfg.min_component_fraction)
+    if cfg.colors:
+        a = _check_aabb(aabb)
+        voxel = float(np.mean((a[1] - a[0]) / (cfg.res - 1)))
+        color_vertices(m, fld, eps=voxel, device=device)
+    return m
+
+
+def eval_mesh(cfg: MeshConfig) -> Path:
+    """Run ``eval mesh``: load the run, extract, clean, color, optionally convert units, export."""
+    if not cfg.run:
+        raise UserError("--run: required (a run directory)")
+    if cfg.res < 2:
+        raise UserError(f"--res: must be >= 2, got {cfg.res}")
+    run = load_run_checked(cfg.run)
+    out = Path(cfg.out) if cfg.out else Path(cfg.run) / "mesh.ply"
+    m = mesh_from_run(run, cfg)
+    if cfg.units == "source":
+        from datagen.dataset import load_dataset
+
+        ds = load_dataset(run.data_dir, splits=("train",), load_depth=False)
+        m.apply_transform(np.asarray(ds.world_to_source, dtype=np.float64))
+    export_mesh(m, out)
+    print(f"wrote {out}: {len(m.vertices)} vertices, {len(m.faces)} faces")
+    return out
+
+
+__all__ = [
+    "MeshConfig", "clean_mesh", "color_vertices", "default_level", "density_grid", "eval_mesh",
+    "export_mesh", "extract_mesh", "marching_cubes_grid", "mesh_from_run", "occupancy_mask",
+]

@@ -1,0 +1,5 @@
+import sys
+
+from nerf.cli import main
+
+sys.exit(main())

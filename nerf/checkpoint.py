@@ -1,0 +1,170 @@
+"""The checkpoint format: the one module that writes, finds and reads a run's checkpoints.
+
+``RUN/checkpoints/ckpt_0001000.pt`` holds the model, the optimiser, the step, the training wall
+time, the config, the scene bounds and every RNG state. A checkpoint is written to a temporary
+file in the same directory, flushed and fsynced, then renamed into place, so a crash mid-save never
+leaves a truncated file under a checkpoint's name; a truncated or unreadable file found anyway is
+skipped with a warning. The newest ``keep`` checkpoints are kept.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from datagen.errors import UserError
+from nerf.config import TrainConfig
+
+FORMAT = "nerfkit-checkpoint-1"
+_NAME = re.compile(r"^ckpt_(\d{7,})\.pt$")
+
+
+def ckpt_dir(run: Path) -> Path:
+    return Path(run) / "checkpoints"
+
+
+def list_checkpoints(run: Path) -> list[Path]:
+    """Checkpoint files of a run, newest (highest step) first; stray files are ignored."""
+    d = ckpt_dir(run)
+    if not d.is_dir():
+        return []
+    found = []
+    for p in d.iterdir():
+        m = _NAME.match(p.name)
+        if m and p.is_file():
+            found.append((int(m.group(1)), p))
+    return [p for _, p in sorted(found, reverse=True)]
+
+
+def save_checkpoint(run: Path, step: int, state: dict, keep: int = 3) -> Path:
+    """Atomically write ``state`` as the checkpoint of ``step``; prune to the newest ``keep``."""
+    d = ckpt_dir(run)
+    d.mkdir(parents=True, exist_ok=True)
+    final = d / f"ckpt_{step:07d}.pt"
+    tmp = d / f".ckpt_{step:07d}.pt.tmp{os.getpid()}"
+    payload = {"format": FORMAT, "step": int(step), **state}
+    with open(tmp, "wb") as fh:
+        torch.save(payload, fh)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, final)
+    try:
+        dfd = os.open(d, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except OSError:
+        pass
+    for old in list_checkpoints(run)[max(1, keep):]:
+        old.unlink(missing_ok=True)
+    return final
+
+
+def read_checkpoint(path: Path, device="cpu") -> dict:
+    """Load one checkpoint file; raises ValueError if it is truncated or not ours."""
+    try:
+        data = torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any unpickling failure means a bad file
+        raise ValueError(f"{path}: unreadable checkpoint ({e.__class__.__name__})") from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise ValueError(f"{path}: not a {FORMAT} file")
+    return data
+
+
+def load_latest(run: Path, device="cpu") -> tuple[Path, dict] | None:
+    """The newest checkpoint that loads, skipping (with a warning) any that do not."""
+    for p in list_checkpoints(run):
+        try:
+            return p, read_checkpoint(p, device)
+        except ValueError as e:
+            warnings.warn(f"skipping {e}", stacklevel=2)
+    return None
+
+
+def config_to_dict(cfg: TrainConfig) -> dict:
+    d = dataclasses.asdict(cfg)
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+
+def config_from_dict(d: dict, source: str) -> TrainConfig:
+    from datagen._cli import config_from_dict as build
+
+    return build(TrainConfig, d, source)
+
+
+# fields whose change makes a checkpoint unusable (the architecture and the scene)
+ARCH_FIELDS = (
+    "field", "n_layers", "hidden", "hidden_dir", "skips", "n_harmonic_xyz", "n_harmonic_dir",
+    "res_density", "res_color", "coarse_res_density", "coarse_res_color", "color_channels",
+    "grid_hidden", "density_act", "view_dependent", "occupancy", "occ_res",
+)
+
+
+def check_compatible(saved: dict, cfg: TrainConfig, where: str) -> None:
+    now = config_to_dict(cfg)
+    for k in ARCH_FIELDS:
+        if k in saved and saved[k] != now[k]:
+            raise UserError(f"{where}: config.{k} is {saved[k]!r} in the checkpoint but {now[k]!r} now; incompatible checkpoint")
+
+
+@dataclass
+class Run:
+    """A trained run, ready to render: see :func:`load_run`."""
+
+    run_dir: Path
+    config: TrainConfig
+    model: torch.nn.Module
+    step: int
+    wall_time: float
+    data_dir: Path
+    ckpt_path: Path
+
+    @property
+    def eval_background(self) -> torch.Tensor:
+        return background_color(self.config.background, device=self.model.aabb.device)
+
+
+def background_color(name: str, device="cpu") -> torch.Tensor:
+    """(3,) colour of a fixed background; ``random`` trains on random colours, evaluates on white."""
+    return torch.zeros(3, device=device) if name == "black" else torch.ones(3, device=device)
+
+
+def load_run(run_dir: str | Path, device="cpu") -> Run:
+    """Load a run's config and newest good checkpoint into a model in eval mode."""
+    from nerf.model import NeRFModel
+
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise UserError(f"{run_dir}: run directory does not exist")
+    cfg_path = run_dir / "config.json"
+    if not cfg_path.is_file():
+        raise UserError(f"{cfg_path}: missing (not a run directory)")
+    try:
+        saved_cfg = json.loads(cfg_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise UserError(f"{cfg_path}: not valid JSON ({e})")
+    cfg = config_from_dict(saved_cfg, str(cfg_path))
+    found = load_latest(run_dir, device)
+    if found is None:
+        raise UserError(f"{run_dir}: no loadable checkpoint in {ckpt_dir(run_dir)}")
+    path, data = found
+    check_compatible(data.get("config", {}), cfg, str(path))
+    scene = data["scene"]
+    model = NeRFModel(cfg, torch.tensor(scene["aabb"]), scene["near"], scene["far"]).to(device)
+    try:
+        model.load_state_dict(data["model"])
+    except RuntimeError as e:
+        raise UserError(f"{path}: model: does not match config.json ({str(e).splitlines()[0]})")
+    model.eval()
+    data_dir = Path(cfg.data)
+    if not data_dir.is_absolute():
+        data_dir = (run_dir / data_dir) if (run_dir / data_dir).exists() else data_dir
+    return Run(run_dir, cfg, model, int(data["step"]), float(data.get("wall_time", 0.0)), data_dir, path)

@@ -1,0 +1,93 @@
+"""``nerf``: train a coarse/fine NeRF (``nerf train``), render a run (``nerf render``).
+
+``nerf eval ...`` is the same as ``python -m eval ...`` (``eval`` is also a bash builtin).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from datagen._cli import add_config_args, config_from_args, run_main
+from datagen.errors import UserError
+from nerf.config import TrainConfig, preset_config
+
+
+def _train(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(
+        prog="nerf train",
+        description="Train a coarse/fine NeRF on a posed dataset. Precedence: defaults <- --preset <- --config <- flags.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--config", type=Path, default=None, help="JSON file of config fields")
+    p.add_argument("--resume", action="store_true", help="continue from the newest good checkpoint in --out")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing run directory's contents")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_config_args(p, TrainConfig)
+    args = p.parse_args(argv)
+    base = preset_config(args.preset or "default")
+    if args.config is not None:
+        from datagen._cli import load_config_file
+
+        file_preset = load_config_file(args.config).get("preset")
+        if file_preset and not args.preset:
+            base = preset_config(file_preset)
+    cfg = config_from_args(TrainConfig, args, base=base, config_file=args.config)
+    if args.resume and Path(cfg.out, "config.json").is_file() and args.preset is None and args.config is None:
+        # resume with the run's own config unless told otherwise; flags still override
+        from nerf.checkpoint import config_from_dict
+        import json
+
+        saved = config_from_dict(json.loads(Path(cfg.out, "config.json").read_text()), str(Path(cfg.out, "config.json")))
+        cfg = config_from_args(TrainConfig, args, base=saved)
+    from nerf.train import train
+
+    res = train(cfg, resume=args.resume, progress=not args.no_progress, overwrite=args.overwrite)
+    val = f", val PSNR {res.val_psnr:.2f} dB" if res.val_psnr is not None else ""
+    print(f"trained {res.step} steps in {res.wall_time:.1f} s (train PSNR {res.last_psnr:.2f} dB{val}) -> {res.run_dir}")
+    return 0
+
+
+def _render(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="nerf render", description="Render a trained run's views (PNG colour and depth) and a video.")
+    p.add_argument("--run", type=Path, required=True, help="run directory")
+    p.add_argument("--path", default="test", help="test, val, train, or spiral (a smooth orbit around the scene)")
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--frames", type=int, default=40, help="spiral: number of frames")
+    p.add_argument("--size", type=int, default=0, help="spiral: image size (0 = the dataset's)")
+    p.add_argument("--fps", type=int, default=15)
+    p.add_argument("--device", default="auto")
+    args = p.parse_args(argv)
+    from nerf.render_cli import render_run
+
+    n, video = render_run(args.run, args.path, args.out, args.frames, args.size, args.fps, args.device)
+    print(f"rendered {n} views -> {args.out} (video {video})")
+    return 0
+
+
+def _main(argv: list[str]) -> int:
+    if not argv or argv[0] in ("-h", "--help"):
+        print("usage: nerf {train,render,eval} ...\n\n"
+              "  train   train a coarse/fine NeRF on a dataset (nerf train --help)\n"
+              "  render  render a trained run's views and a video (nerf render --help)\n"
+              "  eval    the eval commands: psnr, mesh, geometry (same as python -m eval)")
+        return 0 if argv else 2
+    cmd, rest = argv[0], argv[1:]
+    if cmd == "train":
+        return _train(rest)
+    if cmd == "render":
+        return _render(rest)
+    if cmd == "eval":
+        from eval.cli import main as eval_main
+
+        return eval_main(rest)
+    raise UserError(f"unknown command {cmd!r}; use train, render or eval")
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_main(_main, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,98 @@
+"""``TrainConfig``: every setting of ``nerf train``, with its default and help, and the presets.
+
+A preset is a dict of overrides on the defaults. The order of precedence is
+defaults <- ``--preset`` <- ``--config FILE`` (JSON) <- command-line flags.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+
+def _f(default, help: str, **kw):
+    return field(default=default, metadata={"help": help, **kw})
+
+
+@dataclass
+class TrainConfig:
+    data: str = _f("", "dataset directory (ours, original NeRF-synthetic, or instant-ngp transforms.json)")
+    out: str = _f("", "run directory: config.json, metrics.jsonl, checkpoints/, val/")
+    preset: str = _f("default", "base configuration: default (grid field, CPU-sized), vanilla (PyTorch3D lego MLP), mlp-small", choices=("default", "vanilla", "mlp-small"))
+    iters: int = _f(3000, "number of training steps (stops at iters or minutes, whichever first)")
+    minutes: float = _f(0.0, "wall-clock budget in minutes (0 = no limit)")
+    seed: int = _f(0, "seed of every random stream (rays, samples, backgrounds, init)")
+    device: str = _f("auto", "auto, cpu or cuda", choices=("auto", "cpu", "cuda"))
+    threads: int = _f(0, "torch CPU threads (0 = number of cores)")
+    rays: int = _f(4096, "rays per training step, drawn at random across all training images")
+    lr: float = _f(0.02, "initial learning rate of the MLP parameters (and of the grids, times grid_lr_scale)")
+    lr_final: float = _f(0.002, "learning rate reached at step lr_decay_steps (exponential decay, pure function of the step)")
+    lr_decay_steps: int = _f(3000, "steps over which lr decays to lr_final (continues decaying after)")
+    grid_lr_scale: float = _f(5.0, "grid parameters' learning rate = lr * grid_lr_scale")
+    field: str = _f("grid", "field type: grid (dense voxel grids + small MLP) or mlp (harmonic embedding MLP)", choices=("grid", "mlp"))
+    n_layers: int = _f(8, "mlp: layers of the trunk")
+    hidden: int = _f(256, "mlp: width of the trunk")
+    hidden_dir: int = _f(128, "mlp: width of the colour head")
+    skips: tuple[int, ...] = _f((5,), "mlp: layers that take the embedded input again")
+    n_harmonic_xyz: int = _f(10, "mlp: harmonic functions of the position")
+    n_harmonic_dir: int = _f(4, "harmonic functions of the view direction")
+    res_density: int = _f(128, "grid: resolution of the fine density grid")
+    res_color: int = _f(64, "grid: resolution of the fine colour-feature grid")
+    coarse_res_density: int = _f(64, "grid: resolution of the coarse density grid")
+    coarse_res_color: int = _f(32, "grid: resolution of the coarse colour-feature grid")
+    color_channels: int = _f(12, "grid: feature channels of the colour grid")
+    grid_hidden: int = _f(64, "grid: width of the colour MLP")
+    tv_weight: float = _f(1e-5, "grid: weight of the density grid's total-variation loss (0 = off)")
+    density_act: str = _f("softplus", "density activation: relu, softplus or trunc_exp (exp clamped at e^15)", choices=("relu", "softplus", "trunc_exp"))
+    view_dependent: bool = _f(True, "colour depends on the view direction (false for diffuse scenes)")
+    n_coarse: int = _f(64, "coarse samples per ray (stratified, jittered in training, midpoints at test)")
+    n_fine: int = _f(64, "fine samples per ray (importance-sampled from the coarse weights)")
+    background: str = _f("white", "background composited under the images' alpha: white, black, or random (per ray in training; white at evaluation)", choices=("white", "black", "random"))
+    occupancy: bool = _f(True, "skip empty space with an occupancy grid")
+    occ_res: int = _f(64, "occupancy grid resolution")
+    occ_threshold: float = _f(0.01, "a cell is occupied when sigma * cell size exceeds this")
+    occ_every: int = _f(16, "update the occupancy grid every N steps")
+    occ_warmup: int = _f(32, "steps before the occupancy grid starts skipping")
+    early_stop: float = _f(1e-4, "skip samples behind the point where transmittance falls below this (0 = off)")
+    color_min_weight: float = _f(1e-4, "grid field: evaluate colour only at samples whose weight exceeds this (0 = everywhere)")
+    bf16: bool = _f(False, "bf16 autocast for the field's MLPs (CPU with AMX/AVX-512 bf16, or CUDA); embeddings, densities and rendering stay float32")
+    val_every: int = _f(500, "validation PSNR and renders every N steps (0 = off)")
+    val_views: int = _f(3, "validation views rendered as PNG")
+    ckpt_every: int = _f(500, "checkpoint every N steps (and at the end)")
+    keep_ckpts: int = _f(3, "number of newest checkpoints kept")
+    chunk: int = _f(8192, "rays per chunk when rendering full images")
+    log_every: int = _f(25, "write a metrics.jsonl line every N steps")
+    max_val_size: int = _f(0, "render validation images at most this wide (0 = full size)")
+
+
+PRESETS: dict[str, dict] = {
+    # CPU-sized default: dense voxel grids, occupancy grid, early termination.
+    "default": {},
+    # PyTorch3D's NeRF project, lego configuration (configs/lego.yaml).
+    "vanilla": dict(
+        field="mlp", n_layers=8, hidden=256, hidden_dir=128, skips=(5,), n_harmonic_xyz=10,
+        n_harmonic_dir=4, n_coarse=64, n_fine=64, rays=1024, lr=5e-4, lr_final=5e-5,
+        lr_decay_steps=5000, density_act="relu", occupancy=False, early_stop=0.0, tv_weight=0.0,
+        color_min_weight=0.0,
+        iters=20000,
+    ),
+    # A small MLP NeRF that runs on a CPU (still slow to learn: see bench/).
+    "mlp-small": dict(
+        field="mlp", n_layers=4, hidden=128, hidden_dir=64, skips=(2,), n_harmonic_xyz=8,
+        n_harmonic_dir=4, n_coarse=32, n_fine=64, rays=1024, lr=5e-4, lr_final=5e-5,
+        lr_decay_steps=10000, density_act="softplus", tv_weight=0.0,
+    ),
+}
+
+
+def preset_config(name: str) -> TrainConfig:
+    from datagen.errors import UserError
+
+    if name not in PRESETS:
+        raise UserError(f"--preset: unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    return dataclasses.replace(TrainConfig(), preset=name, **PRESETS[name])
+
+
+def lr_at(cfg: TrainConfig, step: int) -> float:
+    """Exponential decay, a pure function of the step: lr * (lr_final / lr) ** (step / decay_steps)."""
+    return cfg.lr * (cfg.lr_final / cfg.lr) ** (step / max(1, cfg.lr_decay_steps))

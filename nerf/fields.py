@@ -1,0 +1,182 @@
+"""Radiance fields: modules that map world points (and view directions) to density and colour.
+
+Protocol shared by every field (and used by ``eval``)::
+
+    field.density(xyz_world)     (n, 3) -> sigma (n,)            >= 0, per world unit
+    field(xyz_world, dirs_world) (n, 3), (n, 3) unit -> (sigma (n,), rgb (n, 3) in [0, 1])
+    field.color(xyz_world, dirs_world) -> rgb (n, 3)   (optional: fields whose colour does not
+                                                        share work with the density)
+
+Each field works in its box's own coordinates ``[-1, 1]^3`` (``encoding.normalize_to_box``) and
+outputs densities per unit of that box, divided by the box's half extent: the same scene at any
+scale has the same optical thickness ``sigma * delta``, and float32 encodings keep their precision.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from nerf.encoding import (
+    density_activation,
+    harmonic_dim,
+    harmonic_embedding,
+    harmonic_frequencies,
+    normalize_to_box,
+)
+
+
+def _box_scale(aabb: Tensor) -> Tensor:
+    """World units per box unit (the largest half extent)."""
+    return (0.5 * (aabb[1] - aabb[0])).amax()
+
+
+class NeRFField(nn.Module):
+    """The MLP of Mildenhall et al. as in PyTorch3D's NeRF project.
+
+    Harmonic embedding of the point (``n_harmonic_xyz`` log-spaced frequencies, input appended),
+    an MLP of ``n_layers`` x ``hidden`` with the embedding concatenated again before the layers in
+    ``skips``, a density head, and a colour head that takes a feature vector and the embedded view
+    direction (``n_harmonic_dir`` frequencies); ``view_dependent=False`` drops the direction input
+    for diffuse scenes.
+    """
+
+    def __init__(
+        self,
+        aabb: Tensor,
+        n_layers: int = 8,
+        hidden: int = 256,
+        hidden_dir: int = 128,
+        skips: tuple[int, ...] = (5,),
+        n_harmonic_xyz: int = 10,
+        n_harmonic_dir: int = 4,
+        density_act: str = "softplus",
+        view_dependent: bool = True,
+        omega0: float = 1.0,
+    ):
+        super().__init__()
+        self.register_buffer("aabb", torch.as_tensor(aabb, dtype=torch.float32).clone())
+        self.register_buffer("freq_xyz", harmonic_frequencies(n_harmonic_xyz, omega0))
+        self.register_buffer("freq_dir", harmonic_frequencies(n_harmonic_dir, 1.0))
+        self.density_act = density_act
+        self.view_dependent = view_dependent
+        self.skips = tuple(skips)
+        d_xyz = harmonic_dim(3, n_harmonic_xyz)
+        d_dir = harmonic_dim(3, n_harmonic_dir) if view_dependent else 0
+        layers = []
+        for i in range(n_layers):
+            d_in = d_xyz if i == 0 else hidden
+            if i in self.skips and i > 0:
+                d_in += d_xyz
+            layers.append(nn.Linear(d_in, hidden))
+        self.layers = nn.ModuleList(layers)
+        self.density_head = nn.Linear(hidden, 1)
+        self.feature = nn.Linear(hidden, hidden)
+        self.color = nn.Sequential(nn.Linear(hidden + d_dir, hidden_dir), nn.ReLU(), nn.Linear(hidden_dir, 3))
+
+    def _trunk(self, xyz_world: Tensor) -> Tensor:
+        x = normalize_to_box(xyz_world, self.aabb)
+        emb = harmonic_embedding(x, self.freq_xyz)
+        h = emb
+        for i, layer in enumerate(self.layers):
+            if i in self.skips and i > 0:
+                h = torch.cat([h, emb], dim=-1)
+            h = F.relu(layer(h))
+        return h
+
+    def _sigma(self, h: Tensor) -> Tensor:
+        raw = self.density_head(h).squeeze(-1).float()
+        return density_activation(raw, self.density_act) / _box_scale(self.aabb)
+
+    def density(self, xyz_world: Tensor) -> Tensor:
+        return self._sigma(self._trunk(xyz_world))
+
+    def forward(self, xyz_world: Tensor, dirs_world: Tensor) -> tuple[Tensor, Tensor]:
+        h = self._trunk(xyz_world)
+        sigma = self._sigma(h)
+        feat = self.feature(h)
+        if self.view_dependent:
+            feat = torch.cat([feat, harmonic_embedding(dirs_world.to(feat.dtype), self.freq_dir)], dim=-1)
+        rgb = torch.sigmoid(self.color(feat).float())
+        return sigma, rgb
+
+
+class GridField(nn.Module):
+    """A dense voxel-grid field (DVGO / Plenoxels style), pure PyTorch.
+
+    Density: a ``res_density^3`` grid of raw values read with trilinear interpolation, then the
+    density activation. Colour: a ``res_color^3`` grid of ``color_channels`` features, read the
+    same way, decoded by a small MLP that also takes the embedded view direction unless
+    ``view_dependent=False``.
+    """
+
+    def __init__(
+        self,
+        aabb: Tensor,
+        res_density: int = 128,
+        res_color: int = 64,
+        color_channels: int = 12,
+        hidden: int = 64,
+        n_harmonic_dir: int = 2,
+        density_act: str = "softplus",
+        density_init: float = -7.0,
+        view_dependent: bool = True,
+    ):
+        super().__init__()
+        self.register_buffer("aabb", torch.as_tensor(aabb, dtype=torch.float32).clone())
+        self.register_buffer("freq_dir", harmonic_frequencies(n_harmonic_dir, 1.0))
+        self.density_act = density_act
+        self.view_dependent = view_dependent
+        r = res_density
+        self.density_grid = nn.Parameter(torch.full((1, 1, r, r, r), float(density_init)))
+        rc = res_color
+        self.color_grid = nn.Parameter(torch.zeros(1, color_channels, rc, rc, rc))
+        d_dir = harmonic_dim(3, n_harmonic_dir) if view_dependent else 0
+        self.color_mlp = nn.Sequential(
+            nn.Linear(color_channels + d_dir, hidden), nn.ReLU(), nn.Linear(hidden, 3)
+        )
+        # voxel size in box units, so the density is in box units
+        self.res_density = r
+
+    @staticmethod
+    def _sample(grid: Tensor, x: Tensor) -> Tensor:
+        """Trilinear read of ``grid (1, c, r, r, r)`` at box coordinates ``x (n, 3)`` -> (n, c).
+
+        Grid axes are (z, y, x) as ``grid_sample`` expects; index [..., k, j, i] is the point
+        with x = -1 + 2 i / (r - 1) (``align_corners=True``).
+        """
+        g = x.view(1, -1, 1, 1, 3)
+        out = F.grid_sample(grid, g, mode="bilinear", padding_mode="border", align_corners=True)
+        return out.view(grid.shape[1], -1).t()
+
+    def density(self, xyz_world: Tensor) -> Tensor:
+        x = normalize_to_box(xyz_world, self.aabb)
+        raw = self._sample(self.density_grid, x).squeeze(-1)
+        return density_activation(raw, self.density_act) * (self.res_density / 2.0) / _box_scale(self.aabb)
+
+    def color(self, xyz_world: Tensor, dirs_world: Tensor) -> Tensor:
+        """rgb (n, 3) in [0, 1] at world points (n, 3) seen along unit directions (n, 3)."""
+        x = normalize_to_box(xyz_world, self.aabb)
+        feat = self._sample(self.color_grid, x)
+        if self.view_dependent:
+            feat = torch.cat([feat, harmonic_embedding(dirs_world.to(feat.dtype), self.freq_dir)], dim=-1)
+        return torch.sigmoid(self.color_mlp(feat).float())
+
+    def forward(self, xyz_world: Tensor, dirs_world: Tensor) -> tuple[Tensor, Tensor]:
+        return self.density(xyz_world), self.color(xyz_world, dirs_world)
+
+    def tv_loss(self, crop: int = 0, generator: torch.Generator | None = None) -> Tensor:
+        """Total variation of the density grid: mean squared difference of neighbouring voxels.
+
+        ``crop > 0`` measures it on a random ``crop^3`` block (cheap, unbiased in expectation).
+        """
+        g = self.density_grid[0, 0]
+        r = g.shape[0]
+        if 0 < crop < r:
+            o = torch.randint(0, r - crop + 1, (3,), generator=generator, device=g.device).tolist()
+            g = g[o[0] : o[0] + crop, o[1] : o[1] + crop, o[2] : o[2] + crop]
+        dz = (g[1:] - g[:-1]).pow(2).mean()
+        dy = (g[:, 1:] - g[:, :-1]).pow(2).mean()
+        dx = (g[:, :, 1:] - g[:, :, :-1]).pow(2).mean()
+        return dx + dy + dz

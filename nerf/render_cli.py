@@ -1,0 +1,91 @@
+"""``nerf render``: colour and depth PNGs of a run's views, and a GIF of the sequence."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from datagen.errors import UserError
+
+
+def colorize_depth(depth: np.ndarray, opacity: np.ndarray | None = None, lo=None, hi=None) -> np.ndarray:
+    """(h, w) depth -> (h, w, 3) uint8 with matplotlib's turbo map; empty pixels are white."""
+    from matplotlib import colormaps
+
+    valid = depth > 0 if opacity is None else (opacity > 0.5) & (depth > 0)
+    if lo is None:
+        lo = float(depth[valid].min()) if valid.any() else 0.0
+    if hi is None:
+        hi = float(depth[valid].max()) if valid.any() else 1.0
+    x = np.clip((depth - lo) / max(hi - lo, 1e-8), 0, 1)
+    rgb = (colormaps["turbo"](x)[..., :3] * 255).astype(np.uint8)
+    rgb[~valid] = 255
+    return rgb
+
+
+def orbit_c2w(n: int, radius: float, elevation_deg: float = 25.0, centre=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """``n`` cameras on a circle around ``centre`` (z up... y up, OpenGL), looking at it: (n, 4, 4)."""
+    out = []
+    c = np.asarray(centre, float)
+    el = math.radians(elevation_deg)
+    for i in range(n):
+        az = 2 * math.pi * i / n
+        eye = c + radius * np.array([math.cos(el) * math.sin(az), math.sin(el), math.cos(el) * math.cos(az)])
+        fwd = c - eye
+        fwd /= np.linalg.norm(fwd)
+        right = np.cross(fwd, [0.0, 1.0, 0.0])
+        right /= np.linalg.norm(right)
+        up = np.cross(right, fwd)
+        m = np.eye(4)
+        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, up, -fwd, eye
+        out.append(m)
+    return np.stack(out).astype(np.float32)
+
+
+def render_run(run_dir: Path, path: str, out: Path, n_frames: int = 40, size: int = 0, fps: int = 15, device: str = "auto"):
+    import imageio.v3 as iio
+
+    from datagen.dataset import load_dataset
+    from nerf.checkpoint import load_run
+    from nerf.renderer import render_image
+    from nerf.train import resolve_device
+
+    run = load_run(run_dir, resolve_device(device))
+    dev = run.model.aabb.device
+    if path in ("test", "val", "train"):
+        ds = load_dataset(run.data_dir, splits=(path,), load_depth=False)
+        if path not in ds.splits:
+            raise UserError(f"{run.data_dir}: no {path} split")
+        fr = ds.splits[path]
+        cams = [(fr.c2w[i], fr.intrinsics(i), fr.width, fr.height) for i in range(fr.n)]
+    elif path == "spiral":
+        ds = load_dataset(run.data_dir, splits=("train",), load_depth=False)
+        fr = ds.splits["train"]
+        radius = float(np.median(np.linalg.norm(fr.c2w[:, :3, 3] - ds.aabb.mean(0), axis=-1)))
+        w = h = size or fr.width
+        s = w / fr.width
+        K = (fr.fx[0] * s, fr.fy[0] * s, w / 2.0, h / 2.0)
+        cams = [(c, K, w, h) for c in orbit_c2w(n_frames, radius, centre=ds.aabb.mean(0))]
+    else:
+        raise UserError(f"--path: unknown path {path!r}; use test, val, train or spiral")
+    if out.exists() and any(out.iterdir()):
+        raise UserError(f"{out}: output directory exists and is not empty")
+    out.mkdir(parents=True, exist_ok=True)
+    from tqdm import tqdm
+
+    frames = []
+    bg = run.eval_background
+    for i, (c2w, K, w, h) in enumerate(tqdm(cams, desc="render", unit="view")):
+        r = render_image(run.model, torch.as_tensor(c2w, device=dev), K, w, h, run.config, bg)
+        rgb = (r["rgb"].clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+        dep = colorize_depth(r["depth"].cpu().numpy(), r["opacity"].cpu().numpy(),
+                             float(run.model.near), float(run.model.far))
+        iio.imwrite(out / f"{i:03d}.png", rgb)
+        iio.imwrite(out / f"{i:03d}_depth.png", dep)
+        frames.append(np.concatenate([rgb, dep], axis=1))
+    video = out / "video.gif"
+    iio.imwrite(video, np.stack(frames), duration=1000 / max(fps, 1), loop=0)
+    return len(cams), video

@@ -1,0 +1,249 @@
+"""The training loop of ``nerf train``: one readable function, :func:`train`."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from datagen.dataset import Frames, load_dataset
+from datagen.errors import UserError
+from nerf.checkpoint import (
+    background_color,
+    check_compatible,
+    config_to_dict,
+    load_latest,
+    save_checkpoint,
+)
+from nerf.config import TrainConfig, lr_at
+from nerf.model import NeRFModel
+from nerf.rays import camera_rays
+from nerf.renderer import render_image, render_rays
+
+
+class TrainingDiverged(UserError):
+    """The loss or a parameter became NaN/Inf; the last good checkpoint is kept."""
+
+
+@dataclass
+class TrainResult:
+    run_dir: Path
+    step: int
+    wall_time: float
+    last_psnr: float
+    val_psnr: float | None
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise UserError("--device: cuda requested but torch sees no CUDA device")
+    return torch.device(name)
+
+
+def psnr_from_mse(mse: float) -> float:
+    return float(10.0 * math.log10(1.0 / max(mse, 1e-10)))
+
+
+def composite_on(images: torch.Tensor, bg: torch.Tensor) -> torch.Tensor:
+    """RGBA (..., 4) straight alpha over a background (3,) or (..., 3) -> RGB (..., 3)."""
+    a = images[..., 3:4]
+    return images[..., :3] * a + bg * (1.0 - a)
+
+
+class _RaySource:
+    """All training pixels, drawn uniformly at random across images."""
+
+    def __init__(self, frames: Frames, device: torch.device):
+        self.n, self.h, self.w = frames.n, frames.height, frames.width
+        self.rgba = torch.from_numpy(frames.images).to(device).reshape(-1, 4)
+        self.c2w = torch.from_numpy(frames.c2w).to(device)
+        self.K = torch.from_numpy(np.stack([frames.fx, frames.fy, frames.cx, frames.cy], -1)).to(device)
+
+    def sample(self, n_rays: int, generator: torch.Generator):
+        idx = torch.randint(0, self.rgba.shape[0], (n_rays,), generator=generator, device=self.rgba.device)
+        img = idx // (self.h * self.w)
+        pix = idx % (self.h * self.w)
+        u = (pix % self.w).float() + 0.5
+        v = (pix // self.w).float() + 0.5
+        K = self.K[img]
+        o, d = camera_rays(self.c2w[img], K[:, 0], K[:, 1], K[:, 2], K[:, 3], u, v)
+        return o, d, self.rgba[idx]
+
+
+def make_optimizer(model: NeRFModel, cfg: TrainConfig) -> torch.optim.Optimizer:
+    grid, other = [], []
+    for name, p in model.named_parameters():
+        (grid if name.endswith("_grid") else other).append(p)
+    groups = []
+    if grid:
+        groups.append({"params": grid, "lr": cfg.lr * cfg.grid_lr_scale, "scale": cfg.grid_lr_scale})
+    if other:
+        groups.append({"params": other, "lr": cfg.lr, "scale": 1.0})
+    return torch.optim.Adam(groups, betas=(0.9, 0.99), eps=1e-15 if grid else 1e-8)
+
+
+def _density_for_occupancy(model: NeRFModel):
+    def fn(x):
+        return torch.maximum(model.fine.density(x), model.coarse.density(x))
+
+    return fn
+
+
+def _write_png(path: Path, rgb: torch.Tensor) -> None:
+    import imageio.v3 as iio
+
+    arr = (rgb.clamp(0, 1).cpu().numpy() * 255.0 + 0.5).astype(np.uint8)
+    iio.imwrite(path, arr)
+
+
+def validate(model, frames: Frames, cfg: TrainConfig, device, out_dir: Path | None, step: int) -> float:
+    """Mean PSNR over the first ``cfg.val_views`` views; PNGs (GT | render) to ``out_dir``."""
+    bg = background_color(cfg.background, device)
+    psnrs = []
+    model.eval()
+    for i in range(min(cfg.val_views, frames.n)):
+        gt = composite_on(torch.from_numpy(frames.images[i]).to(device), bg)
+        out = render_image(model, torch.from_numpy(frames.c2w[i]).to(device), frames.intrinsics(i),
+                           frames.width, frames.height, cfg, bg)
+        mse = float(((out["rgb"] - gt) ** 2).mean())
+        psnrs.append(psnr_from_mse(mse))
+        if out_dir is not None:
+            out_dir.mkdir(parents=True, exist_ok=True)
+            _write_png(out_dir / f"step{step:07d}_view{i:02d}.png", torch.cat([gt, out["rgb"]], dim=1))
+    model.train()
+    return float(np.mean(psnrs)) if psnrs else float("nan")
+
+
+def _rng_state(gen: torch.Generator) -> dict:
+    return {"generator": gen.get_state(), "torch": torch.get_rng_state(), "numpy": np.random.get_state()[1].tolist()}
+
+
+def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, overwrite: bool = False) -> TrainResult:
+    """Train a coarse/fine NeRF on ``cfg.data`` and write the run to ``cfg.out``.
+
+    Layout of the run: ``config.json``, ``metrics.jsonl`` (one JSON object per logged step:
+    step, time (training seconds, validation excluded), loss, psnr, val_psnr, samples_per_ray,
+    lr, occupied), ``checkpoints/``, ``val/`` (PNG: ground truth | render).
+    """
+    if not cfg.data:
+        raise UserError("--data: required")
+    if not cfg.out:
+        raise UserError("--out: required")
+    for name in ("iters", "rays", "n_coarse", "n_fine", "chunk", "keep_ckpts", "ckpt_every", "log_every", "occ_every"):
+        if getattr(cfg, name) <= 0:
+            raise UserError(f"--{name.replace('_', '-')}: must be positive, got {getattr(cfg, name)}")
+    if cfg.minutes < 0:
+        raise UserError(f"--minutes: must be >= 0, got {cfg.minutes}")
+    device = resolve_device(cfg.device)
+    torch.set_num_threads(cfg.threads or os.cpu_count() or 1)
+    ds = load_dataset(cfg.data, splits=("train", "val"), load_depth=False)
+    frames = ds.splits["train"]
+    run = Path(cfg.out)
+    cfg_path = run / "config.json"
+    start_step, wall = 0, 0.0
+    gen = torch.Generator(device=device)
+    gen.manual_seed(cfg.seed)
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    model = NeRFModel(cfg, ds.aabb, ds.near, ds.far).to(device)
+    opt = make_optimizer(model, cfg)
+    found = None
+    if resume:
+        if cfg_path.is_file():
+            check_compatible(json.loads(cfg_path.read_text()), cfg, str(cfg_path))
+        found = load_latest(run, device)
+    elif run.exists() and any(run.iterdir()) and not overwrite:
+        raise UserError(f"{run}: run directory exists and is not empty (use --resume or --overwrite)")
+    if found is not None:
+        path, data = found
+        check_compatible(data.get("config", {}), cfg, str(path))
+        model.load_state_dict(data["model"])
+        opt.load_state_dict(data["optimizer"])
+        gen.set_state(data["rng"]["generator"])
+        torch.set_rng_state(data["rng"]["torch"])
+        start_step, wall = int(data["step"]), float(data.get("wall_time", 0.0))
+        print(f"resuming from {path} (step {start_step})", file=sys.stderr)
+    run.mkdir(parents=True, exist_ok=True)
+    cfg_path.write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")
+    metrics_path = run / "metrics.jsonl"
+    if found is None and metrics_path.exists():
+        metrics_path.unlink()
+
+    def checkpoint(step: int) -> None:
+        save_checkpoint(run, step, {
+            "model": model.state_dict(), "optimizer": opt.state_dict(), "wall_time": wall,
+            "config": config_to_dict(cfg), "rng": _rng_state(gen),
+            "scene": {"aabb": torch.as_tensor(ds.aabb).tolist(), "near": ds.near, "far": ds.far},
+        }, keep=cfg.keep_ckpts)
+
+    src = _RaySource(frames, device)
+    val_frames = ds.splits.get("val")
+    fixed_bg = background_color(cfg.background, device)
+    budget = cfg.minutes * 60.0 if cfg.minutes > 0 else float("inf")
+    from tqdm import tqdm
+
+    bar = tqdm(total=cfg.iters, initial=start_step, disable=not progress, file=sys.stderr, dynamic_ncols=True, unit="step")
+    step, last_psnr, val_psnr = start_step, float("nan"), None
+    model.train()
+    with open(metrics_path, "a") as mfh:
+        while step < cfg.iters and wall < budget:
+            t0 = time.perf_counter()
+            for g in opt.param_groups:
+                g["lr"] = lr_at(cfg, step) * g["scale"]
+            o, d, rgba = src.sample(cfg.rays, gen)
+            if cfg.background == "random":
+                bg = torch.rand(cfg.rays, 3, generator=gen, device=device)
+            else:
+                bg = fixed_bg
+            target = composite_on(rgba, bg)
+            try:
+                out = render_rays(model, o, d, cfg, True, bg, gen)
+            except FloatingPointError as e:
+                raise TrainingDiverged(f"step {step}: {e}; last good checkpoint kept in {run / 'checkpoints'}")
+            mse = torch.mean((out["rgb"] - target) ** 2)
+            loss = mse + torch.mean((out["rgb_coarse"] - target) ** 2)
+            if cfg.field == "grid" and cfg.tv_weight > 0:
+                loss = loss + cfg.tv_weight * (model.fine.tv_loss(32, gen) + model.coarse.tv_loss(32, gen))
+            if not torch.isfinite(loss):
+                raise TrainingDiverged(f"step {step}: loss is {float(loss)}; last good checkpoint kept in {run / 'checkpoints'}")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            if model.occupancy is not None and step >= cfg.occ_warmup and step % cfg.occ_every == 0:
+                model.occupancy.update(_density_for_occupancy(model), generator=gen)
+            wall += time.perf_counter() - t0
+            last_psnr = psnr_from_mse(float(mse.detach()))
+            bar.update(1)
+            if step % cfg.log_every == 0 or step == cfg.iters:
+                bar.set_postfix(loss=f"{float(loss):.4f}", psnr=f"{last_psnr:.2f}", refresh=False)
+            rec = None
+            if step % cfg.log_every == 0:
+                rec = {"step": step, "time": round(wall, 3), "loss": float(loss), "psnr": last_psnr,
+                       "samples_per_ray": float(out["n_evals"].float().mean()), "lr": lr_at(cfg, step)}
+                if model.occupancy is not None:
+                    rec["occupied"] = model.occupancy.occupied_fraction()
+            if cfg.val_every > 0 and val_frames is not None and step % cfg.val_every == 0:
+                val_psnr = validate(model, val_frames, cfg, device, run / "val", step)
+                rec = rec or {"step": step, "time": round(wall, 3), "loss": float(loss), "psnr": last_psnr}
+                rec["val_psnr"] = val_psnr
+            if rec is not None:
+                mfh.write(json.dumps(rec) + "\n")
+                mfh.flush()
+            if step % cfg.ckpt_every == 0:
+                checkpoint(step)
+        bar.close()
+        if val_frames is not None and cfg.val_every > 0 and (val_psnr is None or step % cfg.val_every != 0):
+            val_psnr = validate(model, val_frames, cfg, device, run / "val", step)
+            mfh.write(json.dumps({"step": step, "time": round(wall, 3), "val_psnr": val_psnr}) + "\n")
+    checkpoint(step)
+    return TrainResult(run, step, wall, last_psnr, val_psnr)

@@ -1,0 +1,106 @@
+"""Emission-absorption volume rendering: plain functions on tensors.
+
+A ray is cut into intervals ``[t_k, t_k + delta_k]`` of constant density ``sigma_k`` and colour
+``c_k``. Then ``alpha_k = 1 - exp(-sigma_k delta_k)``, the transmittance
+``T_k = exp(-sum_{j<k} sigma_j delta_j)`` (an exclusive cumulative sum in log space, not a cumprod
+of ``1 - alpha``), and ``w_k = T_k alpha_k``. Optical thickness ``sigma delta`` is clamped to
+``[0, MAX_TAU]`` so that 0 x inf, inf - inf and exp overflow cannot occur: every output and every
+gradient is finite for densities in [0, inf] and intervals in [0, inf). NaN densities are not
+accepted here; callers check their field outputs.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+MAX_TAU = 1e4  # exp(-1e4) == 0 in float32 and float64: an opaque interval
+
+
+def optical_thickness(sigma: Tensor, deltas: Tensor) -> Tensor:
+    """``sigma * delta`` clamped to ``[0, MAX_TAU]``; 0 where ``delta == 0`` (even if sigma is inf).
+
+    sigma, deltas : (..., n) -> (..., n)
+    """
+    deltas = deltas.clamp_min(0)
+    sigma = sigma.clamp(0, torch.finfo(sigma.dtype).max)  # inf -> max finite
+    tau = torch.where(deltas > 0, sigma * deltas, torch.zeros_like(sigma))
+    return tau.clamp(0, MAX_TAU)
+
+
+def render_transmittance(sigma: Tensor, deltas: Tensor) -> Tensor:
+    """Transmittance before each interval, ``T_k = exp(-sum_{j<k} tau_j)``: (..., n)."""
+    tau = optical_thickness(sigma, deltas)
+    return torch.exp(-_exclusive_sum(tau))
+
+
+def _exclusive_sum(tau: Tensor) -> Tensor:
+    """``sum_{j<k} tau_j`` (..., n): a cumsum of ``[0, tau_0 .. tau_{n-2}]``, non-decreasing.
+
+    Not ``cumsum(tau) - tau``: next to a large tau that difference loses the small ones before it
+    to rounding, so T could rise again and the weights sum above 1. Finite because tau <= MAX_TAU.
+    """
+    return torch.cumsum(torch.cat([torch.zeros_like(tau[..., :1]), tau[..., :-1]], dim=-1), dim=-1)
+
+
+def render_weights(sigma: Tensor, deltas: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Compositing weights of a dense block of samples.
+
+    Parameters
+    ----------
+    sigma : (..., n) float
+        Densities >= 0 (inf allowed).
+    deltas : (..., n) float
+        Interval lengths >= 0 in units of the ray parameter.
+
+    Returns
+    -------
+    weights : (..., n)
+        ``T_k alpha_k``; >= 0, summing to at most 1 along the last axis.
+    transmittance : (..., n)
+        ``T_k``, non-increasing.
+    alpha : (..., n)
+    """
+    tau = optical_thickness(sigma, deltas)
+    trans = torch.exp(-_exclusive_sum(tau))
+    alpha = -torch.expm1(-tau)
+    weights = trans * alpha
+    return weights, trans, alpha
+
+
+def accumulate(weights: Tensor, values: Tensor | None = None) -> Tensor:
+    """Sum of ``weights`` (..., n) times ``values`` (..., n, c) over samples -> (..., c).
+
+    With ``values=None``, the opacity ``sum_k w_k`` of shape (...,).
+    """
+    if values is None:
+        return weights.sum(dim=-1)
+    return (weights.unsqueeze(-1) * values).sum(dim=-2)
+
+
+def composite(
+    weights: Tensor, rgb: Tensor, t_mid: Tensor, background: Tensor | None = None
+) -> dict[str, Tensor]:
+    """Colour, depth and opacity of rays.
+
+    Parameters
+    ----------
+    weights : (n_rays, n_samples)
+    rgb : (n_rays, n_samples, 3)
+    t_mid : (n_rays, n_samples)
+        Ray parameter of each sample (z-depth, see ``nerf.rays``).
+    background : (3,) or (n_rays, 3), optional
+        Composited with weight ``1 - opacity``.
+
+    Returns
+    -------
+    dict with ``rgb (n_rays, 3)``, ``opacity (n_rays,)`` and ``depth (n_rays,)``: the expected
+    depth of the visible surface, ``sum w t / opacity`` (0 where the opacity is below 1e-6).
+    """
+    opacity = accumulate(weights)
+    color = accumulate(weights, rgb)
+    if background is not None:
+        color = color + (1.0 - opacity).clamp_min(0).unsqueeze(-1) * background
+    depth_sum = (weights * t_mid).sum(dim=-1)
+    depth = torch.where(opacity > 1e-6, depth_sum / opacity.clamp_min(1e-6), torch.zeros_like(opacity))
+    return {"rgb": color, "opacity": opacity, "depth": depth}

@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# The main job on the built-in default scene: datagen -> nerf train -> eval psnr / mesh / geometry.
+# Usage: bash scripts/demo.sh [OUT_DIR]      (default: demo/; set MINUTES=3 to train longer)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bash scripts/setup.sh
+PY=.venv/bin/python
+OUT=${1:-demo}
+MINUTES=${MINUTES:-2}
+mkdir -p "$OUT"
+T0=$(date +%s)
+$PY -m datagen make-scene --preset primitives --out "$OUT/data" --overwrite
+T1=$(date +%s)
+$PY -m nerf train --data "$OUT/data" --out "$OUT/run" --minutes "$MINUTES" --iters 100000 --overwrite
+T2=$(date +%s)
+$PY -m eval psnr --run "$OUT/run" --split test
+T3=$(date +%s)
+$PY -m eval mesh --run "$OUT/run" --out "$OUT/run/mesh.ply" --res 192 --overwrite
+T4=$(date +%s)
+$PY -m eval geometry --run "$OUT/run"
+T5=$(date +%s)
+echo
+echo "stage times (s): datagen $((T1-T0)), train $((T2-T1)), eval psnr $((T3-T2)), eval mesh $((T4-T3)), eval geometry $((T5-T4))"
+echo "dataset:           $OUT/data (RGBA PNGs, depth .npy, mesh.ply)"
+echo "validation renders: $OUT/run/val/"
+echo "test-view pictures: $OUT/run/eval_test/ (ground truth | render | error | depth), metrics.json"
+echo "extracted mesh:     $OUT/run/mesh.ply (open it in MeshLab)"
+echo "geometry report:    $OUT/run/geometry.json and geometry.png"
