@@ -1,8 +1,9 @@
 """``datagen make-scene``: render a posed NeRF-synthetic-style dataset from a mesh or a preset.
 
 The output folder follows :mod:`datagen.dataset`. Everything is written into a temporary folder
-next to ``--out`` and moved into place only when complete; on any error (or Ctrl-C) the
-temporary folder is removed and an existing ``--out`` is left untouched. The same config (seed
+``.NAME.tmp-PID`` next to ``--out`` and moved into place only when complete; on any error (or
+Ctrl-C) the temporary folder is removed and an existing ``--out`` is left untouched. A run killed
+outright (SIGKILL) leaves its temporary folder; the next run on the same ``--out`` removes it. The same config (seed
 included) gives byte-identical files.
 """
 
@@ -335,6 +336,7 @@ def make_scene(cfg: MakeSceneConfig, progress: bool = True, stats: dict | None =
     tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
+        _remove_stale(out)
         if tmp.exists():
             shutil.rmtree(tmp)
     except OSError as e:
@@ -434,6 +436,29 @@ def make_scene(cfg: MakeSceneConfig, progress: bool = True, stats: dict | None =
     if stats is not None:
         stats.update(views=n_total, render_s=render_s, total_s=time.perf_counter() - t_start)
     return out
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True  # someone else's process, or we cannot tell: leave its folder alone
+    return True
+
+
+def _remove_stale(out: Path) -> None:
+    """Remove the temporary folders of earlier runs on ``out`` that were killed (SIGKILL, power
+    loss) before they could clean up: ``.NAME.tmp-PID`` (and ``.NAME.old-PID`` once ``out``
+    exists) whose process is gone. Folders of live processes are left alone."""
+    for kind in ("tmp", "old"):
+        if kind == "old" and not out.exists():
+            continue  # killed between the two renames: the old dataset is all there is
+        for p in out.parent.glob(f".{out.name}.{kind}-*"):
+            pid = p.name.rsplit("-", 1)[-1]
+            if pid.isdigit() and int(pid) != os.getpid() and not _pid_alive(int(pid)):
+                shutil.rmtree(p, ignore_errors=True)
 
 
 def _move_into_place(tmp: Path, out: Path, overwrite: bool) -> None:

@@ -69,6 +69,11 @@ def load_mesh(path: str | Path) -> list:
         raise MeshError(f"{path}: file is empty")
     try:
         loaded = trimesh.load(str(path), force="scene", process=False)
+    except IndexError as e:
+        msg = " ".join(str(e).split())[:200] or "no details"
+        if ext == ".obj":  # the OBJ parser indexes the vertices with the faces as it reads
+            raise MeshError(f"{path}: faces: vertex index out of range ({msg})")
+        raise MeshError(f"{path}: cannot read mesh (IndexError: {msg})")
     except Exception as e:  # noqa: BLE001 - any parser failure is a bad file
         msg = " ".join(str(e).split())[:200] or "no details"
         raise MeshError(f"{path}: cannot read mesh ({e.__class__.__name__}: {msg})")

@@ -4,7 +4,9 @@
 time, the config, the scene bounds and every RNG state. A checkpoint is written to a temporary
 file in the same directory, flushed and fsynced, then renamed into place, so a crash mid-save never
 leaves a truncated file under a checkpoint's name; a truncated or unreadable file found anyway is
-skipped with a warning. The newest ``keep`` checkpoints are kept.
+skipped with a warning. After each save the newest ``keep`` checkpoints are kept, files under a
+checkpoint's name with a higher step than the one just written are removed (strays, or what an
+``--overwrite`` replaced), and so are the temporary files of writers that were killed.
 """
 
 from __future__ import annotations
@@ -63,9 +65,29 @@ def save_checkpoint(run: Path, step: int, state: dict, keep: int = 3) -> Path:
             os.close(dfd)
     except OSError:
         pass
-    for old in list_checkpoints(run)[max(1, keep):]:
+    # the checkpoint just written is the newest: a higher step is a stray or a leftover of the run
+    # that --overwrite replaced (load_latest would pick it); then keep the newest ``keep``
+    names = list_checkpoints(run)
+    newer = [q for q in names if int(_NAME.match(q.name).group(1)) > step]
+    older = [q for q in names if q not in newer]
+    for old in newer + older[max(1, keep):]:
         old.unlink(missing_ok=True)
+    _remove_stale_temps(d)
     return final
+
+
+def _remove_stale_temps(d: Path) -> None:
+    """Temporary files of writers that were killed mid-save (their process is gone)."""
+    for q in d.glob(".ckpt_*.pt.tmp*"):
+        pid = q.name.rsplit(".tmp", 1)[-1]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            q.unlink(missing_ok=True)
+        except OSError:
+            pass
 
 
 def read_checkpoint(path: Path, device="cpu") -> dict:

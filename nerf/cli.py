@@ -14,8 +14,15 @@ from datagen.errors import UserError
 from nerf.config import TrainConfig, preset_config
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse whose usage errors become one-line :class:`UserError` (exit 2, no usage dump)."""
+
+    def error(self, message: str):
+        raise UserError(f"{self.prog}: {message}")
+
+
 def _train(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="nerf train",
         description="Train a coarse/fine NeRF on a posed dataset. Precedence: defaults <- --preset <- --config <- flags.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
@@ -32,7 +39,10 @@ def _train(argv: list[str]) -> int:
 
         file_preset = load_config_file(args.config).get("preset")
         if file_preset and not args.preset:
-            base = preset_config(file_preset)
+            try:
+                base = preset_config(file_preset)
+            except UserError as e:
+                raise UserError(f"{args.config}: preset: {str(e).split(': ', 1)[-1]}") from None
     cfg = config_from_args(TrainConfig, args, base=base, config_file=args.config)
     if args.resume and Path(cfg.out, "config.json").is_file() and args.preset is None and args.config is None:
         # resume with the run's own config unless told otherwise; flags still override
@@ -50,7 +60,7 @@ def _train(argv: list[str]) -> int:
 
 
 def _render(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="nerf render", description="Render a trained run's views (PNG colour and depth) and a video.")
+    p = _Parser(prog="nerf render", description="Render a trained run's views (PNG colour and depth) and a video.")
     p.add_argument("--run", type=Path, required=True, help="run directory")
     p.add_argument("--path", default="test", help="test, val, train, or spiral (a smooth orbit around the scene)")
     p.add_argument("--out", type=Path, required=True, help="output directory")

@@ -73,7 +73,7 @@ class NeRFField(nn.Module):
         self.layers = nn.ModuleList(layers)
         self.density_head = nn.Linear(hidden, 1)
         self.feature = nn.Linear(hidden, hidden)
-        self.color = nn.Sequential(nn.Linear(hidden + d_dir, hidden_dir), nn.ReLU(), nn.Linear(hidden_dir, 3))
+        self.color_head = nn.Sequential(nn.Linear(hidden + d_dir, hidden_dir), nn.ReLU(), nn.Linear(hidden_dir, 3))
 
     def _trunk(self, xyz_world: Tensor) -> Tensor:
         x = normalize_to_box(xyz_world, self.aabb)
@@ -98,7 +98,7 @@ class NeRFField(nn.Module):
         feat = self.feature(h)
         if self.view_dependent:
             feat = torch.cat([feat, harmonic_embedding(dirs_world.to(feat.dtype), self.freq_dir)], dim=-1)
-        rgb = torch.sigmoid(self.color(feat).float())
+        rgb = torch.sigmoid(self.color_head(feat).float())
         return sigma, rgb
 
 
@@ -120,7 +120,7 @@ class GridField(nn.Module):
         hidden: int = 64,
         n_harmonic_dir: int = 2,
         density_act: str = "softplus",
-        density_init: float = -7.0,
+        density_init: float = -4.6,
         view_dependent: bool = True,
     ):
         super().__init__()

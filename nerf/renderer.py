@@ -138,7 +138,7 @@ def shade(field, pts, viewdirs, mask, edges, t_mid, background, cfg: TrainConfig
     Returns weights (n_rays, n), the composite dict, and density evaluations per ray (n_rays,).
     """
     deltas = edges[:, 1:] - edges[:, :-1]
-    split = hasattr(field, "color")
+    split = callable(getattr(type(field), "color", None))
     if split and early_stop > 0 and bool(mask.any()):
         with torch.no_grad():
             ri, si = mask.nonzero(as_tuple=True)

@@ -124,11 +124,38 @@ def validate(model, frames: Frames, cfg: TrainConfig, device, out_dir: Path | No
 
 
 def _rng_state(gen: torch.Generator) -> dict:
-    return {"generator": gen.get_state(), "torch": torch.get_rng_state(), "numpy": np.random.get_state()[1].tolist()}
+    """Every RNG the loop may touch; training itself draws only from ``gen``."""
+    return {"generator": gen.get_state(), "torch": torch.get_rng_state(),
+            "numpy": torch.from_numpy(np.random.get_state()[1].astype(np.int64))}
 
 
-def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, overwrite: bool = False) -> TrainResult:
+def _set_rng_state(gen: torch.Generator, state: dict) -> None:
+    gen.set_state(state["generator"])
+    torch.set_rng_state(state["torch"])
+    if "numpy" in state:
+        np.random.set_state(("MT19937", np.asarray(state["numpy"], dtype=np.uint32), 624))
+
+
+def _discard_checkpoint_of(run: Path, step: int) -> None:
+    """A checkpoint whose parameters produced a non-finite loss is not a good checkpoint."""
+    from nerf.checkpoint import ckpt_dir
+
+    bad = ckpt_dir(run) / f"ckpt_{step:07d}.pt"
+    if bad.is_file():
+        bad.unlink()
+
+
+def train(
+    cfg: TrainConfig,
+    resume: bool = False,
+    progress: bool = True,
+    overwrite: bool = False,
+    callback=None,
+) -> TrainResult:
     """Train a coarse/fine NeRF on ``cfg.data`` and write the run to ``cfg.out``.
+
+    ``callback(step, wall_time, model)``, if given, is called after every step, outside the
+    training clock (benchmarks evaluate there); the model is in train mode and must be left so.
 
     Layout of the run: ``config.json``, ``metrics.jsonl`` (one JSON object per logged step:
     step, time (training seconds, validation excluded), loss, psnr, val_psnr, samples_per_ray,
@@ -168,10 +195,14 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, overwri
         check_compatible(data.get("config", {}), cfg, str(path))
         model.load_state_dict(data["model"])
         opt.load_state_dict(data["optimizer"])
-        gen.set_state(data["rng"]["generator"])
-        torch.set_rng_state(data["rng"]["torch"])
+        _set_rng_state(gen, data["rng"])
         start_step, wall = int(data["step"]), float(data.get("wall_time", 0.0))
         print(f"resuming from {path} (step {start_step})", file=sys.stderr)
+    if overwrite and not resume and run.exists():
+        import shutil
+
+        for sub in ("checkpoints", "val"):
+            shutil.rmtree(run / sub, ignore_errors=True)
     run.mkdir(parents=True, exist_ok=True)
     cfg_path.write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")
     metrics_path = run / "metrics.jsonl"
@@ -208,12 +239,14 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, overwri
             try:
                 out = render_rays(model, o, d, cfg, True, bg, gen)
             except FloatingPointError as e:
+                _discard_checkpoint_of(run, step)
                 raise TrainingDiverged(f"step {step}: {e}; last good checkpoint kept in {run / 'checkpoints'}")
             mse = torch.mean((out["rgb"] - target) ** 2)
             loss = mse + torch.mean((out["rgb_coarse"] - target) ** 2)
             if cfg.field == "grid" and cfg.tv_weight > 0:
                 loss = loss + cfg.tv_weight * (model.fine.tv_loss(32, gen) + model.coarse.tv_loss(32, gen))
             if not torch.isfinite(loss):
+                _discard_checkpoint_of(run, step)
                 raise TrainingDiverged(f"step {step}: loss is {float(loss)}; last good checkpoint kept in {run / 'checkpoints'}")
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -225,22 +258,24 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, overwri
             last_psnr = psnr_from_mse(float(mse.detach()))
             bar.update(1)
             if step % cfg.log_every == 0 or step == cfg.iters:
-                bar.set_postfix(loss=f"{float(loss):.4f}", psnr=f"{last_psnr:.2f}", refresh=False)
+                bar.set_postfix(loss=f"{float(loss.detach()):.4f}", psnr=f"{last_psnr:.2f}", refresh=False)
             rec = None
             if step % cfg.log_every == 0:
-                rec = {"step": step, "time": round(wall, 3), "loss": float(loss), "psnr": last_psnr,
+                rec = {"step": step, "time": round(wall, 3), "loss": float(loss.detach()), "psnr": last_psnr,
                        "samples_per_ray": float(out["n_evals"].float().mean()), "lr": lr_at(cfg, step)}
                 if model.occupancy is not None:
                     rec["occupied"] = model.occupancy.occupied_fraction()
             if cfg.val_every > 0 and val_frames is not None and step % cfg.val_every == 0:
                 val_psnr = validate(model, val_frames, cfg, device, run / "val", step)
-                rec = rec or {"step": step, "time": round(wall, 3), "loss": float(loss), "psnr": last_psnr}
+                rec = rec or {"step": step, "time": round(wall, 3), "loss": float(loss.detach()), "psnr": last_psnr}
                 rec["val_psnr"] = val_psnr
             if rec is not None:
                 mfh.write(json.dumps(rec) + "\n")
                 mfh.flush()
             if step % cfg.ckpt_every == 0:
                 checkpoint(step)
+            if callback is not None:
+                callback(step, wall, model)
         bar.close()
         if val_frames is not None and cfg.val_every > 0 and (val_psnr is None or step % cfg.val_every != 0):
             val_psnr = validate(model, val_frames, cfg, device, run / "val", step)
