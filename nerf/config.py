@@ -51,7 +51,9 @@ class TrainConfig:
     occupancy: bool = _f(True, "skip empty space with an occupancy grid")
     occ_res: int = _f(64, "occupancy grid resolution")
     occ_threshold: float = _f(0.01, "a cell is occupied when sigma * cell size exceeds this")
-    occ_every: int = _f(16, "update the occupancy grid every N steps")
+    occ_every: int = _f(8, "update the occupancy grid every N steps")
+    occ_decay: float = _f(0.5, "occupancy grid memory: cell density = max(decay * old, new) at each update")
+    carve: bool = _f(True, "before training, mark empty the occupancy cells that some training view sees as transparent (alpha 0)")
     occ_warmup: int = _f(16, "steps before the occupancy grid starts skipping")
     early_stop: float = _f(1e-4, "skip samples behind the point where transmittance falls below this (0 = off)")
     color_min_weight: float = _f(1e-4, "grid field: evaluate colour only at samples whose weight exceeds this (0 = everywhere)")
@@ -73,6 +75,7 @@ PRESETS: dict[str, dict] = {
         field="mlp", n_layers=8, hidden=256, hidden_dir=128, skips=(5,), n_harmonic_xyz=10,
         n_harmonic_dir=4, n_coarse=64, n_fine=64, rays=1024, lr=5e-4, lr_final=5e-5,
         lr_decay_steps=5000, density_act="relu", occupancy=False, early_stop=0.0, tv_weight=0.0,
+        occ_every=16,
         color_min_weight=0.0,
         iters=20000,
     ),

@@ -22,7 +22,7 @@ class NeRFModel(nn.Module):
         self.register_buffer("far", torch.tensor(float(far)))
         self.coarse = make_field(cfg, aabb, coarse=True)
         self.fine = make_field(cfg, aabb, coarse=False)
-        self.occupancy = OccupancyGrid(aabb, cfg.occ_res, cfg.occ_threshold) if cfg.occupancy else None
+        self.occupancy = OccupancyGrid(aabb, cfg.occ_res, cfg.occ_threshold, cfg.occ_decay) if cfg.occupancy else None
 
 
 def make_field(cfg: TrainConfig, aabb, coarse: bool) -> nn.Module:

@@ -1,6 +1,8 @@
 """An occupancy grid over the scene box, to skip empty space (nerfacc ``OccGridEstimator`` style).
 
-The grid keeps an exponential moving average of the density at one jittered point per cell; a
+The grid keeps a decaying maximum of the density at one jittered point per cell
+(``max(decay * old, new)``; nerfacc uses decay 0.95 over 20k steps, a CPU run of a few hundred
+steps needs the faster 0.5 so that early fog is forgotten quickly); a
 cell is occupied when its optical thickness over one cell, ``sigma * cell_size``, exceeds
 ``min(threshold, mean over cells)`` (all cells are occupied until the first update). Cells are indexed ``[ix, iy, iz]``; cell
 ``(i, j, k)`` covers ``aabb_min + (i..i+1, j..j+1, k..k+1) * cell_size``.
@@ -15,7 +17,7 @@ from torch import Tensor, nn
 
 
 class OccupancyGrid(nn.Module):
-    def __init__(self, aabb: Tensor, resolution: int = 64, threshold: float = 0.01, decay: float = 0.95):
+    def __init__(self, aabb: Tensor, resolution: int = 64, threshold: float = 0.01, decay: float = 0.5):
         super().__init__()
         self.resolution = int(resolution)
         self.threshold = float(threshold)
@@ -24,6 +26,7 @@ class OccupancyGrid(nn.Module):
         self.register_buffer("aabb", torch.as_tensor(aabb, dtype=torch.float32).clone())
         self.register_buffer("density", torch.full((r, r, r), float("nan")))  # nan: not measured
         self.register_buffer("binary", torch.ones((r, r, r), dtype=torch.bool))
+        self.register_buffer("hull", torch.ones((r, r, r), dtype=torch.bool))  # see carve()
         self.register_buffer("n_updates", torch.zeros((), dtype=torch.long))
 
     @property
@@ -71,5 +74,67 @@ class OccupancyGrid(nn.Module):
         # as nerfacc: the threshold is min(threshold, mean), so a field that is still empty
         # everywhere (early in training) never switches every cell off
         thre = torch.clamp(tau.mean(), max=self.threshold)
-        self.binary.copy_(tau > thre)
+        self.binary.copy_((tau > thre) & self.hull)
         self.n_updates += 1
+
+    def cell_centres(self) -> Tensor:
+        """World coordinates of every cell centre, (r, r, r, 3) indexed [ix, iy, iz]."""
+        r = self.resolution
+        dev = self.aabb.device
+        ar = torch.arange(r, device=dev, dtype=torch.float32) + 0.5
+        g = torch.stack(torch.meshgrid(ar, ar, ar, indexing="ij"), dim=-1)
+        return self.aabb[0] + g * self.cell_size
+
+    @torch.no_grad()
+    def carve(self, c2w: Tensor, intrinsics: Tensor, alpha: Tensor, near: float) -> float:
+        """Space carving from the training images' alpha masks (a visual hull).
+
+        A cell is empty when, in some view that sees it, every pixel its projection can touch has
+        alpha 0: the masks dilated by the cell's largest projected radius (at ``near``) plus one
+        pixel, so no cell that holds surface is ever carved. Carved cells stay empty for the whole
+        run (``update`` keeps them off). Views without transparent pixels carve nothing.
+
+        Parameters
+        ----------
+        c2w : (n, 4, 4) OpenGL camera-to-world
+        intrinsics : (n, 4) fx, fy, cx, cy in pixels
+        alpha : (n, h, w) in [0, 1]
+        near : float
+            Smallest z-depth at which a camera sees the scene.
+
+        Returns
+        -------
+        The fraction of cells left in the hull.
+        """
+        import math
+
+        from torch.nn import functional as F
+
+        n, h, w = alpha.shape
+        half_diag = float(self.cell_size.norm()) / 2.0
+        r_px = int(math.ceil(float(intrinsics[:, :2].max()) * half_diag / max(near, 1e-6))) + 1
+        k = 2 * r_px + 1
+        hull = self.hull.reshape(-1).clone()
+        xyz = self.cell_centres().reshape(-1, 3)
+        for i in range(n):
+            a = alpha[i]
+            if bool((a > 0).all()):
+                continue
+            a = F.max_pool2d(a[None, None].float(), k, stride=1, padding=r_px)[0, 0]
+            w2c = torch.linalg.inv(c2w[i].double()).float()
+            p = xyz @ w2c[:3, :3].T + w2c[:3, 3]
+            z = -p[:, 2]
+            fx, fy, cx, cy = intrinsics[i].tolist()
+            front = z > 1e-6
+            zs = torch.where(front, z, torch.ones_like(z))
+            u = fx * p[:, 0] / zs + cx
+            v = -fy * p[:, 1] / zs + cy
+            inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+            ui = u.clamp(0, w - 1).long()
+            vi = v.clamp(0, h - 1).long()
+            empty = inside & (a[vi, ui] <= 0)
+            hull &= ~empty
+        self.hull.copy_(hull.view_as(self.hull))
+        self.binary &= self.hull
+        self.n_updates += 1
+        return float(self.hull.float().mean())

@@ -135,11 +135,14 @@ def shade(field, pts, viewdirs, mask, edges, t_mid, background, cfg: TrainConfig
 
     pts : (n_rays, n, 3), viewdirs : (n_rays, 3), mask : (n_rays, n) bool,
     edges : (n_rays, n + 1), t_mid : (n_rays, n).
-    Returns weights (n_rays, n), the composite dict, and density evaluations per ray (n_rays,).
+    Returns weights (n_rays, n), the composite dict, and field evaluations per ray (n_rays,),
+    counting the pre-pass.
     """
     deltas = edges[:, 1:] - edges[:, :-1]
     split = callable(getattr(type(field), "color", None))
+    n_pre = torch.zeros_like(mask[:, 0], dtype=torch.long)
     if split and early_stop > 0 and bool(mask.any()):
+        n_pre = mask.sum(-1)
         with torch.no_grad():
             ri, si = mask.nonzero(as_tuple=True)
             s0 = pts.new_zeros(mask.shape).index_put((ri, si), field.density(pts[ri, si]).float())
@@ -162,7 +165,8 @@ def shade(field, pts, viewdirs, mask, edges, t_mid, background, cfg: TrainConfig
     else:
         sigma, rgb = eval_field_masked(field, pts, viewdirs, mask, cfg)
         w, _, _ = render_weights(sigma, deltas)
-    return w, composite(w, rgb, t_mid, background), mask.sum(-1)
+    # evaluations: the density-only pre-pass (if any) plus the main pass
+    return w, composite(w, rgb, t_mid, background), n_pre + mask.sum(-1)
 
 
 def render_rays_reference(model, origins, dirs, cfg, background):

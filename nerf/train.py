@@ -217,6 +217,10 @@ def train(
         }, keep=cfg.keep_ckpts)
 
     src = _RaySource(frames, device)
+    if model.occupancy is not None and cfg.carve and found is None:
+        kept = model.occupancy.carve(src.c2w, src.K, src.rgba[:, 3].view(src.n, src.h, src.w), ds.near)
+        if progress:
+            print(f"space carving from the training masks: {100 * kept:.1f}% of the box kept", file=sys.stderr)
     val_frames = ds.splits.get("val")
     fixed_bg = background_color(cfg.background, device)
     budget = cfg.minutes * 60.0 if cfg.minutes > 0 else float("inf")

@@ -1,0 +1,191 @@
+"""``nerf.config``: the learning-rate schedule, the presets, and building a config from a dict.
+
+The ``vanilla`` preset is checked against PyTorch3D's NeRF project, ``configs/lego.yaml`` (and the
+defaults of its ``NeuralRadianceField``): 8 x 256 trunk, the embedding appended again before layer 5,
+10 / 4 harmonic functions, a 128-wide colour head, 64 + 64 samples, 1024 rays, ReLU density,
+Adam at lr 5e-4 decayed by 0.1 over 5000 steps, 20000 steps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+import torch
+
+from datagen.errors import UserError
+from nerf.checkpoint import config_from_dict, config_to_dict
+from nerf.config import PRESETS, TrainConfig, lr_at, preset_config
+from nerf.encoding import harmonic_dim
+from nerf.model import NeRFModel
+
+AABB = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
+
+# ----------------------------------------------------------------------------- lr schedule
+
+
+@pytest.mark.parametrize("lr, lr_final, steps", [(1e-3, 1e-4, 3000), (5e-4, 5e-5, 5000), (2e-2, 1e-3, 7)])
+def test_lr_at_is_a_pure_exponential(lr, lr_final, steps):
+    cfg = TrainConfig(lr=lr, lr_final=lr_final, lr_decay_steps=steps)
+    assert lr_at(cfg, 0) == pytest.approx(lr, rel=1e-12)
+    assert lr_at(cfg, steps) == pytest.approx(lr_final, rel=1e-12)
+    # geometric mean half-way (an exponential, not a linear or step schedule)
+    assert lr_at(cfg, steps / 2) == pytest.approx(math.sqrt(lr * lr_final), rel=1e-12)
+    # it keeps decaying past lr_decay_steps at the same rate
+    assert lr_at(cfg, 2 * steps) == pytest.approx(lr_final**2 / lr, rel=1e-12)
+    # constant ratio between equally spaced steps, and a pure function of the step (no state)
+    ratios = [lr_at(cfg, s + 1) / lr_at(cfg, s) for s in range(0, 3 * steps, max(1, steps // 5))]
+    assert max(ratios) == pytest.approx(min(ratios), rel=1e-9)
+    assert ratios[0] < 1.0
+    assert [lr_at(cfg, s) for s in (5, 0, 5)] == [lr_at(cfg, 5), lr, lr_at(cfg, 5)]
+
+
+def test_lr_at_default_schedule_values():
+    cfg = TrainConfig()
+    assert (cfg.lr, cfg.lr_final, cfg.lr_decay_steps) == (1e-3, 1e-4, 3000)
+    assert lr_at(cfg, 1500) == pytest.approx(1e-3 * 0.1**0.5, rel=1e-12)
+
+
+# ----------------------------------------------------------------------------- presets
+
+
+def test_preset_field_lists_every_preset():
+    choices = next(f for f in dataclasses.fields(TrainConfig) if f.name == "preset").metadata["choices"]
+    assert set(choices) == set(PRESETS)
+    assert TrainConfig().preset == "default" and PRESETS["default"] == {}
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_every_preset_builds(name):
+    cfg = preset_config(name)
+    assert isinstance(cfg, TrainConfig)
+    assert cfg.preset == name
+    for key, val in PRESETS[name].items():
+        assert getattr(cfg, key) == val, key
+    # the fields the preset does not name keep their defaults
+    default = TrainConfig()
+    for f in dataclasses.fields(TrainConfig):
+        if f.name not in PRESETS[name] and f.name != "preset":
+            assert getattr(cfg, f.name) == getattr(default, f.name), f.name
+    # round trip through the run's config.json form
+    assert config_from_dict(config_to_dict(cfg), "config.json") == cfg
+    # the model builds and gives finite, non-negative densities and colours in [0, 1]
+    torch.manual_seed(0)
+    if cfg.field == "grid":  # keep the dense grids small; the preset's other settings are used
+        cfg = dataclasses.replace(cfg, res_density=16, res_color=8, coarse_res_density=8, coarse_res_color=8)
+    model = NeRFModel(cfg, AABB, 0.5, 4.0)
+    assert (model.occupancy is not None) == cfg.occupancy
+    x = torch.rand(64, 3) * 2 - 1
+    d = torch.nn.functional.normalize(torch.randn(64, 3), dim=-1)
+    with torch.no_grad():
+        for field in (model.coarse, model.fine):
+            sigma, rgb = field(x, d)
+            assert sigma.shape == (64,) and rgb.shape == (64, 3)
+            assert torch.isfinite(sigma).all() and (sigma >= 0).all()
+            assert ((rgb >= 0) & (rgb <= 1)).all()
+
+
+def test_vanilla_matches_pytorch3d_lego():
+    cfg = preset_config("vanilla")
+    assert cfg.field == "mlp"
+    assert (cfg.n_layers, cfg.hidden, cfg.hidden_dir) == (8, 256, 128)
+    assert tuple(cfg.skips) == (5,)
+    assert (cfg.n_harmonic_xyz, cfg.n_harmonic_dir) == (10, 4)
+    assert (cfg.n_coarse, cfg.n_fine) == (64, 64)
+    assert cfg.rays == 1024
+    assert cfg.density_act == "relu"
+    assert cfg.lr == 5e-4
+    # lr_scheduler_gamma 0.1 every lr_scheduler_step_size 5000 (PyTorch3D decays exponentially
+    # per epoch as gamma ** (epoch / step_size))
+    assert cfg.lr_final == pytest.approx(5e-5) and cfg.lr_decay_steps == 5000
+    assert cfg.iters == 20000
+    # no acceleration tricks: the plain NeRF renderer
+    assert not cfg.occupancy and cfg.early_stop == 0.0 and cfg.color_min_weight == 0.0
+    assert cfg.tv_weight == 0.0
+    assert cfg.view_dependent
+
+    # the network has PyTorch3D's layer shapes: 63-dim position embedding (10 harmonics, input
+    # appended), 27-dim direction embedding, the embedding concatenated before layer 5
+    model = NeRFModel(cfg, AABB, 2.0, 6.0)
+    f = model.fine
+    d_xyz, d_dir = harmonic_dim(3, 10), harmonic_dim(3, 4)
+    assert (d_xyz, d_dir) == (63, 27)
+    assert len(f.layers) == 8
+    shapes = [tuple(layer.weight.shape) for layer in f.layers]
+    assert shapes == [(256, 63)] + [(256, 256)] * 4 + [(256, 256 + 63)] + [(256, 256)] * 2
+    assert tuple(f.density_head.weight.shape) == (1, 256)
+    assert tuple(f.feature.weight.shape) == (256, 256)
+    assert tuple(f.color_head[0].weight.shape) == (128, 256 + 27)
+    assert tuple(f.color_head[-1].weight.shape) == (3, 128)
+    # coarse and fine are two separate networks of the same size
+    n = sum(p.numel() for p in f.parameters())
+    assert n == sum(p.numel() for p in model.coarse.parameters())
+    assert model.coarse.layers[0].weight.data_ptr() != f.layers[0].weight.data_ptr()
+
+
+def test_unknown_preset_raises_user_error():
+    with pytest.raises(UserError) as e:
+        preset_config("lego-turbo")
+    msg = str(e.value)
+    assert "lego-turbo" in msg
+    for name in PRESETS:
+        assert name in msg
+
+
+# ----------------------------------------------------------------------------- config from a dict
+
+
+def test_config_from_dict_accepts_good_values():
+    cfg = config_from_dict(
+        {"iters": 7, "lr": 1, "skips": [1, 3], "view_dependent": False, "field": "mlp", "minutes": 0.5,
+         "lr-final": 1e-5},
+        "cfg.json",
+    )
+    assert cfg.iters == 7
+    assert cfg.lr == 1.0 and isinstance(cfg.lr, float)  # an int is a valid float
+    assert cfg.skips == (1, 3)
+    assert cfg.view_dependent is False
+    assert cfg.field == "mlp" and cfg.minutes == 0.5 and cfg.lr_final == 1e-5
+    assert cfg.rays == TrainConfig().rays  # untouched fields keep their defaults
+
+
+def test_config_from_dict_rejects_unknown_keys():
+    with pytest.raises(UserError) as e:
+        config_from_dict({"iters": 5, "learning_rate": 1e-3}, "cfg.json")
+    assert "cfg.json" in str(e.value) and "learning_rate" in str(e.value)
+
+
+@pytest.mark.parametrize(
+    "key, value",
+    [
+        ("iters", "10"),
+        ("iters", 1.5),
+        ("iters", None),
+        ("lr", "fast"),
+        ("lr", True),
+        ("field", 3),
+        ("data", ["a"]),
+        ("view_dependent", "maybe"),
+        ("view_dependent", 2),
+        pytest.param("iters", True, marks=pytest.mark.xfail(
+            strict=True, reason="bug: datagen/_cli.py:105 accepts a bool for an int field (bool is an int)")),
+        pytest.param("skips", 5, marks=pytest.mark.xfail(
+            strict=True, reason="bug: datagen/_cli.py:99 tuple fields accept any non-list value unchecked")),
+        pytest.param("skips", "5", marks=pytest.mark.xfail(
+            strict=True, reason="bug: datagen/_cli.py:99 tuple fields accept any non-list value unchecked")),
+        pytest.param("skips", ["a"], marks=pytest.mark.xfail(
+            strict=True, reason="bug: datagen/_cli.py:100 tuple elements are not type-checked")),
+    ],
+)
+def test_config_from_dict_rejects_wrong_types(key, value):
+    with pytest.raises(UserError) as e:
+        config_from_dict({key: value}, "cfg.json")
+    msg = str(e.value)
+    assert "cfg.json" in msg and key in msg
+
+
+@pytest.mark.xfail(strict=True, reason="bug: datagen/_cli.py:87 config_from_dict ignores a field's choices")
+def test_config_from_dict_rejects_values_outside_the_choices():
+    with pytest.raises(UserError, match="field"):
+        config_from_dict({"field": "hashgrid"}, "cfg.json")

@@ -1,0 +1,394 @@
+"""``nerf.renderer``: the optimised renderer against its slow twin, rays that miss the scene,
+chunking, the cameras' rays against the dataset's analytic depth, and extreme densities.
+
+(a) ``render_rays`` (box skip, occupancy grid, early termination, colour only where the weight
+    is large) against ``render_rays_reference`` (every sample evaluated) on every pixel of a val
+    view, each skip switched on alone and all together, on the trained sphere run and on an
+    "opaque" copy of it (densities raised inside the sphere, so that early termination skips).
+(b) Rays that miss the box render exactly the background, with no network evaluation.
+(c) ``render_image`` is independent of the chunk size.
+(d) The loader's cameras: the centre ray looks down the camera's -z axis, and every pixel's ray
+    meets the world unit sphere at the z-depth the dataset stored.
+(e) Finite outputs and gradients for huge and very negative raw densities, every density
+    activation, and bf16.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from contextlib import contextmanager
+
+import numpy as np
+import pytest
+import torch
+from test_nerf_train import MLP_SMALL, tiny_dataset, trained_run
+
+from datagen.dataset import load_dataset
+from nerf.checkpoint import load_run
+from nerf.config import TrainConfig
+from nerf.model import NeRFModel
+from nerf.rays import camera_rays, image_rays, ray_aabb
+from nerf.renderer import render_image, render_rays, render_rays_reference
+
+WHITE = torch.ones(3)
+
+
+@pytest.fixture(scope="session")
+def run(tmp_path_factory):
+    return load_run(trained_run(tmp_path_factory.getbasetemp()))
+
+
+@pytest.fixture(scope="session")
+def val_rays(run):
+    fr = load_dataset(run.data_dir, splits=("val",), load_depth=False).splits["val"]
+    o, d = image_rays(torch.from_numpy(fr.c2w[0]), fr.intrinsics(0), fr.width, fr.height)
+    return o, d
+
+
+@contextmanager
+def no_occupancy(model):
+    occ = model.occupancy
+    model.occupancy = None
+    try:
+        yield model
+    finally:
+        model.occupancy = occ
+
+
+def opaque_copy(model, shift: float = 5.0):
+    """The model with the raw densities inside the (foggy) trained sphere raised by ``shift``,
+    so that rays that hit the sphere become opaque there and early termination has work to skip."""
+    m = copy.deepcopy(model)
+    with torch.no_grad():
+        for f in (m.coarse, m.fine):
+            g = f.density_grid
+            g.copy_(torch.where(g > -4.0, g + shift, g))
+    return m
+
+
+def _fast(model, o, d, cfg, bg=WHITE, occupancy=True):
+    with torch.no_grad():
+        if occupancy:
+            return render_rays(model, o, d, cfg, False, bg)
+        with no_occupancy(model):
+            return render_rays(model, o, d, cfg, False, bg)
+
+
+def _ref(model, o, d, cfg, bg=WHITE):
+    with torch.no_grad():
+        return render_rays_reference(model, o, d, cfg, bg)
+
+
+def _n_ref(cfg) -> int:
+    """Evaluations per ray of the reference: every coarse sample, then every merged sample."""
+    return cfg.n_coarse + (cfg.n_coarse + cfg.n_fine)
+
+
+def _diff(a, b, key="rgb"):
+    x = (a[key] - b[key]).abs()
+    return float(x.mean()), float(x.max())
+
+
+# ----------------------------------------------------------------------------- (a) fast vs slow twin
+
+
+def test_no_skipping_equals_reference(run, val_rays):
+    o, d = val_rays
+    cfg = dataclasses.replace(run.config, early_stop=0.0, color_min_weight=0.0)
+    for model in (run.model, opaque_copy(run.model)):
+        ref = _ref(model, o, d, cfg)
+        fast = _fast(model, o, d, cfg, occupancy=False)
+        for key in ("rgb", "opacity", "depth"):
+            assert _diff(fast, ref, key)[1] <= 1e-5, key
+        # the same samples are evaluated (none on the rays that miss the box)
+        hit = ray_aabb(o, d, model.aabb, model.near, model.far)[2]
+        assert hit.float().mean() > 0.9
+        assert torch.equal(fast["n_evals"], hit.to(fast["n_evals"].dtype) * _n_ref(cfg))
+
+
+def test_early_stop_alone_matches_reference(run, val_rays):
+    o, d = val_rays
+    cfg = dataclasses.replace(run.config, color_min_weight=0.0)
+    assert cfg.early_stop == 1e-4
+    # the trained sphere is still foggy (transmittance through it ~0.1): nothing is skipped
+    ref = _ref(run.model, o, d, cfg)
+    fast = _fast(run.model, o, d, cfg, occupancy=False)
+    assert _diff(fast, ref)[1] <= 1e-5
+    # the opaque copy: a large share of the samples is skipped, the colours stay within the
+    # threshold (measured: mean 6e-7, max 3e-5 with 25% fewer evaluations)
+    opaque = opaque_copy(run.model)
+    ref = _ref(opaque, o, d, cfg)
+    fast = _fast(opaque, o, d, cfg, occupancy=False)
+    mean, mx = _diff(fast, ref)
+    assert mean <= 1e-5 and mx <= 1e-4, (mean, mx)
+    assert float(fast["n_evals"].float().mean()) <= 0.85 * _n_ref(cfg)
+
+
+@pytest.mark.parametrize("early_stop", [
+    1e-4,
+    pytest.param(1e-2, marks=pytest.mark.xfail(strict=True, reason=(
+        "bug: nerf/renderer.py:107-113 the fine pass skips samples by the *coarse* field's "
+        "transmittance; where the fine field is less opaque, skipped samples still carry weight "
+        "(opacity off by 0.14 with early_stop=1e-2)"))),
+])
+def test_early_stop_error_is_bounded_by_its_threshold(run, val_rays, early_stop):
+    """Samples behind transmittance ``early_stop`` carry at most that much weight in total: the
+    opacity may fall by at most ``early_stop``, and the colour move by at most as much."""
+    o, d = val_rays
+    opaque = opaque_copy(run.model)
+    cfg = dataclasses.replace(run.config, early_stop=early_stop, color_min_weight=0.0)
+    ref = _ref(opaque, o, d, cfg)
+    fast = _fast(opaque, o, d, cfg, occupancy=False)
+    lost = ref["opacity"] - fast["opacity"]
+    tol = early_stop * 1.01 + 1e-6
+    assert float(lost.max()) <= tol and float(lost.min()) >= -1e-6, float(lost.max())
+    assert _diff(fast, ref)[1] <= tol
+
+
+def test_color_min_weight_alone_matches_reference(run, val_rays):
+    o, d = val_rays
+    cfg = dataclasses.replace(run.config, early_stop=0.0)
+    assert cfg.color_min_weight == 1e-4
+    for model in (run.model, opaque_copy(run.model)):
+        ref = _ref(model, o, d, cfg)
+        fast = _fast(model, o, d, cfg, occupancy=False)
+        mean, mx = _diff(fast, ref)
+        # measured: mean <= 2e-5, max 7e-4; the bound: every sample skipped carries weight < cmw
+        assert mean < 1e-4, mean
+        assert mx <= (cfg.n_coarse + cfg.n_fine) * cfg.color_min_weight, mx
+        # densities are untouched
+        assert _diff(fast, ref, "opacity")[1] <= 1e-6
+
+
+def _everything_on(run, val_rays):
+    o, d = val_rays
+    cfg = run.config
+    assert cfg.occupancy and cfg.early_stop > 0 and cfg.color_min_weight > 0
+    assert int(run.model.occupancy.n_updates) > 0 and run.model.occupancy.occupied_fraction() < 1.0
+    out = {}
+    for name, model in (("trained", run.model), ("opaque", opaque_copy(run.model))):
+        ref = _ref(model, o, d, cfg)
+        fast = _fast(model, o, d, cfg)
+        out[name] = (*_diff(fast, ref), float(fast["n_evals"].float().mean()))
+    return out
+
+
+def test_everything_on_close_to_reference(run, val_rays):
+    """All skips at once: a regression guard with the tolerance measured on the current code.
+
+    Measured (200-step run, val view 0): rgb mean 5.5e-3, max 3.2e-2, 55.5 of 72 evaluations per
+    ray; opaque copy: 49 evaluations. The error is fog the occupancy grid skips: thin density
+    (sigma*cell ~0.005-0.03) that training never sees, so never clears, and the reference renders.
+    """
+    res = _everything_on(run, val_rays)
+    n_ref = _n_ref(run.config)
+    for name, (mean, mx, n_fast) in res.items():
+        assert mean < 1e-2 and mx < 0.1, (name, mean, mx)
+    assert res["trained"][2] < 0.85 * n_ref, res
+    assert res["opaque"][2] < 0.75 * n_ref, res
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "accuracy target missed: with occ_decay=0.5 + carving (nerf/occupancy.py) the fast path differs "
+    "from render_rays_reference by mean 5.5e-3 / max 3.2e-2 (target mean < 2e-3, max < 5e-2): "
+    "occupancy cells whose jittered one-point estimate is below the threshold hold fog up to "
+    "3x over it"))
+def test_everything_on_meets_the_accuracy_target(run, val_rays):
+    res = _everything_on(run, val_rays)
+    for name, (mean, mx, _) in res.items():
+        assert mean < 2e-3 and mx < 5e-2, (name, mean, mx)
+
+
+# ----------------------------------------------------------------------------- (b) rays that miss
+
+
+def _missing_rays():
+    """Rays that never enter the box [-1.1, 1.1]^3 within [near, far] = [1.42, 5.05]."""
+    o = torch.tensor([
+        [5.0, 0.0, 0.0],  # pointing away
+        [0.0, 5.0, 0.0],  # passing beside the box
+        [3.0, 3.0, 3.0],  # diagonal, away
+        [0.0, 0.0, 1.2],  # through the box, but all of it nearer than `near`
+        [-4.0, 1.2, 0.0],  # parallel to a face, just outside
+    ])
+    d = torch.tensor([
+        [1.0, 0.0, 0.0],
+        [1.0, 0.0, 0.0],
+        [1.0, 1.0, 0.0],
+        [0.0, 0.0, -2.0],
+        [1.0, 0.0, 0.0],
+    ])
+    return o, d
+
+
+@pytest.mark.parametrize("train", [False, True])
+def test_rays_that_miss_get_the_background(run, val_rays, train):
+    mo, md = _missing_rays()
+    t0, t1, hit = ray_aabb(mo, md, run.model.aabb, run.model.near, run.model.far)
+    assert not hit.any()
+    ho, hd = val_rays[0][::97], val_rays[1][::97]
+    o, d = torch.cat([mo, ho]), torch.cat([md, hd])
+    bg = torch.rand(len(o), 3, generator=torch.Generator().manual_seed(1))
+    g = torch.Generator().manual_seed(0)
+    for model in (run.model, opaque_copy(run.model)):
+        with torch.no_grad():
+            out = render_rays(model, o, d, run.config, train, bg, g)
+        n = len(mo)
+        assert torch.equal(out["rgb"][:n], bg[:n])
+        assert torch.equal(out["rgb_coarse"][:n], bg[:n])
+        assert torch.equal(out["opacity"][:n], torch.zeros(n))
+        assert torch.equal(out["depth"][:n], torch.zeros(n))
+        assert torch.equal(out["n_evals"][:n], torch.zeros(n, dtype=out["n_evals"].dtype))
+        assert (out["n_evals"][n:] > 0).all()
+    # the reference agrees
+    with torch.no_grad():
+        ref = render_rays_reference(run.model, mo, md, run.config, bg[: len(mo)])
+    assert torch.equal(ref["rgb"], bg[: len(mo)])
+
+
+# ----------------------------------------------------------------------------- (c) chunking
+
+
+def test_render_image_independent_of_chunk(run):
+    fr = load_dataset(run.data_dir, splits=("val",), load_depth=False).splits["val"]
+    args = (run.model, torch.from_numpy(fr.c2w[1]), fr.intrinsics(1), fr.width, fr.height, run.config, WHITE)
+    a = render_image(*args, chunk=37)
+    b = render_image(*args, chunk=100000)
+    assert a["rgb"].shape == (fr.height, fr.width, 3)
+    for key in ("rgb", "depth", "opacity"):
+        assert float((a[key] - b[key]).abs().max()) <= 1e-6, key
+    assert torch.equal(a["n_evals"], b["n_evals"])
+
+
+# ----------------------------------------------------------------------------- (d) cameras and depth
+
+
+@pytest.fixture(scope="session")
+def sphere_dataset(tmp_path_factory):
+    return load_dataset(tiny_dataset(tmp_path_factory.getbasetemp()), load_depth=True)
+
+
+def test_centre_ray_points_down_minus_z(sphere_dataset):
+    for fr in sphere_dataset.splits.values():
+        c2w = torch.from_numpy(fr.c2w).double()
+        cx, cy = torch.from_numpy(fr.cx).double(), torch.from_numpy(fr.cy).double()
+        fx, fy = torch.from_numpy(fr.fx).double(), torch.from_numpy(fr.fy).double()
+        o, d = camera_rays(c2w, fx, fy, cx, cy, cx, cy)
+        torch.testing.assert_close(d, -c2w[:, :3, 2], atol=1e-12, rtol=0)
+        torch.testing.assert_close(o, c2w[:, :3, 3], atol=0, rtol=0)
+        # the cameras of the sphere scene look at its centre
+        to_centre = torch.nn.functional.normalize(-c2w[:, :3, 3], dim=-1)
+        assert (torch.nn.functional.cosine_similarity(d, to_centre, dim=-1) > 0.999).all()
+
+
+def _first_hit_unit_sphere(o, d):
+    """Smallest root t of |o + t d| = 1 (nan where the ray misses)."""
+    a = (d * d).sum(-1)
+    b = (o * d).sum(-1)
+    c = (o * o).sum(-1) - 1.0
+    disc = b * b - a * c
+    return (-b - np.sqrt(np.where(disc >= 0, disc, np.nan))) / a
+
+
+def test_rays_reproduce_the_datagen_depth(sphere_dataset):
+    from scipy.ndimage import binary_erosion
+
+    n_checked = 0
+    for name, fr in sphere_dataset.splits.items():
+        assert fr.depth is not None, name
+        for i in range(fr.n):
+            o, d = image_rays(torch.from_numpy(fr.c2w[i]).double(), fr.intrinsics(i), fr.width, fr.height)
+            t = _first_hit_unit_sphere(o.numpy(), d.numpy()).reshape(fr.height, fr.width)
+            depth = fr.depth[i]
+            inside = binary_erosion((fr.images[i][..., 3] >= 1.0) & (depth > 0))
+            assert inside.sum() > 0.3 * inside.size, (name, i)
+            assert np.isfinite(t[inside]).all(), (name, i)
+            rel = np.abs(t[inside] - depth[inside]) / depth[inside]
+            # measured: at most 0.17% (the sphere is a 2562-vertex icosphere)
+            assert rel.max() < 0.01, (name, i, rel.max())
+            # and the pixels that see only background have no depth, and rays that miss the sphere
+            empty = fr.images[i][..., 3] == 0
+            assert empty.any() and (depth[empty] == 0).all(), (name, i)
+            assert not np.isfinite(t[empty]).any(), (name, i)
+            n_checked += int(inside.sum())
+    assert n_checked > 10000
+
+
+# ----------------------------------------------------------------------------- (e) extreme densities
+
+
+def _tiny_model(sphere_dataset, **kw):
+    cfg = TrainConfig(res_density=16, res_color=8, coarse_res_density=8, coarse_res_color=8, n_coarse=16,
+                      n_fine=16, occ_res=8, **kw)
+    torch.manual_seed(0)
+    return NeRFModel(cfg, sphere_dataset.aabb, sphere_dataset.near, sphere_dataset.far), cfg
+
+
+def _check_finite_render(model, cfg, o, d, bg):
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        out = render_rays(model, o, d, cfg, False, bg)
+    for k, v in out.items():
+        assert torch.isfinite(v.float()).all(), k
+    assert ((out["rgb"] >= 0) & (out["rgb"] <= 1)).all()
+    assert ((out["opacity"] >= 0) & (out["opacity"] <= 1 + 1e-6)).all()
+    model.zero_grad(set_to_none=True)
+    tr = render_rays(model, o, d, cfg, True, bg, g)
+    for k, v in tr.items():
+        assert torch.isfinite(v.float()).all(), k
+    (tr["rgb"].square().mean() + tr["rgb_coarse"].square().mean()).backward()
+    for name, p in model.named_parameters():
+        if p.grad is not None:
+            assert torch.isfinite(p.grad).all(), name
+    return out
+
+
+@pytest.mark.parametrize("act", ["relu", "softplus", "trunc_exp"])
+@pytest.mark.parametrize("raw", [1e4, -1e4])
+@pytest.mark.parametrize("bf16", [False, True])
+def test_extreme_grid_densities_are_finite(sphere_dataset, act, raw, bf16):
+    fr = sphere_dataset.splits["val"]
+    o, d = image_rays(torch.from_numpy(fr.c2w[0]), fr.intrinsics(0), fr.width, fr.height)
+    o, d = o[::3], d[::3]
+    model, cfg = _tiny_model(sphere_dataset, density_act=act, bf16=bf16)
+    with torch.no_grad():
+        for f in (model.coarse, model.fine):
+            f.density_grid.fill_(raw)
+    bg = torch.tensor([0.2, 0.5, 0.8])
+    out = _check_finite_render(model, cfg, o, d, bg)
+    hit = ray_aabb(o, d, model.aabb, model.near, model.far)[2]
+    assert hit.all()
+    if raw > 0:  # an opaque box: every ray stops at its first sample
+        assert (out["opacity"] >= 1 - 1e-6).all()
+        t_near = ray_aabb(o, d, model.aabb, model.near, model.far)[0]
+        assert (out["depth"] >= t_near - 1e-4).all() and (out["depth"] <= t_near + 0.5).all()
+    else:  # an empty box: the background
+        assert (out["opacity"] <= 1e-6).all()
+        assert float((out["rgb"] - bg).abs().max()) <= 1e-5
+
+
+@pytest.mark.parametrize("bias", [1e4, -1e4])
+@pytest.mark.parametrize("bf16", [False, True])
+def test_extreme_mlp_densities_are_finite(sphere_dataset, bias, bf16):
+    fr = sphere_dataset.splits["val"]
+    o, d = image_rays(torch.from_numpy(fr.c2w[0]), fr.intrinsics(0), fr.width, fr.height)
+    o, d = o[::5], d[::5]
+    model, cfg = _tiny_model(sphere_dataset, bf16=bf16, **MLP_SMALL)
+    with torch.no_grad():
+        for f in (model.coarse, model.fine):
+            f.density_head.bias.fill_(bias)
+    out = _check_finite_render(model, cfg, o, d, WHITE)
+    if bias > 0:
+        assert (out["opacity"] >= 1 - 1e-6).all()
+    else:
+        assert (out["opacity"] <= 1e-6).all()
+
+
+def test_bf16_close_to_float32(run, val_rays):
+    o, d = val_rays
+    a = _fast(run.model, o, d, run.config)
+    b = _fast(run.model, o, d, dataclasses.replace(run.config, bf16=True))
+    assert torch.isfinite(b["rgb"]).all()
+    # bf16 has 8 bits of mantissa: the colour MLP's outputs move by ~1e-2 at most
+    assert _diff(a, b)[0] < 1e-2

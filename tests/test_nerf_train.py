@@ -1,0 +1,276 @@
+"""``nerf.train``: a tiny end-to-end run, the run directory's files, other fields and backgrounds,
+the wall-clock budget, and the ``nerf train`` command line (help text, config precedence).
+
+The trained run of :func:`trained_run` is shared (built once per session) with
+``test_nerf_renderer.py`` and ``test_nerf_render_cli.py``, which import it from here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from _badinput_util import run_cli
+
+from datagen.dataset import load_dataset
+from nerf.checkpoint import config_from_dict, list_checkpoints, load_run, read_checkpoint
+from nerf.config import PRESETS, TrainConfig
+from nerf.renderer import render_image
+from nerf.train import composite_on, psnr_from_mse, train
+
+# 32x32 sphere of world radius 1 at the origin; supersampled so that the silhouette is smooth
+SCENE_ARGS = [
+    "--preset", "sphere", "--size", "32", "--views", "24", "--val-views", "2", "--test-views", "2",
+    "--supersample", "2", "--quiet",
+]
+# grids and samples small enough for 2 shared CPU cores
+TINY = dict(
+    rays=512, n_coarse=24, n_fine=24, res_density=32, res_color=16, coarse_res_density=16,
+    coarse_res_color=8, val_every=0, ckpt_every=10**6, occ_warmup=16, occ_every=8, occ_res=16,
+    threads=1, device="cpu",
+)
+TRAIN_STEPS = 200
+LOG_EVERY = 10
+MLP_SMALL = dict(field="mlp", n_layers=2, hidden=32, hidden_dir=16, skips=(), n_harmonic_xyz=4, n_harmonic_dir=2)
+
+_CACHE: dict[tuple[str, str], Path] = {}
+
+
+def tiny_dataset(root: Path) -> Path:
+    """The 32x32 sphere dataset under ``root`` (made once per session)."""
+    key = (str(root), "data")
+    if key not in _CACHE:
+        out = Path(root) / "nerf_sphere_ds"
+        p = run_cli("datagen", "make-scene", *SCENE_ARGS, "--out", out)
+        assert p.returncode == 0, p.stderr
+        _CACHE[key] = out
+    return _CACHE[key]
+
+
+def tiny_config(data: Path, out: Path, **kw) -> TrainConfig:
+    return TrainConfig(data=str(data), out=str(out), **{**TINY, **kw})
+
+
+def trained_run(root: Path) -> Path:
+    """A run of TRAIN_STEPS steps of the default (grid) field on the sphere (made once per session)."""
+    key = (str(root), "run")
+    if key not in _CACHE:
+        data = tiny_dataset(root)
+        out = Path(root) / "nerf_sphere_run"
+        res = train(tiny_config(data, out, iters=TRAIN_STEPS, log_every=LOG_EVERY), overwrite=True, progress=False)
+        assert res.step == TRAIN_STEPS
+        _CACHE[key] = out
+    return _CACHE[key]
+
+
+@pytest.fixture(scope="session")
+def data_dir(tmp_path_factory) -> Path:
+    return tiny_dataset(tmp_path_factory.getbasetemp())
+
+
+@pytest.fixture(scope="session")
+def run_dir(tmp_path_factory) -> Path:
+    return trained_run(tmp_path_factory.getbasetemp())
+
+
+def _metrics(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+
+
+def val_psnr_and_baseline(run: Path) -> tuple[float, float]:
+    """PSNR of our own renders of every val view on white, and of the best constant colour.
+
+    Both over all val pixels pooled; the best constant image (least squares) is the mean colour.
+    """
+    r = load_run(run)
+    fr = load_dataset(r.data_dir, splits=("val",), load_depth=False).splits["val"]
+    bg = torch.ones(3)
+    gts, outs = [], []
+    for i in range(fr.n):
+        gts.append(composite_on(torch.from_numpy(fr.images[i]), bg))
+        outs.append(render_image(r.model, torch.from_numpy(fr.c2w[i]), fr.intrinsics(i), fr.width, fr.height,
+                                 r.config, bg)["rgb"])
+    gt, out = torch.stack(gts), torch.stack(outs)
+    psnr = psnr_from_mse(float(((out - gt) ** 2).mean()))
+    const = gt.reshape(-1, 3).mean(0)
+    base = psnr_from_mse(float(((gt - const) ** 2).mean()))
+    return psnr, base
+
+
+# ----------------------------------------------------------------------------- end to end
+
+
+def test_tiny_run_loss_falls(run_dir):
+    ms = [m for m in _metrics(run_dir) if "loss" in m]
+    assert [m["step"] for m in ms] == list(range(LOG_EVERY, TRAIN_STEPS + 1, LOG_EVERY))
+    losses = np.array([m["loss"] for m in ms])
+    assert np.isfinite(losses).all()
+    # measured: 0.21 at step 10, ~0.002 over the last three lines (a factor of ~100)
+    assert losses[-3:].mean() < 0.1 * losses[0], losses.round(4).tolist()
+    assert losses[-3:].mean() < 0.01
+
+
+def test_tiny_run_beats_the_constant_image(run_dir):
+    psnr, base = val_psnr_and_baseline(run_dir)
+    # measured: ~29.8 dB against a 10.4 dB baseline (a margin of ~19 dB)
+    assert psnr - base >= 12.0, (psnr, base)
+    assert psnr >= 24.0, (psnr, base)
+
+
+def test_run_directory_files(run_dir):
+    cfg_json = json.loads((run_dir / "config.json").read_text())
+    assert set(cfg_json) == {f.name for f in dataclasses.fields(TrainConfig)}
+    cfg = config_from_dict(cfg_json, "config.json")
+    assert cfg.iters == TRAIN_STEPS and cfg.rays == TINY["rays"] and cfg.res_density == TINY["res_density"]
+
+    for m in _metrics(run_dir):
+        if "loss" not in m:
+            continue
+        assert {"step", "time", "loss", "psnr", "samples_per_ray"} <= set(m), m
+        assert m["time"] >= 0 and math.isfinite(m["psnr"])
+        assert 0 < m["samples_per_ray"] <= TINY["n_coarse"] * 2 + TINY["n_fine"]
+    times = [m["time"] for m in _metrics(run_dir) if "loss" in m]
+    assert times == sorted(times)
+
+    ckpts = list_checkpoints(run_dir)
+    assert ckpts and ckpts[0].name == f"ckpt_{TRAIN_STEPS:07d}.pt"
+    data = read_checkpoint(ckpts[0])
+    assert data["step"] == TRAIN_STEPS
+    assert data["config"] == cfg_json
+    r = load_run(run_dir)
+    assert r.step == TRAIN_STEPS and not r.model.training
+    assert int(r.model.occupancy.n_updates) > 0
+
+
+# ----------------------------------------------------------------------------- variants
+
+
+def test_mlp_field_trains(data_dir, tmp_path):
+    cfg = tiny_config(data_dir, tmp_path / "run", iters=40, rays=256, lr=5e-3, log_every=5, **MLP_SMALL)
+    res = train(cfg, overwrite=True, progress=False)
+    assert res.step == 40
+    losses = np.array([m["loss"] for m in _metrics(tmp_path / "run")])
+    assert len(losses) == 8 and np.isfinite(losses).all()
+    # measured: 0.12 -> 0.034
+    assert losses[-2:].mean() < 0.7 * losses[:2].mean(), losses.round(4).tolist()
+    model = load_run(tmp_path / "run").model
+    assert type(model.fine).__name__ == "NeRFField"
+    assert len(model.fine.layers) == 2
+
+
+def test_random_background_trains(data_dir, tmp_path):
+    cfg = tiny_config(data_dir, tmp_path / "run", iters=30, rays=256, log_every=5, background="random")
+    res = train(cfg, overwrite=True, progress=False)
+    assert res.step == 30 and math.isfinite(res.last_psnr)
+    losses = np.array([m["loss"] for m in _metrics(tmp_path / "run")])
+    assert np.isfinite(losses).all()
+    assert losses[-1] < losses[0], losses.round(4).tolist()
+
+
+def test_minutes_stops_early(data_dir, tmp_path):
+    budget_s = 1.2
+    cfg = tiny_config(data_dir, tmp_path / "run", iters=10**6, rays=128, minutes=budget_s / 60, log_every=5)
+    res = train(cfg, overwrite=True, progress=False)
+    assert 0 < res.step < 10**6
+    # the loop stops at the first step that ends past the budget
+    assert budget_s <= res.wall_time < budget_s + 10.0
+    assert list_checkpoints(tmp_path / "run")[0].name == f"ckpt_{res.step:07d}.pt"
+
+
+# ----------------------------------------------------------------------------- command line
+
+
+def _help_segments(text: str) -> dict[str, str]:
+    """``--flag`` -> its help text (whitespace collapsed) from an argparse help page."""
+    body = text.split("options:", 1)[1]
+    out: dict[str, list[str]] = {}
+    current = None
+    for line in body.splitlines():
+        m = re.match(r"^  (?:-\w, )?(--[a-z0-9-]+)(.*)$", line)
+        if m:
+            current = m.group(1)
+            out[current] = [m.group(2)]
+        elif current is not None:
+            out[current].append(line)
+    return {k: " ".join(" ".join(v).split()) for k, v in out.items()}
+
+
+def _train_help() -> str:
+    p = run_cli("nerf", "train", "--help")
+    assert p.returncode == 0, p.stderr
+    return p.stdout
+
+
+def test_train_help_lists_every_field_with_its_default():
+    seg = _help_segments(_train_help())
+    for f in dataclasses.fields(TrainConfig):
+        flag = "--" + f.name.replace("_", "-")
+        assert flag in seg, f"{flag} missing from nerf train --help"
+        shown = ",".join(map(str, f.default)) if isinstance(f.default, tuple) else str(f.default)
+        text = seg[flag]
+        assert f"(default: {shown})" in text, f"{flag}: {text!r}"
+        help_words = f.metadata["help"].split()[:3]
+        assert " ".join(help_words) in text, f"{flag}: {text!r}"
+
+
+@pytest.mark.xfail(strict=True, reason="bug: nerf/cli.py:27 ArgumentDefaultsHelpFormatter appends a second, "
+                   "wrong '(default: None)' to every config flag (add_config_args already shows the default)")
+def test_train_help_shows_no_wrong_default():
+    seg = _help_segments(_train_help())
+    bad = [flag for flag, text in seg.items() if flag not in ("--config",) and "(default: None)" in text]
+    assert not bad, bad
+
+
+def _config_json(run: Path) -> dict:
+    return json.loads((run / "config.json").read_text())
+
+
+def test_train_cli_precedence(data_dir, tmp_path):
+    """defaults <- --preset <- --config FILE <- flags, as written to RUN/config.json."""
+    preset = PRESETS["mlp-small"]
+    file_cfg = {
+        "iters": 1, "rays": 64, "n_coarse": 8, "n_fine": 8, "threads": 1, "device": "cpu", "val_every": 0,
+        "hidden": 16, "n_layers": 2, "skips": [1], "lr": 2e-3,
+    }
+    cfg_file = tmp_path / "cfg.json"
+    cfg_file.write_text(json.dumps(file_cfg))
+    run = tmp_path / "run"
+    p = run_cli("nerf", "train", "--data", data_dir, "--out", run, "--preset", "mlp-small", "--config", cfg_file,
+                "--lr", "3e-3", "--n-fine", "4", "--no-progress")
+    assert p.returncode == 0, p.stderr
+    c = _config_json(run)
+    default = TrainConfig()
+    # a flag beats the file
+    assert c["lr"] == 3e-3 and c["n_fine"] == 4
+    # the file beats the preset
+    assert (c["hidden"], c["n_layers"], c["skips"], c["rays"], c["n_coarse"]) == (16, 2, [1], 64, 8)
+    assert preset["hidden"] != 16 and preset["rays"] != 64 and preset["n_coarse"] != 8
+    # the preset beats the defaults
+    assert c["preset"] == "mlp-small" and c["field"] == "mlp"
+    for key in ("hidden_dir", "n_harmonic_xyz", "lr_final", "lr_decay_steps", "tv_weight"):
+        assert c[key] == preset[key] != getattr(default, key), key
+    # the rest are the defaults
+    assert c["res_density"] == default.res_density and c["seed"] == default.seed
+    assert c["occ_res"] == default.occ_res and c["log_every"] == default.log_every
+
+
+def test_train_cli_preset_named_in_the_config_file(data_dir, tmp_path):
+    cfg_file = tmp_path / "cfg.json"
+    cfg_file.write_text(json.dumps({
+        "preset": "mlp-small", "iters": 1, "rays": 64, "n_coarse": 8, "n_fine": 8, "threads": 1,
+        "device": "cpu", "val_every": 0, "hidden": 16, "n_layers": 2, "skips": [],
+    }))
+    run = tmp_path / "run"
+    p = run_cli("nerf", "train", "--data", data_dir, "--out", run, "--config", cfg_file, "--hidden-dir", "8",
+                "--no-progress")
+    assert p.returncode == 0, p.stderr
+    c = _config_json(run)
+    assert c["preset"] == "mlp-small" and c["field"] == "mlp"
+    assert c["n_harmonic_xyz"] == PRESETS["mlp-small"]["n_harmonic_xyz"]  # from the preset
+    assert (c["hidden"], c["skips"], c["hidden_dir"]) == (16, [], 8)  # file, file, flag
