@@ -7,9 +7,13 @@ Grid
     ``(aabb[1] - aabb[0]) / (res - 1)`` per axis. With ``pad=True`` one layer of zero density is
     added on every side, so a surface that touches the box is closed (watertight).
 Default level
-    The density at which one voxel of material has opacity ``1 - exp(-sigma * voxel) = 0.5``:
-    ``sigma = ln 2 / voxel``, where ``voxel`` is the mean of the three voxel edge lengths (world
-    units). Pass ``level`` to override.
+    For a trained run (``eval mesh --run``), the level is calibrated on the training views: the
+    median, over training rays that hit the object (alpha > 0.99), of the density at the first
+    sample where the ray's transmittance falls below 0.5, i.e. the density at the depth where the
+    field itself becomes opaque (:func:`calibrated_level`). Without a run (or when no ray
+    crosses 0.5), it is the density at which one voxel of material has opacity
+    ``1 - exp(-sigma * voxel) = 0.5``: ``sigma = ln 2 / voxel``, where ``voxel`` is the mean of the
+    three voxel edge lengths (world units) (:func:`default_level`). ``level`` overrides both.
 NaN / Inf densities
     NaN and -Inf are treated as 0 (empty) and +Inf as 1e30, with a ``RuntimeWarning`` giving the
     count; the extraction goes on.
@@ -46,6 +50,57 @@ def default_level(aabb, res: int) -> float:
     aabb = np.asarray(aabb, dtype=np.float64)
     voxel = float(np.mean((aabb[1] - aabb[0]) / (res - 1)))
     return math.log(2.0) / voxel
+
+
+def calibrated_level(model, field, frames, n_rays: int = 8192, n_samples: int = 256, seed: int = 0) -> float | None:
+    """Density at which the field becomes opaque along the training rays (see module docstring).
+
+    Parameters
+    ----------
+    model : NeRFModel (for ``aabb``, ``near``, ``far``)
+    field : a field with ``density(xyz (n, 3)) -> (n,)``
+    frames : datagen.dataset.Frames of the training split
+    Returns None when no ray's transmittance falls below 0.5.
+    """
+    import torch
+
+    from nerf.rays import camera_rays, ray_aabb
+    from nerf.volrend import render_transmittance
+
+    dev = model.aabb.device
+    alpha = torch.from_numpy(frames.images[..., 3]).reshape(-1)
+    cand = (alpha > 0.99).nonzero().squeeze(-1)
+    if cand.numel() == 0:
+        return None
+    g = torch.Generator().manual_seed(seed)
+    pick = cand[torch.randperm(cand.numel(), generator=g)[:n_rays]]
+    hw = frames.height * frames.width
+    img, pix = pick // hw, pick % hw
+    u = (pix % frames.width).float() + 0.5
+    v = (pix // frames.width).float() + 0.5
+    c2w = torch.from_numpy(frames.c2w)[img]
+    K = torch.from_numpy(np.stack([frames.fx, frames.fy, frames.cx, frames.cy], -1))[img]
+    o, d = camera_rays(c2w, K[:, 0], K[:, 1], K[:, 2], K[:, 3], u, v)
+    o, d = o.to(dev), d.to(dev)
+    t_near, t_far, hit = ray_aabb(o, d, model.aabb, model.near, model.far)
+    edges = t_near[:, None] + (t_far - t_near)[:, None] * torch.linspace(0, 1, n_samples + 1, device=dev)
+    t = 0.5 * (edges[:, 1:] + edges[:, :-1])
+    with torch.no_grad():
+        pts = (o[:, None] + t[..., None] * d[:, None]).reshape(-1, 3)
+        sig = torch.cat([field.density(pts[i : i + 2**18]).float() for i in range(0, pts.shape[0], 2**18)])
+        sig = torch.nan_to_num(sig, nan=0.0, posinf=1e30).view_as(t) * hit[:, None]
+        trans = render_transmittance(sig, edges[:, 1:] - edges[:, :-1])
+        below = trans < 0.5
+        ok = below.any(-1)
+        if not bool(ok.any()):
+            return None
+        k = below.float().argmax(-1)
+        # the first sample past the crossing: the density there is where the surface rises
+        s = sig.gather(1, k[:, None]).squeeze(-1)[ok]
+        s = s[s > 0]
+        if s.numel() == 0:
+            return None
+        return float(s.median())
 
 
 def _check_aabb(aabb) -> np.ndarray:
@@ -377,7 +432,7 @@ class MeshConfig:
     run: str = _f("", "run directory (newest checkpoint is used)")
     out: str = _f("", "output mesh (.ply/.obj/.glb); empty: RUN/mesh.ply")
     res: int = _f(256, "grid points per axis over the model's aabb")
-    level: float | None = _f(None, "density iso-level; default ln2/voxel (opacity 0.5 per voxel)")
+    level: float | None = _f(None, "density iso-level; default: calibrated on the training views (the density where rays become opaque), else ln2/voxel")
     network: str = _f("fine", "which field to extract", choices=["fine", "coarse"])
     chunk: int = _f(2**18, "points per density query")
     pad: bool = _f(True, "zero-density border so surfaces close")
@@ -424,8 +479,19 @@ def mesh_from_run(run, cfg: MeshConfig):
     occ = getattr(model, "occupancy", None) if cfg.use_occupancy else None
     aabb = model.aabb
     device = aabb.device if hasattr(aabb, "device") else "cpu"
+    level = cfg.level
+    if level is None:
+        from datagen.dataset import load_dataset
+
+        try:
+            frames = load_dataset(run.data_dir, splits=("train",), load_depth=False).splits["train"]
+            level = calibrated_level(model, fld, frames)
+        except UserError:
+            level = None  # dataset moved: fall back to ln2 / voxel
+        if level is not None:
+            print(f"iso-level calibrated on the training views: {level:.4g}")
     m = extract_mesh(
-        fld.density, aabb, res=cfg.res, level=cfg.level, chunk=cfg.chunk, pad=cfg.pad,
+        fld.density, aabb, res=cfg.res, level=level, chunk=cfg.chunk, pad=cfg.pad,
         occupancy=occ, progress=cfg.progress, device=device,
     )
     m = clean_mesh(m, cfg.keep_largest, cfg.min_component_faces, cfg.min_component_fraction)

@@ -29,7 +29,7 @@ def _train(argv: list[str]) -> int:
     )
     p.add_argument("--config", type=Path, default=None, help="JSON file of config fields")
     p.add_argument("--resume", action="store_true", help="continue from the newest good checkpoint in --out")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing run directory's contents")
+    p.add_argument("--overwrite", action="store_true", help="delete an existing run directory (one with a config.json) and start afresh")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_config_args(p, TrainConfig)
     args = p.parse_args(argv)

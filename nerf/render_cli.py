@@ -26,21 +26,28 @@ def colorize_depth(depth: np.ndarray, opacity: np.ndarray | None = None, lo=None
     return rgb
 
 
-def orbit_c2w(n: int, radius: float, elevation_deg: float = 25.0, centre=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """``n`` cameras on a circle around ``centre`` (z up... y up, OpenGL), looking at it: (n, 4, 4)."""
-    out = []
+def orbit_c2w(n: int, radius: float, elevation_deg: float = 25.0, centre=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """``n`` OpenGL cameras on a circle around ``centre`` at ``elevation_deg`` above the plane
+    orthogonal to ``up``, each looking at ``centre``: (n, 4, 4) camera-to-world."""
     c = np.asarray(centre, float)
+    up = np.asarray(up, float)
+    up = up / np.linalg.norm(up)
+    a = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(up, a)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
     el = math.radians(elevation_deg)
+    out = []
     for i in range(n):
         az = 2 * math.pi * i / n
-        eye = c + radius * np.array([math.cos(el) * math.sin(az), math.sin(el), math.cos(el) * math.cos(az)])
+        eye = c + radius * (math.cos(el) * (math.cos(az) * e1 + math.sin(az) * e2) + math.sin(el) * up)
         fwd = c - eye
         fwd /= np.linalg.norm(fwd)
-        right = np.cross(fwd, [0.0, 1.0, 0.0])
+        right = np.cross(fwd, up)
         right /= np.linalg.norm(right)
-        up = np.cross(right, fwd)
+        cam_up = np.cross(right, fwd)
         m = np.eye(4)
-        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, up, -fwd, eye
+        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, cam_up, -fwd, eye
         out.append(m)
     return np.stack(out).astype(np.float32)
 
@@ -68,7 +75,10 @@ def render_run(run_dir: Path, path: str, out: Path, n_frames: int = 40, size: in
         w = h = size or fr.width
         s = w / fr.width
         K = (fr.fx[0] * s, fr.fy[0] * s, w / 2.0, h / 2.0)
-        cams = [(c, K, w, h) for c in orbit_c2w(n_frames, radius, centre=ds.aabb.mean(0))]
+        up = fr.c2w[:, :3, 1].mean(0)  # the cameras' mean up vector: the dataset's up axis
+        if np.linalg.norm(up) < 1e-3:
+            up = np.array([0.0, 0.0, 1.0])
+        cams = [(c, K, w, h) for c in orbit_c2w(n_frames, radius, centre=ds.aabb.mean(0), up=up)]
     else:
         raise UserError(f"--path: unknown path {path!r}; use test, val, train or spiral")
     if out.exists() and any(out.iterdir()):

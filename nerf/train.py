@@ -201,8 +201,9 @@ def train(
     if overwrite and not resume and run.exists():
         import shutil
 
-        for sub in ("checkpoints", "val"):
-            shutil.rmtree(run / sub, ignore_errors=True)
+        if not (run / "config.json").is_file() and any(run.iterdir()):
+            raise UserError(f"{run}: --overwrite refuses to delete a non-empty folder that is not a run (no config.json)")
+        shutil.rmtree(run)
     run.mkdir(parents=True, exist_ok=True)
     cfg_path.write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")
     metrics_path = run / "metrics.jsonl"

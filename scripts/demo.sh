@@ -9,13 +9,13 @@ OUT=${1:-demo}
 MINUTES=${MINUTES:-2}
 mkdir -p "$OUT"
 T0=$(date +%s)
-$PY -m datagen make-scene --preset primitives --out "$OUT/data" --overwrite
+$PY -m datagen make-scene --preset primitives --out "$OUT/data" --overwrite true
 T1=$(date +%s)
 $PY -m nerf train --data "$OUT/data" --out "$OUT/run" --minutes "$MINUTES" --iters 100000 --overwrite
 T2=$(date +%s)
 $PY -m eval psnr --run "$OUT/run" --split test
 T3=$(date +%s)
-$PY -m eval mesh --run "$OUT/run" --out "$OUT/run/mesh.ply" --res 192 --overwrite
+$PY -m eval mesh --run "$OUT/run" --out "$OUT/run/mesh.ply" --res 192
 T4=$(date +%s)
 $PY -m eval geometry --run "$OUT/run"
 T5=$(date +%s)

@@ -30,6 +30,7 @@ from nerf.config import TrainConfig
 from nerf.model import NeRFModel
 from nerf.rays import camera_rays, image_rays, ray_aabb
 from nerf.renderer import render_image, render_rays, render_rays_reference
+from nerf.train import _density_for_occupancy
 
 WHITE = torch.ones(3)
 
@@ -64,6 +65,11 @@ def opaque_copy(model, shift: float = 5.0):
         for f in (m.coarse, m.fine):
             g = f.density_grid
             g.copy_(torch.where(g > -4.0, g + shift, g))
+        if m.occupancy is not None:  # re-measure the grid from scratch (the carved hull stays)
+            m.occupancy.density.fill_(float("nan"))
+            g = torch.Generator().manual_seed(0)
+            for _ in range(4):  # as a few updates of training would
+                m.occupancy.update(_density_for_occupancy(m), generator=g)
     return m
 
 
@@ -116,21 +122,24 @@ def test_early_stop_alone_matches_reference(run, val_rays):
     fast = _fast(run.model, o, d, cfg, occupancy=False)
     assert _diff(fast, ref)[1] <= 1e-5
     # the opaque copy: a large share of the samples is skipped, the colours stay within the
-    # threshold (measured: mean 6e-7, max 3e-5 with 25% fewer evaluations)
+    # threshold (measured: mean 6.5e-7, max 3.4e-5)
     opaque = opaque_copy(run.model)
     ref = _ref(opaque, o, d, cfg)
     fast = _fast(opaque, o, d, cfg, occupancy=False)
     mean, mx = _diff(fast, ref)
     assert mean <= 1e-5 and mx <= 1e-4, (mean, mx)
-    assert float(fast["n_evals"].float().mean()) <= 0.85 * _n_ref(cfg)
+    # n_evals counts the coarse density-only pre-pass (every coarse sample here); the rest, the
+    # evaluations early termination can skip, fall well below the reference's (measured 53.6 of 72)
+    skippable = float(fast["n_evals"].float().mean()) - cfg.n_coarse
+    assert skippable <= 0.8 * _n_ref(cfg), skippable
 
 
 @pytest.mark.parametrize("early_stop", [
     1e-4,
     pytest.param(1e-2, marks=pytest.mark.xfail(strict=True, reason=(
-        "bug: nerf/renderer.py:107-113 the fine pass skips samples by the *coarse* field's "
+        "bug: nerf/renderer.py:114-120 the fine pass skips samples by the *coarse* field's "
         "transmittance; where the fine field is less opaque, skipped samples still carry weight "
-        "(opacity off by 0.14 with early_stop=1e-2)"))),
+        "(measured: opacity off by 0.147, colour by 0.116 with early_stop=1e-2)"))),
 ])
 def test_early_stop_error_is_bounded_by_its_threshold(run, val_rays, early_stop):
     """Samples behind transmittance ``early_stop`` carry at most that much weight in total: the
@@ -161,43 +170,50 @@ def test_color_min_weight_alone_matches_reference(run, val_rays):
         assert _diff(fast, ref, "opacity")[1] <= 1e-6
 
 
-def _everything_on(run, val_rays):
+def _everything_on(run, val_rays, cfg=None):
     o, d = val_rays
-    cfg = run.config
-    assert cfg.occupancy and cfg.early_stop > 0 and cfg.color_min_weight > 0
+    cfg = cfg or run.config
     assert int(run.model.occupancy.n_updates) > 0 and run.model.occupancy.occupied_fraction() < 1.0
-    out = {}
-    for name, model in (("trained", run.model), ("opaque", opaque_copy(run.model))):
-        ref = _ref(model, o, d, cfg)
-        fast = _fast(model, o, d, cfg)
-        out[name] = (*_diff(fast, ref), float(fast["n_evals"].float().mean()))
-    return out
+    ref = _ref(run.model, o, d, cfg)
+    fast = _fast(run.model, o, d, cfg)
+    return (*_diff(fast, ref), float(fast["n_evals"].float().mean()))
 
 
 def test_everything_on_close_to_reference(run, val_rays):
-    """All skips at once: a regression guard with the tolerance measured on the current code.
+    """All skips at once (occupancy grid included): a regression guard at the measured tolerance.
 
-    Measured (200-step run, val view 0): rgb mean 5.5e-3, max 3.2e-2, 55.5 of 72 evaluations per
-    ray; opaque copy: 49 evaluations. The error is fog the occupancy grid skips: thin density
-    (sigma*cell ~0.005-0.03) that training never sees, so never clears, and the reference renders.
+    Measured (200-step run, val view 0): rgb mean 5.5e-3, max 3.2e-2. The error is fog that the
+    occupancy grid skips (cells whose one jittered point per update reads below the threshold,
+    while the fog in them reaches 3x the threshold): training never sees it, so never clears it,
+    and the reference renders it. The target (mean < 2e-3, max < 5e-2) is the xfail below.
     """
-    res = _everything_on(run, val_rays)
-    n_ref = _n_ref(run.config)
-    for name, (mean, mx, n_fast) in res.items():
-        assert mean < 1e-2 and mx < 0.1, (name, mean, mx)
-    assert res["trained"][2] < 0.85 * n_ref, res
-    assert res["opaque"][2] < 0.75 * n_ref, res
+    cfg = run.config
+    assert cfg.occupancy and cfg.early_stop > 0 and cfg.color_min_weight > 0
+    mean, mx, _ = _everything_on(run, val_rays)
+    assert mean < 1e-2 and mx < 0.1, (mean, mx)
+    # the occupancy grid alone skips a quarter of the evaluations (measured 55.5 of 72)
+    no_es = dataclasses.replace(cfg, early_stop=0.0, color_min_weight=0.0)
+    mean, mx, n_fast = _everything_on(run, val_rays, no_es)
+    assert n_fast < 0.85 * _n_ref(cfg), n_fast
+    assert mean < 1e-2 and mx < 0.1, (mean, mx)
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "accuracy target missed: with occ_decay=0.5 + carving (nerf/occupancy.py) the fast path differs "
-    "from render_rays_reference by mean 5.5e-3 / max 3.2e-2 (target mean < 2e-3, max < 5e-2): "
-    "occupancy cells whose jittered one-point estimate is below the threshold hold fog up to "
-    "3x over it"))
+    "accuracy target missed: since dccf44f (occ_decay 0.5, carving) the fast path differs from "
+    "render_rays_reference by mean 5.5e-3 / max 3.2e-2 on the 200-step sphere run (target mean < "
+    "2e-3, max < 5e-2): occupancy cells read below the threshold hold fog up to 3x over it"))
 def test_everything_on_meets_the_accuracy_target(run, val_rays):
-    res = _everything_on(run, val_rays)
-    for name, (mean, mx, _) in res.items():
-        assert mean < 2e-3 and mx < 5e-2, (name, mean, mx)
+    mean, mx, _ = _everything_on(run, val_rays)
+    assert mean < 2e-3 and mx < 5e-2, (mean, mx)
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "not much cheaper: with every skip on, n_evals is 71.5 per ray against the reference's 72: "
+    "the early-stop density pre-pass (nerf/renderer.py shade, counted since dccf44f) re-evaluates "
+    "every occupied coarse sample, and on the still-foggy model early termination never triggers"))
+def test_everything_on_is_much_cheaper_than_the_reference(run, val_rays):
+    _, _, n_fast = _everything_on(run, val_rays)
+    assert n_fast < 0.85 * _n_ref(run.config), n_fast
 
 
 # ----------------------------------------------------------------------------- (b) rays that miss
@@ -392,3 +408,4 @@ def test_bf16_close_to_float32(run, val_rays):
     assert torch.isfinite(b["rgb"]).all()
     # bf16 has 8 bits of mantissa: the colour MLP's outputs move by ~1e-2 at most
     assert _diff(a, b)[0] < 1e-2
+

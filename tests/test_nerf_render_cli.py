@@ -1,0 +1,90 @@
+"""``nerf render``: colour and depth PNGs per view and a GIF, for a dataset split and a spiral;
+a non-empty ``--out`` is refused with one ``error:`` line and exit status 2.
+
+Runs the real entry point (``nerf.cli.main``) in-process on the trained sphere run shared with
+``test_nerf_train.py``.
+"""
+
+from __future__ import annotations
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+import torch
+from test_nerf_train import trained_run
+
+from datagen.dataset import load_dataset
+from nerf.checkpoint import load_run
+from nerf.cli import main
+from nerf.train import composite_on, psnr_from_mse
+
+
+@pytest.fixture(scope="session")
+def run_dir(tmp_path_factory):
+    return trained_run(tmp_path_factory.getbasetemp())
+
+
+def _render(capsys, *args) -> tuple[int, str, str]:
+    rc = main(["render", *map(str, args)])
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err
+
+
+def test_render_test_split(run_dir, tmp_path, capsys):
+    out = tmp_path / "render"
+    rc, stdout, err = _render(capsys, "--run", run_dir, "--path", "test", "--out", out, "--device", "cpu")
+    assert rc == 0, err
+    fr = load_dataset(load_run(run_dir).data_dir, splits=("test",), load_depth=False).splits["test"]
+    assert fr.n == 2
+    names = sorted(p.name for p in out.iterdir())
+    expected = [f"{i:03d}{s}.png" for i in range(fr.n) for s in ("", "_depth")] + ["video.gif"]
+    assert names == sorted(expected)
+    for i in range(fr.n):
+        rgb = iio.imread(out / f"{i:03d}.png")
+        depth = iio.imread(out / f"{i:03d}_depth.png")
+        assert rgb.shape == (fr.height, fr.width, 3) and rgb.dtype == np.uint8
+        assert depth.shape == (fr.height, fr.width, 3) and depth.dtype == np.uint8
+        # the colour image is a render of this test view (measured ~29 dB)
+        gt = composite_on(torch.from_numpy(fr.images[i]), torch.ones(3)).numpy()
+        psnr = psnr_from_mse(float(((rgb / 255.0 - gt) ** 2).mean()))
+        assert psnr > 22.0, (i, psnr)
+        # the depth map: white where the view sees only background, coloured on the sphere
+        alpha = fr.images[i][..., 3]
+        assert (depth[alpha == 0] == 255).all()
+        centre = depth[fr.height // 2 - 2 : fr.height // 2 + 2, fr.width // 2 - 2 : fr.width // 2 + 2]
+        assert (centre != 255).any(axis=-1).all()
+    gif = iio.imread(out / "video.gif", index=None)
+    assert gif.shape[0] == fr.n and gif.shape[1:3] == (fr.height, 2 * fr.width)
+    assert "rendered 2 views" in stdout
+
+
+def test_render_spiral(run_dir, tmp_path, capsys):
+    out = tmp_path / "spiral"
+    rc, stdout, err = _render(capsys, "--run", run_dir, "--path", "spiral", "--frames", "4", "--out", out,
+                              "--size", "24", "--device", "cpu")
+    assert rc == 0, err
+    names = sorted(p.name for p in out.iterdir())
+    assert names == sorted([f"{i:03d}{s}.png" for i in range(4) for s in ("", "_depth")] + ["video.gif"])
+    for i in range(4):
+        rgb = iio.imread(out / f"{i:03d}.png")
+        assert rgb.shape == (24, 24, 3)
+        # the orbit looks at the sphere: its centre is not background
+        assert (rgb[10:14, 10:14] < 250).any(axis=-1).all(), i
+        # and the corners see past it
+        assert (rgb[0, 0] > 200).all(), i
+    gif = iio.imread(out / "video.gif", index=None)
+    assert gif.shape[:3] == (4, 24, 48)
+
+
+def test_render_refuses_a_non_empty_out(run_dir, tmp_path, capsys):
+    out = tmp_path / "busy"
+    out.mkdir()
+    keep = out / "notes.txt"
+    keep.write_text("mine")
+    rc, stdout, err = _render(capsys, "--run", run_dir, "--path", "test", "--out", out, "--device", "cpu")
+    assert rc == 2
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), err
+    assert str(out) in lines[0] and "not empty" in lines[0]
+    assert "Traceback" not in err
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"] and keep.read_text() == "mine"
