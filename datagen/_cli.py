@@ -93,19 +93,31 @@ def config_from_dict(cls, values: dict, source: str, base=None):
         if k not in names:
             raise UserError(f"{source}: unknown config key {key!r}")
         t = _field_type(cls, names[k])
+        name = getattr(t, "__name__", str(t))
         try:
             if t is bool and not isinstance(val, bool):
                 val = _parse_bool(str(val))
-            elif typing.get_origin(t) is tuple and isinstance(val, (list, tuple)):
+            elif typing.get_origin(t) is tuple:
+                elem = typing.get_args(t)[0]
+                if not isinstance(val, (list, tuple)):
+                    raise TypeError
+                if not all(isinstance(v, elem) and not isinstance(v, bool) for v in val):
+                    raise TypeError
+                name = f"a list of {elem.__name__}"
                 val = tuple(val)
-            elif t is float and isinstance(val, int) and not isinstance(val, bool):
+            elif t is float and isinstance(val, (int, float)) and not isinstance(val, bool):
                 val = float(val)
             elif t is Path and isinstance(val, str):
                 val = Path(val)
-            elif t in (int, float, str) and not isinstance(val, t):
+            elif t in (int, float, str) and (not isinstance(val, t) or isinstance(val, bool)):
                 raise TypeError
         except (TypeError, argparse.ArgumentTypeError):
-            raise UserError(f"{source}: {key}: expected {getattr(t, '__name__', t)}, got {val!r}")
+            if typing.get_origin(t) is tuple:
+                name = f"a list of {typing.get_args(t)[0].__name__}"
+            raise UserError(f"{source}: {key}: expected {name}, got {val!r}")
+        choices = names[k].metadata.get("choices")
+        if choices is not None and val not in choices:
+            raise UserError(f"{source}: {key}: {val!r} is not one of {', '.join(map(str, choices))}")
         kwargs[k] = val
     return cls(**kwargs)
 

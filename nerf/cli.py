@@ -25,7 +25,6 @@ def _train(argv: list[str]) -> int:
     p = _Parser(
         prog="nerf train",
         description="Train a coarse/fine NeRF on a posed dataset. Precedence: defaults <- --preset <- --config <- flags.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("--config", type=Path, default=None, help="JSON file of config fields")
     p.add_argument("--resume", action="store_true", help="continue from the newest good checkpoint in --out")

@@ -74,7 +74,9 @@ class OccupancyGrid(nn.Module):
         # as nerfacc: the threshold is min(threshold, mean), so a field that is still empty
         # everywhere (early in training) never switches every cell off
         thre = torch.clamp(tau.mean(), max=self.threshold)
-        self.binary.copy_((tau > thre) & self.hull)
+        binary = (tau > thre) & self.hull
+        if bool(binary.any()):  # a field that is exactly 0 everywhere keeps the previous grid
+            self.binary.copy_(binary)
         self.n_updates += 1
 
     def cell_centres(self) -> Tensor:

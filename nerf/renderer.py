@@ -6,8 +6,10 @@ evaluates (the evaluated samples are packed into one flat batch, the rest have d
 * rays that miss the scene box (``rays.ray_aabb``) get no evaluations and render the background;
 * samples in cells the occupancy grid marks empty are not evaluated;
 * early ray termination: samples behind the point where the transmittance falls below
-  ``cfg.early_stop`` are not evaluated (coarse pass: from a density-only pass without gradients,
-  used for fields whose density is cheap; fine pass: from the coarse pass's transmittance).
+  ``cfg.early_stop`` are not evaluated with gradients. Fields whose density is a cheap lookup (the
+  grid field) get a density-only pre-pass without gradients in both passes, so termination is
+  exact; for the MLP the fine pass uses the coarse pass's transmittance (an approximation) and
+  the coarse pass evaluates everything.
 
 ``render_rays_reference`` is the slow, obvious twin with no skipping; tests check that both give
 the same colours.
@@ -89,7 +91,8 @@ def render_rays(
     -------
     dict with ``rgb (n_rays, 3)``, ``rgb_coarse (n_rays, 3)``, ``opacity (n_rays,)``,
     ``depth (n_rays,)`` (expected z-depth where ``dirs`` come from ``nerf.rays``) and
-    ``n_evals (n_rays,)``: network evaluations of each ray (coarse + fine).
+    ``n_evals (n_rays,)``: field evaluations of each ray (coarse + fine, density-only pre-passes
+    included) and ``n_prepass (n_rays,)``: how many of those were pre-pass (no gradient).
     """
     n_rays = origins.shape[0]
     t_near, t_far, hit = ray_aabb(origins, dirs, model.aabb, model.near, model.far)
@@ -111,17 +114,22 @@ def render_rays(
     mask = hit[:, None].expand_as(t).clone()
     if occ is not None:
         mask &= occ.occupied(pts.reshape(-1, 3)).view_as(mask)
-    if cfg.early_stop > 0:
+    fine_split = callable(getattr(type(model.fine), "color", None))
+    if cfg.early_stop > 0 and not fine_split:
+        # fields whose density costs a full forward (the MLP): estimate the fine transmittance by
+        # the coarse pass's at the start of the coarse bin holding each sample (an approximation)
         with torch.no_grad():
-            # transmittance of the coarse pass at the start of the coarse bin holding each sample
             trans_edges = torch.cat([w_c.new_ones(n_rays, 1), 1.0 - torch.cumsum(w_c.detach(), -1)], -1)
             bin_idx = torch.searchsorted(edges_c.contiguous(), t.contiguous(), right=True) - 1
             bin_idx = bin_idx.clamp(0, cfg.n_coarse)
             mask &= torch.gather(trans_edges, 1, bin_idx) > cfg.early_stop
-    _, out, n_f = shade(model.fine, pts, viewdirs, mask, edges, t, background, cfg, 0.0)
+    # fields with a cheap density (the grid): exact early termination from a fine density pre-pass
+    _, out, n_f = shade(model.fine, pts, viewdirs, mask, edges, t, background, cfg,
+                        cfg.early_stop if fine_split else 0.0)
     out["rgb_coarse"] = out_c["rgb"]
     out["opacity_coarse"] = out_c["opacity"]
     out["n_evals"] = n_c + n_f
+    out["n_prepass"] = out_c["n_prepass"] + out["n_prepass"]
     return out
 
 
@@ -166,7 +174,9 @@ def shade(field, pts, viewdirs, mask, edges, t_mid, background, cfg: TrainConfig
         sigma, rgb = eval_field_masked(field, pts, viewdirs, mask, cfg)
         w, _, _ = render_weights(sigma, deltas)
     # evaluations: the density-only pre-pass (if any) plus the main pass
-    return w, composite(w, rgb, t_mid, background), n_pre + mask.sum(-1)
+    out = composite(w, rgb, t_mid, background)
+    out["n_prepass"] = n_pre
+    return w, out, n_pre + mask.sum(-1)
 
 
 def render_rays_reference(model, origins, dirs, cfg, background):

@@ -168,14 +168,10 @@ def test_config_from_dict_rejects_unknown_keys():
         ("data", ["a"]),
         ("view_dependent", "maybe"),
         ("view_dependent", 2),
-        pytest.param("iters", True, marks=pytest.mark.xfail(
-            strict=True, reason="bug: datagen/_cli.py:105 accepts a bool for an int field (bool is an int)")),
-        pytest.param("skips", 5, marks=pytest.mark.xfail(
-            strict=True, reason="bug: datagen/_cli.py:99 tuple fields accept any non-list value unchecked")),
-        pytest.param("skips", "5", marks=pytest.mark.xfail(
-            strict=True, reason="bug: datagen/_cli.py:99 tuple fields accept any non-list value unchecked")),
-        pytest.param("skips", ["a"], marks=pytest.mark.xfail(
-            strict=True, reason="bug: datagen/_cli.py:100 tuple elements are not type-checked")),
+        pytest.param("iters", True),
+        pytest.param("skips", 5),
+        pytest.param("skips", "5"),
+        pytest.param("skips", ["a"]),
     ],
 )
 def test_config_from_dict_rejects_wrong_types(key, value):
@@ -185,7 +181,6 @@ def test_config_from_dict_rejects_wrong_types(key, value):
     assert "cfg.json" in msg and key in msg
 
 
-@pytest.mark.xfail(strict=True, reason="bug: datagen/_cli.py:87 config_from_dict ignores a field's choices")
 def test_config_from_dict_rejects_values_outside_the_choices():
     with pytest.raises(UserError, match="field"):
         config_from_dict({"field": "hashgrid"}, "cfg.json")

@@ -134,8 +134,8 @@ def test_run_directory_files(run_dir):
             continue
         assert {"step", "time", "loss", "psnr", "samples_per_ray"} <= set(m), m
         assert m["time"] >= 0 and math.isfinite(m["psnr"])
-        # coarse density pre-pass (early termination) + coarse pass + merged fine pass
-        assert 0 < m["samples_per_ray"] <= 2 * TINY["n_coarse"] + (TINY["n_coarse"] + TINY["n_fine"])
+        # density pre-pass (early termination) + main pass, coarse and merged fine
+        assert 0 < m["samples_per_ray"] <= 2 * TINY["n_coarse"] + 2 * (TINY["n_coarse"] + TINY["n_fine"])
     times = [m["time"] for m in _metrics(run_dir) if "loss" in m]
     assert times == sorted(times)
 
@@ -220,8 +220,6 @@ def test_train_help_lists_every_field_with_its_default():
         assert " ".join(help_words) in text, f"{flag}: {text!r}"
 
 
-@pytest.mark.xfail(strict=True, reason="bug: nerf/cli.py:28 ArgumentDefaultsHelpFormatter appends a second, "
-                   "wrong '(default: None)' to every config flag (add_config_args already shows the default)")
 def test_train_help_shows_no_wrong_default():
     seg = _help_segments(_train_help())
     bad = [flag for flag, text in seg.items() if flag not in ("--config",) and "(default: None)" in text]

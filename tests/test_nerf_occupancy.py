@@ -1,0 +1,110 @@
+"""The occupancy grid: cell lookup against a naive twin, updates, and space carving."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from nerf.occupancy import OccupancyGrid
+
+AABB = torch.tensor([[-1.0, -2.0, -0.5], [1.0, 2.0, 0.5]])
+
+
+def test_occupied_matches_naive_lookup():
+    g = OccupancyGrid(AABB, resolution=8)
+    gen = torch.Generator().manual_seed(0)
+    g.binary.copy_(torch.rand(8, 8, 8, generator=gen) > 0.5)
+    pts = torch.rand(2000, 3, generator=gen) * 3.0 - 1.5  # some outside the box
+    got = g.occupied(pts)
+    lo, hi = AABB[0].numpy(), AABB[1].numpy()
+    b = g.binary.numpy()
+    for p, o in zip(pts.numpy(), got.numpy()):
+        inside = bool(np.all(p >= lo) and np.all(p <= hi))
+        if not inside:
+            assert not o
+            continue
+        idx = np.minimum(((p - lo) / (hi - lo) * 8).astype(int), 7)
+        assert o == b[idx[0], idx[1], idx[2]]
+
+
+def test_update_marks_dense_cells_and_forgets_with_decay():
+    g = OccupancyGrid(AABB, resolution=16, threshold=0.01, decay=0.5)
+    ball = lambda x: torch.where(x.norm(dim=-1) < 0.4, 50.0, 0.0)  # noqa: E731
+    g.update(ball, generator=torch.Generator().manual_seed(0))
+    centres = g.cell_centres().reshape(-1, 3)
+    inside = centres.norm(dim=-1) < 0.3
+    far = centres.norm(dim=-1) > 0.6
+    occ = g.binary.reshape(-1)
+    assert occ[inside].all() and not occ[far].any()
+    # the ball disappears: cells keep decay * old for one update, then fall below the threshold
+    for _ in range(12):
+        g.update(lambda x: torch.where(x.norm(dim=-1) < 0.4, 1e-6, 0.0), generator=torch.Generator().manual_seed(1))
+    assert float(g.density.max()) < 50.0 * 0.5**11
+
+
+def test_update_never_switches_everything_off():
+    g = OccupancyGrid(AABB, resolution=8)
+    g.update(lambda x: torch.zeros(x.shape[0]))
+    assert g.binary.all()  # an all-zero field keeps the previous (all occupied) grid
+    g.update(lambda x: torch.full((x.shape[0],), 1e-6))  # tiny but uniform: threshold = mean
+    assert g.binary.any()
+
+
+def _camera_ring(n=12, dist=4.0, size=48, f=60.0):
+    c2w = []
+    for i in range(n):
+        az = 2 * math.pi * i / n
+        el = 0.4 * math.sin(3 * az)
+        eye = dist * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+        fwd = -eye / np.linalg.norm(eye)
+        right = np.cross(fwd, [0, 0, 1.0])
+        right /= np.linalg.norm(right)
+        up = np.cross(right, fwd)
+        m = np.eye(4)
+        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, up, -fwd, eye
+        c2w.append(m)
+    c2w = torch.tensor(np.stack(c2w), dtype=torch.float32)
+    K = torch.tensor([[f, f, size / 2, size / 2]] * n)
+    return c2w, K, size
+
+
+def _sphere_alpha(c2w, K, size, radius):
+    from nerf.rays import camera_rays, pixel_centres
+
+    u, v = pixel_centres(size, size)
+    alphas = []
+    for i in range(c2w.shape[0]):
+        o, d = camera_rays(c2w[i][None], *K[i].tolist(), u, v)
+        # ray-sphere discriminant: hit where the closest approach is within the radius
+        t = -(o * d).sum(-1) / (d * d).sum(-1)
+        closest = (o + t[:, None] * d).norm(dim=-1)
+        alphas.append((closest < radius).float().view(size, size))
+    return torch.stack(alphas)
+
+
+def test_carving_keeps_every_cell_of_the_object_and_removes_empty_space():
+    c2w, K, size = _camera_ring()
+    radius = 0.7
+    alpha = _sphere_alpha(c2w, K, size, radius)
+    g = OccupancyGrid(torch.tensor([[-1.5] * 3, [1.5] * 3]), resolution=32)
+    kept = g.carve(c2w, K, alpha, near=2.5)
+    centres = g.cell_centres().reshape(-1, 3)
+    hull = g.hull.reshape(-1)
+    half_diag = float(g.cell_size.norm()) / 2
+    touching = centres.norm(dim=-1) < radius + half_diag  # cells that can hold surface
+    assert hull[touching].all(), "a cell that holds surface was carved"
+    assert not g.binary.reshape(-1)[~hull].any()
+    assert kept < 0.4
+    assert hull[centres.norm(dim=-1) > 1.4].float().mean() < 0.1
+    # update() never brings back a carved cell
+    g.update(lambda x: torch.full((x.shape[0],), 100.0))
+    assert not g.binary.reshape(-1)[~hull].any()
+
+
+def test_carving_with_opaque_views_carves_nothing():
+    c2w, K, size = _camera_ring(n=4)
+    g = OccupancyGrid(torch.tensor([[-1.5] * 3, [1.5] * 3]), resolution=16)
+    assert g.carve(c2w, K, torch.ones(4, size, size), near=2.5) == pytest.approx(1.0)
