@@ -227,7 +227,8 @@ def train(
     budget = cfg.minutes * 60.0 if cfg.minutes > 0 else float("inf")
     from tqdm import tqdm
 
-    bar = tqdm(total=cfg.iters, initial=start_step, disable=not progress, file=sys.stderr, dynamic_ncols=True, unit="step")
+    bar = tqdm(total=cfg.iters, initial=start_step, disable=not progress, file=sys.stderr,
+               dynamic_ncols=True, unit="step", mininterval=0.5)
     step, last_psnr, val_psnr = start_step, float("nan"), None
     model.train()
     with open(metrics_path, "a") as mfh:
