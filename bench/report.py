@@ -144,14 +144,14 @@ def markdown(summary: dict, args, cmd: str, elapsed: float) -> str:
     rows = []
     for r in summary["rows"]:
         cfg = r["config"] + (" (= +color-skip)" if r["config"] == "default" else "")
-        fin = _f(r["final_psnr"]) + ("" if r["final_full_images"] else f"*")
+        fin = _f(r["final_psnr"]) + ("" if r["final_full_images"] else "*")
         rows.append([r["scene"], cfg] + [_f(r["psnr_at"][str(t)]) for t in times] + [fin]
                     + [_tt(r["time_to"][str(th)]) for th in THRESHOLDS]
                     + [_f(r["test_evals_per_ray"], "{:.1f}"), _f(r["train_evals_per_ray"], "{:.1f}"),
                        _f(r["samples_per_s"] / 1e6 if r["samples_per_s"] else None, "{:.3f}"),
                        _f(r["steps_per_s"], "{:.2f}"), str(r["steps"]), _f(r["peak_rss_mb"], "{:.0f}"),
                        _f(r["train_rss_delta_mb"], "{:.0f}")])
-    md = [f"# Benchmark: run time against error\n",
+    md = ["# Benchmark: run time against error\n",
           f"- date: {datetime.datetime.now().strftime('%Y-%m-%d %H:%M')}",
           f"- CPU: {_cpu_model()} ({os.cpu_count()} cores visible; flags {', '.join(_cpu_flags()) or '-'}); "
           f"torch {torch.__version__}, {args.threads} threads",
@@ -207,13 +207,14 @@ def markdown(summary: dict, args, cmd: str, elapsed: float) -> str:
                         _f(100 * r["probe"]["ratio"], "{:.0f} %")] for r in pr]), ""]
     mr = [(r["scene"], k, v) for r in summary["rows"] if r["mesh"] for k, v in r["mesh"].items()]
     if mr:
-        md += ["## Mesh extraction (default config, fine field, occupancy-masked query as `eval mesh`)\n",
+        md += ["## Mesh extraction (default config, fine field, occupancy-masked query and calibrated iso-level as `eval mesh`)\n",
                _table(["scene", "res", "density query s", "marching cubes s", "total s", "faces", "F-score (1 %)",
                        "Chamfer-L1"],
                       [[s, k, _f(v.get("query_s"), "{:.1f}"), _f(v.get("marching_cubes_s"), "{:.1f}"),
                         _f(v.get("total_s"), "{:.1f}"),
-                        str(v.get("faces", v.get("error", "-"))) + (" (mid-range level: no surface at the "
-                                                                     "default level)" if v.get("level_note") else ""),
+                        str(v.get("faces", v.get("error", "-"))) + (
+                            "" if v.get("level_note") in (None, "calibrated")
+                            else " (mid-range level: no surface at the default level)"),
                         _f(v.get("fscore"), "{:.3f}"), _f(v.get("chamfer_l1"), "{:.4f}")] for s, k, v in mr]), ""]
     if summary["failed"]:
         md += ["## Failed jobs\n"] + [f"- {f['kind']} {f['scene']} {f['config']}: {f['error']}"

@@ -16,12 +16,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime
 import hashlib
 import json
 import math
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -425,7 +423,6 @@ def _final_eval(job, test, es, series, render) -> dict:
 
 
 def _job_kornia(job, ds, es, res) -> dict:
-    import numpy as np
     import torch
 
     import kornia_baseline as kb
@@ -510,16 +507,18 @@ def job_dense(job: dict) -> dict:
 def mesh_metrics(model, ds, resolutions: list[int]) -> dict:
     """extract_mesh at each resolution, split into density query and marching cubes; F-score vs GT."""
     from eval.geometry import compare_meshes, load_mesh
-    from eval.mesh import default_level, density_grid, marching_cubes_grid
+    from eval.mesh import calibrated_level, default_level, density_grid, marching_cubes_grid
 
     gt = load_mesh(ds.mesh_path) if ds.mesh_path else None
     out = {}
+    # the level eval mesh uses by default: calibrated on the training views
+    calibrated = calibrated_level(model, model.fine, ds.splits["train"]) if "train" in ds.splits else None
     for res in resolutions:
         t0 = time.perf_counter()
         # exactly eval.mesh.extract_mesh, timed in its two halves
         grid, axes = density_grid(model.fine.density, model.aabb, res, 2**18, model.occupancy, False, "cpu")
         t1 = time.perf_counter()
-        level, note = default_level(model.aabb.numpy(), res), None
+        level, note = (calibrated, "calibrated") if calibrated is not None else (default_level(model.aabb.numpy(), res), None)
         lo, hi = float(grid.min()), float(grid.max())
         if not lo < level < hi:
             # too little trained to reach the default level: time marching cubes at mid-range
