@@ -320,6 +320,31 @@ def bare_field_rate(model, cfg, n_points: int, reps: int = 3, seed: int = 1234) 
     return ts[len(ts) // 2]
 
 
+def _due_points(state: dict, points: list, budget: float, wall: float):
+    """The time points that ``wall`` has reached and that are to be evaluated.
+
+    Advances ``state["i"]``; extra (non-reported) points are skipped once ``state["extra"]`` is
+    False (an evaluation took longer than ``--max-extra-eval-s``).
+    """
+    while state["i"] < len(points) and wall >= points[state["i"]]:
+        tp = points[state["i"]]
+        state["i"] += 1
+        if tp in REPORT_TIMES or tp == budget or state["extra"]:
+            yield tp
+
+
+def _eval_point(render, es, job: dict, state: dict, tp: float, wall: float, step: int) -> dict:
+    """Evaluate ``render(es) -> (rgb, evals)`` at one time point; the record of the series."""
+    t0 = time.perf_counter()
+    rgb, nev = render(es)
+    p_view, p_pool = es.psnr(rgb)
+    dt = time.perf_counter() - t0
+    if dt > job["max_extra_eval_s"]:
+        state["extra"] = False
+    return {"t": tp, "wall": wall, "step": step, "psnr": p_view, "psnr_pooled": p_pool,
+            "evals_per_ray": float(nev.mean()), "eval_s": dt}
+
+
 def job_train(job: dict) -> dict:
     """Train one configuration for ``budget`` seconds; evaluate at the time points (clock stopped)."""
     import numpy as np
@@ -355,20 +380,11 @@ def job_train(job: dict) -> dict:
     def callback(step, wall, model):
         step_walls.append(wall - state["last_wall"])
         state["last_wall"] = wall
-        while state["i"] < len(points) and wall >= points[state["i"]]:
-            tp = points[state["i"]]
-            state["i"] += 1
-            if tp not in REPORT_TIMES and tp != budget and not state["extra"]:
-                continue
+        for tp in _due_points(state, points, budget, wall):
             rss.paused = True
-            t0 = time.perf_counter()
-            rgb, nev = render_ours(model, cfg, es, job["chunk"])
-            p_view, p_pool = es.psnr(rgb)
-            dt = time.perf_counter() - t0
-            if dt > job["max_extra_eval_s"]:
-                state["extra"] = False
-            rec = {"t": tp, "wall": wall, "step": step, "psnr": p_view, "psnr_pooled": p_pool,
-                   "evals_per_ray": float(nev.mean()), "eval_s": dt}
+            rec = _eval_point(lambda e: render_ours(model, cfg, e, job["chunk"]), es, job, state, tp, wall, step)
+            dt = rec["eval_s"]
+            p_view = rec["psnr"]
             if name in GRID_CONFIGS and job.get("probe", True):
                 # throughput probe, side by side with the steps just taken
                 spr = recent_samples()
@@ -446,22 +462,12 @@ def _job_kornia(job, ds, es, res) -> dict:
         return rgb.view(len(e.views), -1, 3), torch.full(e.u.shape, float(kr.num_ray_points))
 
     def callback(step, wall, loss):
-        while state["i"] < len(points) and wall >= points[state["i"]]:
-            tp = points[state["i"]]
-            state["i"] += 1
-            if tp not in REPORT_TIMES and tp != budget and not state["extra"]:
-                continue
+        for tp in _due_points(state, points, budget, wall):
             rss.paused = True
-            t0 = time.perf_counter()
-            rgb, nev = render(es)
-            p_view, p_pool = es.psnr(rgb)
-            dt = time.perf_counter() - t0
-            if dt > job["max_extra_eval_s"]:
-                state["extra"] = False
-            series.append({"t": tp, "wall": wall, "step": step, "psnr": p_view, "psnr_pooled": p_pool,
-                           "evals_per_ray": float(nev.mean()), "eval_s": dt})
-            print(f"[{job['scene']}/kornia] t={tp:g}s wall={wall:.1f} step={step} psnr={p_view:.2f} "
-                  f"(eval {dt:.1f}s)", file=sys.stderr, flush=True)
+            rec = _eval_point(render, es, job, state, tp, wall, step)
+            series.append(rec)
+            print(f"[{job['scene']}/kornia] t={tp:g}s wall={wall:.1f} step={step} psnr={rec['psnr']:.2f} "
+                  f"(eval {rec['eval_s']:.1f}s)", file=sys.stderr, flush=True)
             rss.paused = False
 
     with RssSampler() as rss:

@@ -35,6 +35,11 @@ def _autocast(cfg: TrainConfig, device: torch.device):
     return torch.autocast(device_type=device.type, dtype=torch.bfloat16)
 
 
+def has_split_color(field) -> bool:
+    """The field has separate ``density`` and ``color`` methods (its colour shares no work)."""
+    return callable(getattr(type(field), "color", None))
+
+
 def eval_field_masked(field, pts: Tensor, viewdirs: Tensor, mask: Tensor, cfg: TrainConfig):
     """Evaluate ``field`` at the masked samples only.
 
@@ -114,7 +119,7 @@ def render_rays(
     mask = hit[:, None].expand_as(t).clone()
     if occ is not None:
         mask &= occ.occupied(pts.reshape(-1, 3)).view_as(mask)
-    fine_split = callable(getattr(type(model.fine), "color", None))
+    fine_split = has_split_color(model.fine)
     if cfg.early_stop > 0 and not fine_split:
         # fields whose density costs a full forward (the MLP): estimate the fine transmittance by
         # the coarse pass's at the start of the coarse bin holding each sample (an approximation)
@@ -147,7 +152,7 @@ def shade(field, pts, viewdirs, mask, edges, t_mid, background, cfg: TrainConfig
     counting the pre-pass.
     """
     deltas = edges[:, 1:] - edges[:, :-1]
-    split = callable(getattr(type(field), "color", None))
+    split = has_split_color(field)
     n_pre = torch.zeros_like(mask[:, 0], dtype=torch.long)
     if split and early_stop > 0 and bool(mask.any()):
         n_pre = mask.sum(-1)
