@@ -62,7 +62,7 @@ def _light_pose(direction) -> np.ndarray:
     return look_at_c2w(-d[None] * 10.0, (0.0, 0.0, 0.0))[0]
 
 
-def _primitive(mesh, for_normals: bool):
+def _primitive(mesh, for_normals: bool, smooth: bool = True):
     """A pyrender Primitive with a material that shows the mesh's texture or colours as intended.
 
     Textured meshes use their texture; vertex-coloured meshes their (linearised) vertex colours;
@@ -71,7 +71,9 @@ def _primitive(mesh, for_normals: bool):
     """
     import pyrender
 
-    m = mesh.smooth_shaded  # split vertices at sharp edges so vertex normals are right
+    # split vertices at sharp edges so vertex normals are right (slow for millions of faces:
+    # ``smooth=False`` keeps the mesh's own vertex normals)
+    m = mesh.smooth_shaded if smooth else mesh
     positions = np.asarray(m.vertices, np.float32)
     normals = np.asarray(m.vertex_normals, np.float32)
     indices = np.asarray(m.faces, np.uint32)
@@ -127,10 +129,12 @@ def _primitive(mesh, for_normals: bool):
     return pyrender.Primitive(**kw, material=material)
 
 
-def build_scene(meshes: list, lights: str, ambient: float, for_normals: bool = False):
+def build_scene(meshes: list, lights: str, ambient: float, for_normals: bool = False,
+                smooth: bool = True):
     """A pyrender Scene of world-frame ``meshes`` with world-fixed lights (see ``LIGHTS``).
 
     ``flat`` lighting is ambient 1 with no directional light, i.e. the unlit colours.
+    ``smooth=False`` uses each mesh's vertex normals as they are (no split at sharp edges).
     """
     import pyrender
 
@@ -139,7 +143,7 @@ def build_scene(meshes: list, lights: str, ambient: float, for_normals: bool = F
     amb = 0.0 if for_normals else (1.0 if lights == "flat" else ambient)
     scene = pyrender.Scene(ambient_light=[amb] * 3, bg_color=[0.0, 0.0, 0.0, 0.0])
     for m in meshes:
-        scene.add(pyrender.Mesh(primitives=[_primitive(m, for_normals)]))
+        scene.add(pyrender.Mesh(primitives=[_primitive(m, for_normals, smooth)]))
     if not for_normals:
         for direction, intensity in _LIGHT_SETS[lights]:
             scene.add(
@@ -190,6 +194,20 @@ def box_filter(a: np.ndarray, s: int) -> np.ndarray:
     return a.reshape(h, s, w, s, *a.shape[2:]).sum(axis=(1, 3), dtype=np.float32)
 
 
+def centre_sample(depth: np.ndarray, s: int) -> np.ndarray:
+    """The depth of the ray through each pixel's centre: ``(h*s, w*s) -> (h, w)``, 0 for no hit.
+
+    Depth is not box filtered: the mean depth of a pixel that straddles two surfaces lies on
+    neither. For odd ``s`` the centre subsample is the pixel-centre ray; for even ``s`` the mean
+    of the 2 x 2 subsamples around the centre (exact on planes), 0 unless all four hit.
+    """
+    if s % 2:
+        return depth[s // 2 :: s, s // 2 :: s]
+    c = [depth[s // 2 - 1 + i :: s, s // 2 - 1 + j :: s] for i in (0, 1) for j in (0, 1)]
+    hit = np.all([x > 0 for x in c], axis=0)
+    return np.where(hit, sum(c) / 4.0, 0.0)
+
+
 class MeshRenderer:
     """Renders world-frame meshes from any camera with one reused OffscreenRenderer.
 
@@ -212,6 +230,9 @@ class MeshRenderer:
         Ambient light intensity (not used by ``flat``).
     background : str
         One of ``BACKGROUNDS``: the RGB stored where alpha is 0.
+    smooth : bool
+        Split vertices at sharp edges for the normals (False: the meshes' own vertex normals;
+        much faster for meshes of millions of faces).
     """
 
     def __init__(
@@ -225,6 +246,7 @@ class MeshRenderer:
         lights: str = "default",
         ambient: float = 0.35,
         background: str = "white",
+        smooth: bool = True,
     ):
         unknown = set(outputs) - set(OUTPUTS)
         if unknown:
@@ -243,9 +265,9 @@ class MeshRenderer:
         _install_program_cache(self._gl)
         try:
             pyrender = _gl.import_pyrender()
-            self._scene = build_scene(meshes, lights, ambient)
+            self._scene = build_scene(meshes, lights, ambient, smooth=smooth)
             self._normal_scene = (
-                build_scene(meshes, lights, 0.0, True) if "normal" in outputs else None
+                build_scene(meshes, lights, 0.0, True, smooth) if "normal" in outputs else None
             )
             self._camera = pyrender.IntrinsicsCamera(
                 k.fx * s, k.fy * s, k.cx * s, k.cy * s, znear=znear, zfar=zfar
@@ -279,8 +301,9 @@ class MeshRenderer:
         Returns
         -------
         views : dict
-            ``rgba`` (h, w, 4) float32 straight alpha (always); ``depth`` (h, w) float32 z-depth,
-            0 where empty (when asked for); ``normal`` (h, w, 3) float32 world-frame unit
+            ``rgba`` (h, w, 4) float32 straight alpha (always); ``depth`` (h, w) float32 z-depth
+            of the ray through the pixel's centre (:func:`centre_sample`), 0 where it hits
+            nothing (when asked for); ``normal`` (h, w, 3) float32 world-frame unit
             normals, 0 where empty (when asked for).
         """
         import pyrender
@@ -300,8 +323,7 @@ class MeshRenderer:
         rgb = np.where(covered[..., None], rgb, self.background)
         out = {"rgba": np.concatenate([rgb, alpha[..., None]], -1).astype(np.float32)}
         if "depth" in self.outputs:
-            d = box_filter(np.where(hit, depth, 0.0), s) / denom
-            out["depth"] = np.where(covered, d, 0.0).astype(np.float32)
+            out["depth"] = centre_sample(depth, s).astype(np.float32)
         if "normal" in self.outputs:
             self._normal_scene.set_pose(self._ncam_node, c2w)
             ncol, ndepth = self._gl.render(self._normal_scene, flags=pyrender.RenderFlags.FLAT)

@@ -211,35 +211,83 @@ def depth_points(frames, stride: int = 4) -> np.ndarray:
     return np.concatenate(out, 0) if out else np.zeros((0, 3))
 
 
-def plot_distances(points: np.ndarray, dist: np.ndarray, path: str | Path, vmax: float,
-                   max_points: int = 60_000, seed: int = 0) -> Path:
-    """Three orthographic views (XY, XZ, ZY) of ``points`` colored by ``dist`` (0..vmax), PNG."""
+#: camera directions of the geometry picture (azimuth, elevation in degrees; world z up)
+PICTURE_VIEWS = ((45.0, 30.0), (165.0, 15.0), (285.0, 50.0))
+
+
+def render_comparison(pred, gt, pred_dist: np.ndarray, path: str | Path, vmax: float,
+                      size: int = 320) -> Path:
+    """Picture of the predicted mesh coloured by its distance to the GT, beside the GT.
+
+    Both meshes are rendered with pyrender through OSMesa (as ``datagen``), shaded by the same
+    world-fixed lights, from the three ``PICTURE_VIEWS`` around the GT's bounding sphere. Top
+    row: the prediction, each vertex coloured by ``pred_dist`` on viridis from 0 to ``vmax``
+    (yellow = ``vmax`` or farther); bottom row: the GT in grey. A colour bar gives the scale.
+
+    Parameters
+    ----------
+    pred, gt : trimesh.Trimesh
+    pred_dist : (n_pred_vertices,) float
+        Distance of each predicted vertex to the GT surface.
+    path : output PNG
+    vmax : float
+        Distance shown at the top of the colour scale (e.g. 5 tau).
+    size : int
+        Side of each panel in pixels.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import trimesh
+    from matplotlib import colormaps
 
-    rng = np.random.default_rng(seed)
-    if len(points) > max_points:
-        sel = rng.choice(len(points), max_points, replace=False)
-        points, dist = points[sel], dist[sel]
-    order = np.argsort(dist)  # far points drawn last (on top)
-    points, dist = points[order], dist[order]
-    fig, axs = plt.subplots(1, 3, figsize=(15, 5.2), constrained_layout=True)
-    sc = None
-    for ax, (a, b, name) in zip(axs, ((0, 1, "XY"), (0, 2, "XZ"), (2, 1, "ZY"))):
-        sc = ax.scatter(points[:, a], points[:, b], c=dist, s=0.5, cmap="viridis", vmin=0,
-                        vmax=vmax, linewidths=0)
-        ax.set_aspect("equal")
-        ax.set_title(name)
-        ax.set_xlabel("xyz"[a])
-        ax.set_ylabel("xyz"[b])
-    fig.colorbar(sc, ax=axs, shrink=0.8, label="distance to GT")
+    from datagen.cameras import camera_radius, focal_from_fov, look_at_c2w
+    from datagen.render import Intrinsics, MeshRenderer
+
+    centre = 0.5 * (gt.bounds[0] + gt.bounds[1])
+    radius = 0.5 * float(np.linalg.norm(gt.bounds[1] - gt.bounds[0]))
+    fov = 40.0
+    dist = camera_radius(radius, fov, fill=0.95)
+    f = focal_from_fov(size, fov)
+    k = Intrinsics(width=size, height=size, fx=f, fy=f, cx=size / 2, cy=size / 2)
+    eyes = []
+    for az, el in PICTURE_VIEWS:
+        a, e = np.radians(az), np.radians(el)
+        eyes.append(centre + dist * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)]))
+    c2w = look_at_c2w(np.array(eyes), centre)
+    colored = trimesh.Trimesh(np.asarray(pred.vertices), np.asarray(pred.faces), process=False)
+    rgb = colormaps["viridis"](np.clip(np.asarray(pred_dist, np.float64) / vmax, 0, 1))
+    colored.visual.vertex_colors = np.round(rgb * 255).astype(np.uint8)
+    plain = trimesh.Trimesh(np.asarray(gt.vertices), np.asarray(gt.faces), process=False)
+    rows = []
+    for mesh in (colored, plain):
+        with MeshRenderer([mesh], k, znear=max(dist - 2 * radius, 1e-3), zfar=dist + 2 * radius,
+                          supersample=2, outputs=("rgb",), background="white",
+                          smooth=len(mesh.faces) < 200_000) as r:
+            rows.append(np.concatenate([r.render(c)["rgba"][..., :3] for c in c2w], 1))
+    fig, ax = plt.subplots(figsize=(3 * size / 100 + 1.2, 2 * size / 100 + 0.4), dpi=100,
+                           constrained_layout=True)
+    im = ax.imshow(np.clip(np.concatenate(rows, 0), 0, 1), extent=None)
+    ax.set_axis_off()
+    ax.set_title("top: prediction coloured by distance to the ground truth; bottom: ground truth",
+                 fontsize=9)
+    sm = plt.cm.ScalarMappable(cmap="viridis", norm=plt.Normalize(0, vmax))
+    fig.colorbar(sm, ax=ax, shrink=0.8, label="distance to GT (world units)")
+    del im
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
+    fig.savefig(path)
     plt.close(fig)
     return path
+
+
+def vertex_distances(mesh, points: np.ndarray) -> np.ndarray:
+    """Distance of each vertex of ``mesh`` to the nearest of ``points (m, 3)``: (n_vertices,)."""
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(points).query(np.asarray(mesh.vertices, np.float64), workers=-1)
+    return d
 
 
 # ----------------------------------------------------------------------------- command
@@ -313,11 +361,13 @@ def eval_geometry(cfg: GeometryConfig) -> dict:
         pred, gt, n_points=cfg.n_points, taus=[f * diag for f in cfg.tau_fractions],
         seed=cfg.seed, tau=cfg.tau_fraction * diag, gt_visible_points=vis, return_samples=True,
     )
-    pts, dist = res.pop("samples")
+    res.pop("samples")
     res.update(pred_mesh=str(mesh_path), gt_mesh=str(gt_path))
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "geometry.json").write_text(json.dumps(_jsonable(res), indent=2))
-    plot_distances(pts, dist, out_dir / "geometry.png", vmax=5 * res["tau"], seed=cfg.seed)
+    gt_pts, _ = sample_surface(gt, cfg.n_points, cfg.seed)
+    render_comparison(pred, gt, vertex_distances(pred, gt_pts), out_dir / "geometry.png",
+                      vmax=2 * res["tau"])
     print(
         f"accuracy {res['accuracy']:.5f}  completeness {res['completeness']:.5f}  "
         f"chamfer-L1 {res['chamfer_l1']:.5f}  F@{res['tau']:.4g} {res['fscore']:.4f}  "

@@ -6,14 +6,27 @@ Grid
     ``res`` points per axis from ``aabb[0]`` to ``aabb[1]`` inclusive, so the voxel size is
     ``(aabb[1] - aabb[0]) / (res - 1)`` per axis. With ``pad=True`` one layer of zero density is
     added on every side, so a surface that touches the box is closed (watertight).
+Smoothing
+    A trained grid field is noisy at the scale of its voxels (the images constrain the integral of
+    the density along rays, not its value at a point), so its iso-surfaces are porous. For a run,
+    the sampled grid is smoothed with a Gaussian of ``smooth`` grid voxels before extraction.
 Default level
-    For a trained run (``eval mesh --run``), the level is calibrated on the training views: the
-    median, over training rays that hit the object (alpha > 0.99), of the density at the first
-    sample where the ray's transmittance falls below 0.5, i.e. the density at the depth where the
-    field itself becomes opaque (:func:`calibrated_level`). Without a run (or when no ray
-    crosses 0.5), it is the density at which one voxel of material has opacity
+    For a trained run (``eval mesh --run``), the level is calibrated on the training views, on the
+    (smoothed) grid itself: the median, over training rays that hit the object (alpha > 0.99), of
+    the density at the first sample where the ray's transmittance falls below
+    ``level_transmittance`` (0.95: where the ray starts to meet the surface), see
+    :func:`calibrated_level`. A level where rays are already half opaque (0.5) sits inside the
+    noisy surface layer and leaves holes through which the outside floods the interior; the
+    level where rays start to become opaque closes the outer surface. Without a run (or when no
+    ray crosses), it is the density at which one voxel of material has opacity
     ``1 - exp(-sigma * voxel) = 0.5``: ``sigma = ln 2 / voxel``, where ``voxel`` is the mean of the
     three voxel edge lengths (world units) (:func:`default_level`). ``level`` overrides both.
+Outer surface
+    With ``fill`` (the default for runs) the empty space is flood-filled from outside and every
+    region it does not reach is made solid (:func:`fill_interior`): no closed shells inside solid
+    objects. Points in cells that the occupancy grid or the space carving calls empty are empty,
+    components with fewer than ``min_component_fraction`` of the faces are dropped (floaters) and
+    the mesh is decimated to ``faces`` (quadric error, Open3D).
 NaN / Inf densities
     NaN and -Inf are treated as 0 (empty) and +Inf as 1e30, with a ``RuntimeWarning`` giving the
     count; the extraction goes on.
@@ -52,15 +65,18 @@ def default_level(aabb, res: int) -> float:
     return math.log(2.0) / voxel
 
 
-def calibrated_level(model, field, frames, n_rays: int = 8192, n_samples: int = 256, seed: int = 0) -> float | None:
+def calibrated_level(model, field, frames, n_rays: int = 8192, n_samples: int = 256, seed: int = 0,
+                     transmittance: float = 0.5) -> float | None:
     """Density at which the field becomes opaque along the training rays (see module docstring).
 
     Parameters
     ----------
     model : NeRFModel (for ``aabb``, ``near``, ``far``)
-    field : a field with ``density(xyz (n, 3)) -> (n,)``
+    field : anything with ``density(xyz (n, 3)) -> (n,)`` (a field, or :class:`GridDensity`)
     frames : datagen.dataset.Frames of the training split
-    Returns None when no ray's transmittance falls below 0.5.
+    transmittance : float
+        The crossing whose density is taken (0.5: where rays are half opaque).
+    Returns None when no ray's transmittance falls below ``transmittance``.
     """
     import torch
 
@@ -90,7 +106,7 @@ def calibrated_level(model, field, frames, n_rays: int = 8192, n_samples: int = 
         sig = torch.cat([field.density(pts[i : i + 2**18]).float() for i in range(0, pts.shape[0], 2**18)])
         sig = torch.nan_to_num(sig, nan=0.0, posinf=1e30).view_as(t) * hit[:, None]
         trans = render_transmittance(sig, edges[:, 1:] - edges[:, :-1])
-        below = trans < 0.5
+        below = trans < transmittance
         ok = below.any(-1)
         if not bool(ok.any()):
             return None
@@ -101,6 +117,31 @@ def calibrated_level(model, field, frames, n_rays: int = 8192, n_samples: int = 
         if s.numel() == 0:
             return None
         return float(s.median())
+
+
+class GridDensity:
+    """Trilinear interpolation of a density grid: ``density(xyz (n, 3) tensor) -> (n,)``.
+
+    ``grid (nx, ny, nz)`` holds the density at the points ``axes[d]`` (evenly spaced, corners
+    included, as :func:`density_grid` returns); outside the grid the density is 0.
+    """
+
+    def __init__(self, grid: np.ndarray, axes: list[np.ndarray]):
+        import torch
+
+        self.grid = torch.from_numpy(np.ascontiguousarray(grid, np.float32)).permute(2, 1, 0)[None, None]
+        self.lo = torch.tensor([a[0] for a in axes], dtype=torch.float32)
+        self.hi = torch.tensor([a[-1] for a in axes], dtype=torch.float32)
+
+    def density(self, xyz):
+        import torch
+        from torch.nn import functional as F
+
+        x = xyz.to(self.grid.device, torch.float32)
+        u = (x - self.lo) / (self.hi - self.lo) * 2.0 - 1.0
+        out = F.grid_sample(self.grid, u.view(1, -1, 1, 1, 3), mode="bilinear", padding_mode="zeros",
+                            align_corners=True)
+        return out.view(-1)
 
 
 def _check_aabb(aabb) -> np.ndarray:
@@ -143,6 +184,10 @@ def occupancy_mask(occupancy, axes: list[np.ndarray]) -> np.ndarray:
         valid.append(ok)
     m = b[np.ix_(idx[0], idx[1], idx[2])]
     m &= valid[0][:, None, None] & valid[1][None, :, None] & valid[2][None, None, :]
+    hull = getattr(occupancy, "hull", None)
+    if hull is not None:  # space carving: cells some training view sees through stay empty
+        hull = hull.detach().cpu().numpy() if hasattr(hull, "detach") else np.asarray(hull)
+        m &= hull.astype(bool)[np.ix_(idx[0], idx[1], idx[2])]
     return m
 
 
@@ -221,8 +266,45 @@ def density_grid(
     return grid, axes
 
 
+def fill_interior(grid: np.ndarray, level: float, close: int = 0) -> np.ndarray:
+    """Fill every region below ``level`` that is not connected to the grid's border.
+
+    The density inside a solid object is never observed by a camera, so it may be low there,
+    and the iso-surface then has closed shells inside the solid. Flood-filling the empty space
+    from outside (face-connected points below ``level`` reached from the border) and raising every
+    other point to at least ``level`` leaves one surface: the outer one. Points on the outer
+    surface keep their values, so the surface is where it was.
+
+    Parameters
+    ----------
+    grid : (nx, ny, nz) float
+    level : float
+
+    Returns
+    -------
+    (nx, ny, nz) float, a new array; equal to ``grid`` wherever the flood from outside reaches.
+    """
+    from scipy import ndimage
+
+    empty = grid < level
+    core = ndimage.binary_erosion(empty, iterations=close, border_value=1) if close > 0 else empty
+    labels, n = ndimage.label(core)  # face connectivity: a pocket is outside only if open
+    if n == 0:
+        return grid.copy()
+    border = np.unique(np.concatenate([
+        labels[[0, -1]].ravel(), labels[:, [0, -1]].ravel(), labels[:, :, [0, -1]].ravel(),
+    ]))
+    outside = np.isin(labels, border[border > 0])
+    if close > 0:  # grow the outside back into the empty space it was eroded from
+        outside = ndimage.binary_dilation(outside, iterations=close, mask=empty)
+    out = grid.copy()
+    out[empty & ~outside] = max(float(grid.max()), level)
+    return out
+
+
 def marching_cubes_grid(
-    grid: np.ndarray, axes: list[np.ndarray], level: float, pad: bool = True
+    grid: np.ndarray, axes: list[np.ndarray], level: float, pad: bool = True, fill: bool = False,
+    close: int = 0,
 ):
     """Marching cubes on a density grid, vertices in world coordinates, normals outward.
 
@@ -234,6 +316,8 @@ def marching_cubes_grid(
     level : float
     pad : bool
         Surround the grid with zero density first (closes surfaces at the box).
+    fill : bool
+        Extract the outer surface only (:func:`fill_interior`): no closed shells inside solids.
 
     Returns
     -------
@@ -254,6 +338,8 @@ def marching_cubes_grid(
             f"no surface at level {level:.6g}: density range [{lo:.6g}, {hi:.6g}] "
             "(pass --level inside the range, or check the field/box)"
         )
+    if fill:
+        vol = fill_interior(vol, level, close)
     try:
         verts, faces, _, _ = marching_cubes(
             vol, level=level, spacing=spacing, gradient_direction="ascent"
@@ -276,6 +362,7 @@ def extract_mesh(
     occupancy=None,
     progress: bool = True,
     device="cpu",
+    fill: bool = False,
 ):
     """Extract the ``level`` iso-surface of a density field over ``aabb``.
 
@@ -297,6 +384,8 @@ def extract_mesh(
         Query only cells that can hold surface (occupied, dilated by one); others are 0.
     progress : bool
         tqdm bar over the density queries.
+    fill : bool
+        Outer surface only (:func:`fill_interior`).
 
     Returns
     -------
@@ -311,7 +400,7 @@ def extract_mesh(
     aabb = _check_aabb(aabb)
     lvl = default_level(aabb, res) if level is None else float(level)
     grid, axes = density_grid(density_fn, aabb, res, chunk, occupancy, progress, device)
-    return marching_cubes_grid(grid, axes, lvl, pad=pad)
+    return marching_cubes_grid(grid, axes, lvl, pad=pad, fill=fill)
 
 
 def clean_mesh(
@@ -360,6 +449,37 @@ def clean_mesh(
         out.visual.vertex_colors = mesh.visual.vertex_colors
     out.remove_unreferenced_vertices()
     return out
+
+
+def decimate(mesh, n_faces: int):
+    """Quadric-error decimation (Open3D's ``simplify_quadric_decimation``) to about ``n_faces``.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+    n_faces : int
+        Target face count (> 0); a mesh with no more faces is returned as it is.
+
+    Returns
+    -------
+    trimesh.Trimesh without colours (colour the decimated mesh, see :func:`color_vertices`).
+    """
+    import open3d as o3d
+    import trimesh
+
+    if n_faces <= 0:
+        raise ValueError(f"n_faces must be positive, got {n_faces}")
+    if len(mesh.faces) <= n_faces:
+        return mesh
+    om = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.asarray(mesh.vertices, np.float64)),
+        o3d.utility.Vector3iVector(np.asarray(mesh.faces, np.int32)),
+    )
+    om = om.simplify_quadric_decimation(target_number_of_triangles=int(n_faces))
+    om.remove_degenerate_triangles()
+    om.remove_duplicated_triangles()
+    om.remove_unreferenced_vertices()
+    return trimesh.Trimesh(np.asarray(om.vertices), np.asarray(om.triangles), process=False)
 
 
 def color_vertices(mesh, field_fn: Callable, eps: float, chunk: int = 2**16, device="cpu"):
@@ -431,17 +551,23 @@ class MeshConfig:
 
     run: str = _f("", "run directory (newest checkpoint is used)")
     out: str = _f("", "output mesh (.ply/.obj/.glb); empty: RUN/mesh.ply")
-    res: int = _f(256, "grid points per axis over the model's aabb")
+    method: str = _f("mc", "mc: marching cubes on the density; tsdf: fuse the rendered median depth of the training views (Open3D)", choices=["mc", "tsdf"])
+    res: int = _f(256, "grid points per axis over the model's aabb (tsdf: voxel = box / res)")
     level: float | None = _f(None, "density iso-level; default: calibrated on the training views (the density where rays become opaque), else ln2/voxel")
     network: str = _f("fine", "which field to extract", choices=["fine", "coarse"])
     chunk: int = _f(2**18, "points per density query")
     pad: bool = _f(True, "zero-density border so surfaces close")
     use_occupancy: bool = _f(True, "query only occupied cells (dilated) when the run has a grid")
+    smooth: float = _f(1.0, "mc: Gaussian smoothing of the density grid, in grid voxels (0 = none)")
+    level_transmittance: float = _f(0.95, "mc: calibrate the level where the training rays' transmittance first falls below this")
+    fill: bool = _f(True, "mc: outer surface only (flood-fill the empty space from outside; no shells inside solids)")
     keep_largest: bool = _f(False, "keep only the largest component")
     min_component_faces: int = _f(0, "drop components with fewer faces")
     min_component_fraction: float = _f(
-        0.0, "drop components with fewer than this fraction of faces"
+        0.01, "drop components with fewer than this fraction of faces (floaters)"
     )
+    faces: int = _f(-1, "quadric decimation (Open3D) to this many faces; -1: 2 * res^2, 0: none")
+    min_opacity: float = _f(0.5, "tsdf: fuse only pixels whose rendered opacity is at least this")
     colors: bool = _f(True, "vertex colors from the radiance field")
     units: str = _f(
         "world",
@@ -472,33 +598,74 @@ def _pick_field(model, network: str):
     return f
 
 
+def target_faces(cfg: MeshConfig) -> int:
+    """Faces after decimation: ``cfg.faces``, or ``2 res^2`` for -1 (0: no decimation)."""
+    return 2 * cfg.res * cfg.res if cfg.faces < 0 else int(cfg.faces)
+
+
 def mesh_from_run(run, cfg: MeshConfig):
-    """Extract (and clean, color) the mesh of a loaded run, in world units."""
+    """Extract (clean, decimate, colour) the mesh of a loaded run, in world units."""
     model = run.model
     fld = _pick_field(model, cfg.network)
-    occ = getattr(model, "occupancy", None) if cfg.use_occupancy else None
     aabb = model.aabb
     device = aabb.device if hasattr(aabb, "device") else "cpu"
+    a = _check_aabb(aabb)
+    voxel = float(np.mean((a[1] - a[0]) / (cfg.res - 1)))
+    if cfg.method == "tsdf":
+        m = _tsdf_from_run(run, cfg)
+    else:
+        m = _mc_from_run(run, cfg, fld, device)
+    m = clean_mesh(m, cfg.keep_largest, cfg.min_component_faces, cfg.min_component_fraction)
+    n_faces = target_faces(cfg)
+    if n_faces > 0 and len(m.faces) > n_faces:
+        m = decimate(m, n_faces)
+    if cfg.colors:
+        color_vertices(m, fld, eps=voxel, device=device)
+    return m
+
+
+def _train_frames(run):
+    from datagen.dataset import load_dataset
+
+    try:
+        return load_dataset(run.data_dir, splits=("train",), load_depth=False).splits["train"]
+    except UserError:
+        return None  # the dataset moved
+
+
+def _mc_from_run(run, cfg: MeshConfig, fld, device):
+    from scipy import ndimage
+
+    model = run.model
+    occ = getattr(model, "occupancy", None) if cfg.use_occupancy else None
+    aabb = _check_aabb(model.aabb)
+    grid, axes = density_grid(fld.density, aabb, cfg.res, cfg.chunk, occ, cfg.progress, device)
+    if cfg.smooth > 0:
+        grid = ndimage.gaussian_filter(grid, cfg.smooth, mode="constant", cval=0.0)
     level = cfg.level
     if level is None:
-        from datagen.dataset import load_dataset
-
-        try:
-            frames = load_dataset(run.data_dir, splits=("train",), load_depth=False).splits["train"]
-            level = calibrated_level(model, fld, frames)
-        except UserError:
-            level = None  # dataset moved: fall back to ln2 / voxel
+        frames = _train_frames(run)
+        if frames is not None:
+            level = calibrated_level(model, GridDensity(grid, axes), frames,
+                                     transmittance=cfg.level_transmittance)
         if level is not None:
             print(f"iso-level calibrated on the training views: {level:.4g}")
-    m = extract_mesh(
-        fld.density, aabb, res=cfg.res, level=level, chunk=cfg.chunk, pad=cfg.pad,
-        occupancy=occ, progress=cfg.progress, device=device,
-    )
-    m = clean_mesh(m, cfg.keep_largest, cfg.min_component_faces, cfg.min_component_fraction)
-    if cfg.colors:
-        a = _check_aabb(aabb)
-        voxel = float(np.mean((a[1] - a[0]) / (cfg.res - 1)))
-        color_vertices(m, fld, eps=voxel, device=device)
+        else:
+            level = default_level(aabb, cfg.res)
+    return marching_cubes_grid(grid, axes, level, pad=cfg.pad, fill=cfg.fill)
+
+
+def _tsdf_from_run(run, cfg: MeshConfig):
+    from eval.tsdf import fuse_depth_maps, render_training_depths
+
+    frames = _train_frames(run)
+    if frames is None:
+        raise UserError(f"{run.data_dir}: --method tsdf needs the run's training views (dataset not found)")
+    views = render_training_depths(run, frames, cfg.min_opacity, progress=cfg.progress)
+    m = fuse_depth_maps(views["depths"], views["c2w"], views["intrinsics"], _check_aabb(run.model.aabb),
+                        cfg.res, depth_max=float(run.model.far), progress=cfg.progress)
+    if len(m.faces) == 0:
+        raise UserError(f"{run.run_dir}: no surface: no training pixel reaches opacity {cfg.min_opacity}")
     return m
 
 
@@ -508,6 +675,14 @@ def eval_mesh(cfg: MeshConfig) -> Path:
         raise UserError("--run: required (a run directory)")
     if cfg.res < 2:
         raise UserError(f"--res: must be >= 2, got {cfg.res}")
+    if cfg.faces < -1:
+        raise UserError(f"--faces: must be -1 (auto), 0 (no decimation) or positive, got {cfg.faces}")
+    if not 0.0 < cfg.min_opacity <= 1.0:
+        raise UserError(f"--min-opacity: must be in (0, 1], got {cfg.min_opacity}")
+    if not 0.0 < cfg.level_transmittance < 1.0:
+        raise UserError(f"--level-transmittance: must be in (0, 1), got {cfg.level_transmittance}")
+    if cfg.smooth < 0:
+        raise UserError(f"--smooth: must be >= 0, got {cfg.smooth}")
     run = load_run_checked(cfg.run)
     out = Path(cfg.out) if cfg.out else Path(cfg.run) / "mesh.ply"
     m = mesh_from_run(run, cfg)
@@ -522,6 +697,7 @@ def eval_mesh(cfg: MeshConfig) -> Path:
 
 
 __all__ = [
-    "MeshConfig", "clean_mesh", "color_vertices", "default_level", "density_grid", "eval_mesh",
-    "export_mesh", "extract_mesh", "marching_cubes_grid", "mesh_from_run", "occupancy_mask",
+    "MeshConfig", "clean_mesh", "color_vertices", "decimate", "default_level", "density_grid",
+    "eval_mesh", "export_mesh", "extract_mesh", "fill_interior", "marching_cubes_grid",
+    "mesh_from_run", "occupancy_mask", "target_faces",
 ]

@@ -12,7 +12,11 @@ Folder mode (``--pred DIR --gt DIR``) matches images by file name; both are comp
 Per view: MSE, PSNR (capped at 100 dB for identical images, see :mod:`eval.metrics`), SSIM,
 PSNR inside the GT foreground (alpha > 0.5) and, where the dataset has depth, the mean absolute
 depth error inside the foreground (scene units, and as a fraction of the GT mesh's bbox diagonal,
-or of the aabb diagonal when there is no GT mesh). Means skip views where a value is undefined.
+or of the aabb diagonal when there is no GT mesh), for both the expected depth (``depth_mae*``:
+``sum w t / opacity``) and the median depth (``depth_median_mae*``: where the transmittance
+crosses 0.5; a pixel whose rendered opacity stays below 0.5 has median depth 0 and so counts its
+whole GT depth as error). The PNG's depth panel shows the median depth. Means skip views where a
+value is undefined.
 """
 
 from __future__ import annotations
@@ -77,7 +81,7 @@ def composite(rgba: np.ndarray, background) -> np.ndarray:
 
 
 def view_metrics(pred_rgb, gt_rgba, background, pred_depth=None, gt_depth=None,
-                 diagonal: float | None = None) -> dict:
+                 diagonal: float | None = None, pred_depth_median=None) -> dict:
     """Metrics of one view.
 
     Parameters
@@ -86,7 +90,9 @@ def view_metrics(pred_rgb, gt_rgba, background, pred_depth=None, gt_depth=None,
     gt_rgba : (h, w, 4) float in [0, 1] (or (h, w, 3): no mask, masked PSNR is nan)
     background : (3,) float
     pred_depth, gt_depth : (h, w) float or None
-        z-depth; gt 0 = no hit.
+        z-depth; gt 0 = no hit. ``pred_depth`` is the expected depth (``sum w t / opacity``).
+    pred_depth_median : (h, w) float or None
+        Where the rendered transmittance crosses 0.5 (``depth_median_mae*`` keys).
     diagonal : float or None
         Scene size for the relative depth error.
     """
@@ -103,6 +109,10 @@ def view_metrics(pred_rgb, gt_rgba, background, pred_depth=None, gt_depth=None,
         mae = metrics.depth_mae(pred_depth, gt_depth, mask)
         out["depth_mae"] = mae
         out["depth_mae_rel"] = mae / diagonal if diagonal else float("nan")
+        if pred_depth_median is not None:
+            mae = metrics.depth_mae(pred_depth_median, gt_depth, mask)
+            out["depth_median_mae"] = mae
+            out["depth_median_mae_rel"] = mae / diagonal if diagonal else float("nan")
     return out
 
 
@@ -164,7 +174,7 @@ def comparison_png(path: Path, gt_rgb, pred_rgb, depth=None, opacity=None,
 
 
 def _print_table(rows: list[tuple[str, dict]], mean: dict) -> None:
-    cols = [c for c in ("psnr", "ssim", "psnr_masked", "depth_mae") if c in mean]
+    cols = [c for c in ("psnr", "ssim", "psnr_masked", "depth_mae_rel", "depth_median_mae_rel") if c in mean]
     width = max([len(n) for n, _ in rows] + [4])
     print(f"{'view':<{width}}  " + "  ".join(f"{c:>11}" for c in cols))
     for name, r in rows + [("mean", mean)]:
@@ -261,9 +271,11 @@ def eval_run(cfg: PsnrConfig) -> dict:
         pred = np.clip(out["rgb"].cpu().numpy().astype(np.float64), 0, 1)
         pdepth = out["depth"].cpu().numpy()
         gdepth = frames.depth[i] if frames.depth is not None else None
-        r = view_metrics(pred, frames.images[i], bg, pdepth, gdepth, diag)
-        if "depth_mae" in r:
-            r["depth_mae_source"] = r["depth_mae"] * ds.scale_to_source
+        r = view_metrics(pred, frames.images[i], bg, pdepth, gdepth, diag,
+                         out["depth_median"].cpu().numpy())
+        for k in ("depth_mae", "depth_median_mae"):
+            if k in r:
+                r[k + "_source"] = r[k] * ds.scale_to_source
         name = Path(frames.names[i]).name
         r["name"] = frames.names[i]
         rows.append((name, r))
@@ -271,7 +283,7 @@ def eval_run(cfg: PsnrConfig) -> dict:
             hits = gdepth[gdepth > 0] if gdepth is not None else np.zeros(0)
             rng = (float(hits.min()), float(hits.max())) if hits.size else (ds.near, ds.far)
             comparison_png(out_dir / f"{name}.png", composite(frames.images[i], bg), pred,
-                           pdepth, out["opacity"].cpu().numpy(), rng)
+                           out["depth_median"].cpu().numpy(), out["opacity"].cpu().numpy(), rng)
     mean = _mean([r for _, r in rows])
     result = {
         "mean": mean,

@@ -48,6 +48,9 @@ class TrainConfig:
     n_coarse: int = _f(64, "coarse samples per ray (stratified, jittered in training, midpoints at test)")
     n_fine: int = _f(64, "fine samples per ray (importance-sampled from the coarse weights)")
     background: str = _f("white", "background composited under the images' alpha: white, black, or random (per ray in training; white at evaluation)", choices=("white", "black", "random"))
+    random_background: bool = _f(True, "train on a random background colour per ray where the images have alpha, so a plain background cannot be explained by fog (evaluation stays on --background)")
+    opacity_weight: float = _f(0.1, "weight of the opacity loss: mean squared difference between the rendered opacity (coarse and fine) and the images' alpha; off where the dataset has no alpha (0 = off)")
+    distortion_weight: float = _f(0.01, "weight of mip-NeRF 360's distortion loss on the fine weights (ray parameter in units of far - near; 0 = off)")
     occupancy: bool = _f(True, "skip empty space with an occupancy grid")
     occ_res: int = _f(64, "occupancy grid resolution")
     occ_threshold: float = _f(0.01, "a cell is occupied when sigma * cell size exceeds this")
@@ -78,6 +81,8 @@ PRESETS: dict[str, dict] = {
         occ_every=16,
         color_min_weight=0.0,
         iters=20000,
+        # PyTorch3D trains on the images as they are: none of the geometry terms
+        random_background=False, opacity_weight=0.0, distortion_weight=0.0,
     ),
     # A small MLP NeRF that runs on a CPU (still slow to learn: see bench/).
     "mlp-small": dict(

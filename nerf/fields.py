@@ -166,6 +166,23 @@ class GridField(nn.Module):
     def forward(self, xyz_world: Tensor, dirs_world: Tensor) -> tuple[Tensor, Tensor]:
         return self.density(xyz_world), self.color(xyz_world, dirs_world)
 
+    @torch.no_grad()
+    def cell_max_density(self, resolution: int) -> Tensor:
+        """The largest density anywhere in each cell of a ``resolution^3`` grid over the box.
+
+        The density is a monotone activation of a trilinear interpolation, whose maximum over a
+        box is reached at one of the grid vertices in or around it, so this is exact (not an
+        estimate from sample points): every vertex whose interval touches the cell counts.
+
+        Returns
+        -------
+        (resolution, resolution, resolution) indexed ``[ix, iy, iz]``, per world unit.
+        """
+        raw = self.density_grid[0, 0].permute(2, 1, 0)  # (z, y, x) -> [ix, iy, iz]
+        for axis in range(3):
+            raw = _window_max(raw, axis, resolution)
+        return density_activation(raw, self.density_act) * (self.res_density / 2.0) / _box_scale(self.aabb)
+
     def tv_loss(self, crop: int = 0, generator: torch.Generator | None = None) -> Tensor:
         """Total variation of the density grid: mean squared difference of neighbouring voxels.
 
@@ -180,3 +197,23 @@ class GridField(nn.Module):
         dy = (g[:, 1:] - g[:, :-1]).pow(2).mean()
         dx = (g[:, :, 1:] - g[:, :, :-1]).pow(2).mean()
         return dx + dy + dz
+
+
+def _window_max(values: Tensor, axis: int, n_cells: int) -> Tensor:
+    """Max over the grid vertices whose intervals overlap each of ``n_cells`` equal cells.
+
+    ``values`` holds ``r`` vertices along ``axis`` at ``i / (r - 1)`` of the box; cell ``j`` covers
+    ``[j, j + 1] / n_cells``, overlapped by the intervals of vertices ``floor(j (r - 1) / n)`` to
+    ``ceil((j + 1) (r - 1) / n)``. Returns the same shape with ``n_cells`` along ``axis``.
+    """
+    r = values.shape[axis]
+    j = torch.arange(n_cells, device=values.device)
+    lo = torch.div(j * (r - 1), n_cells, rounding_mode="floor")
+    hi = torch.div((j + 1) * (r - 1) + n_cells - 1, n_cells, rounding_mode="floor").clamp(max=r - 1)
+    width = int((hi - lo).max()) + 1
+    out = None
+    for k in range(width):
+        idx = torch.minimum(lo + k, hi)
+        v = values.index_select(axis, idx)
+        out = v if out is None else torch.maximum(out, v)
+    return out

@@ -66,7 +66,19 @@ class OccupancyGrid(nn.Module):
         jitter = torch.rand(idx.shape, device=dev, generator=generator)
         xyz = self.aabb[0] + (idx + jitter) * self.cell_size
         sig = torch.cat([density_fn(xyz[i : i + chunk]).float() for i in range(0, xyz.shape[0], chunk)])
-        sig = torch.nan_to_num(sig, nan=0.0, posinf=1e10).reshape(r, r, r)
+        self._refresh(torch.nan_to_num(sig, nan=0.0, posinf=1e10).reshape(r, r, r))
+
+    @torch.no_grad()
+    def update_from_max(self, cell_density: Tensor) -> None:
+        """Refresh ``binary`` from a bound on the density over each cell (no sampling).
+
+        ``cell_density (r, r, r)`` is the largest density in each cell (e.g.
+        ``GridField.cell_max_density``): a cell whose bound is below the threshold cannot hold
+        surface, so none is ever switched off by an unlucky sample point.
+        """
+        self._refresh(torch.nan_to_num(cell_density.float(), nan=0.0, posinf=1e10))
+
+    def _refresh(self, sig: Tensor) -> None:
         old = self.density
         new = torch.where(torch.isnan(old), sig, torch.maximum(old * self.decay, sig))
         self.density.copy_(new)

@@ -26,7 +26,7 @@ from torch.nn import functional as F
 from nerf.config import TrainConfig
 from nerf.rays import image_rays, ray_aabb
 from nerf.sampling import merge_samples, sample_pdf, stratified_samples
-from nerf.volrend import composite, render_transmittance, render_weights
+from nerf.volrend import composite, median_depth, render_transmittance, render_weights
 
 
 def _autocast(cfg: TrainConfig, device: torch.device):
@@ -95,8 +95,10 @@ def render_rays(
     Returns
     -------
     dict with ``rgb (n_rays, 3)``, ``rgb_coarse (n_rays, 3)``, ``opacity (n_rays,)``,
-    ``depth (n_rays,)`` (expected z-depth where ``dirs`` come from ``nerf.rays``) and
-    ``n_evals (n_rays,)``: field evaluations of each ray (coarse + fine, density-only pre-passes
+    ``opacity_coarse (n_rays,)``, ``depth (n_rays,)`` (expected z-depth where ``dirs`` come from
+    ``nerf.rays``), ``depth_median (n_rays,)`` (where the transmittance crosses 0.5; 0 where the
+    opacity stays below 0.5), the fine pass's ``weights (n_rays, n)`` and interval ``edges
+    (n_rays, n + 1)`` (for the distortion loss), and ``n_evals (n_rays,)``: field evaluations of each ray (coarse + fine, density-only pre-passes
     included) and ``n_prepass (n_rays,)``: how many of those were pre-pass (no gradient).
     """
     n_rays = origins.shape[0]
@@ -129,8 +131,9 @@ def render_rays(
             bin_idx = bin_idx.clamp(0, cfg.n_coarse)
             mask &= torch.gather(trans_edges, 1, bin_idx) > cfg.early_stop
     # fields with a cheap density (the grid): exact early termination from a fine density pre-pass
-    _, out, n_f = shade(model.fine, pts, viewdirs, mask, edges, t, background, cfg,
-                        cfg.early_stop if fine_split else 0.0)
+    w_f, out, n_f = shade(model.fine, pts, viewdirs, mask, edges, t, background, cfg,
+                          cfg.early_stop if fine_split else 0.0)
+    out["weights"], out["edges"] = w_f, edges
     out["rgb_coarse"] = out_c["rgb"]
     out["opacity_coarse"] = out_c["opacity"]
     out["n_evals"] = n_c + n_f
@@ -180,6 +183,8 @@ def shade(field, pts, viewdirs, mask, edges, t_mid, background, cfg: TrainConfig
         w, _, _ = render_weights(sigma, deltas)
     # evaluations: the density-only pre-pass (if any) plus the main pass
     out = composite(w, rgb, t_mid, background)
+    with torch.no_grad():
+        out["depth_median"] = median_depth(sigma.detach(), edges)
     out["n_prepass"] = n_pre
     return w, out, n_pre + mask.sum(-1)
 
@@ -203,7 +208,9 @@ def render_rays_reference(model, origins, dirs, cfg, background):
     sigma, rgb = eval_field_masked(model.fine, origins[:, None] + t[..., None] * dirs[:, None], viewdirs, ones, cfg)
     sigma = sigma * hit[:, None]
     w, _, _ = render_weights(sigma, edges[:, 1:] - edges[:, :-1])
-    return composite(w, rgb, t, background)
+    out = composite(w, rgb, t, background)
+    out["depth_median"] = median_depth(sigma, edges)
+    return out
 
 
 @torch.no_grad()
@@ -219,12 +226,13 @@ def render_image(
 ) -> dict[str, Tensor]:
     """Render a full image in chunks of rays (bounded memory for any size).
 
-    Returns ``rgb (height, width, 3)``, ``depth (height, width)`` (z-depth, 0 where empty),
-    ``opacity (height, width)`` and ``n_evals (height, width)``, on the model's device.
+    Returns ``rgb (height, width, 3)``, ``depth (height, width)`` (expected z-depth, 0 where
+    empty), ``depth_median (height, width)`` (z-depth where the transmittance crosses 0.5, 0 where
+    the opacity stays below 0.5), ``opacity (height, width)`` and ``n_evals (height, width)``, on the model's device.
     """
     chunk = chunk or cfg.chunk
     origins, dirs = image_rays(c2w.float(), intrinsics, width, height)
-    outs = {"rgb": [], "depth": [], "opacity": [], "n_evals": []}
+    outs = {"rgb": [], "depth": [], "depth_median": [], "opacity": [], "n_evals": []}
     for i in range(0, origins.shape[0], chunk):
         o = render_rays(model, origins[i : i + chunk], dirs[i : i + chunk], cfg, False, background)
         for k in outs:
@@ -233,6 +241,7 @@ def render_image(
     return {
         "rgb": res["rgb"].view(height, width, 3),
         "depth": res["depth"].view(height, width),
+        "depth_median": res["depth_median"].view(height, width),
         "opacity": res["opacity"].view(height, width),
         "n_evals": res["n_evals"].view(height, width),
     }

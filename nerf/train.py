@@ -26,6 +26,7 @@ from nerf.config import TrainConfig, lr_at
 from nerf.model import NeRFModel
 from nerf.rays import camera_rays
 from nerf.renderer import render_image, render_rays
+from nerf.volrend import distortion_loss, opacity_loss
 
 
 class TrainingDiverged(UserError):
@@ -96,6 +97,17 @@ def _density_for_occupancy(model: NeRFModel):
         return torch.maximum(model.fine.density(x), model.coarse.density(x))
 
     return fn
+
+
+def update_occupancy(model: NeRFModel, generator: torch.Generator) -> None:
+    """Refresh the occupancy grid: from the exact per-cell density bound of grid fields, else by
+    sampling one jittered point per cell (the MLP)."""
+    occ = model.occupancy
+    if all(hasattr(f, "cell_max_density") for f in (model.fine, model.coarse)):
+        r = occ.resolution
+        occ.update_from_max(torch.maximum(model.fine.cell_max_density(r), model.coarse.cell_max_density(r)))
+    else:
+        occ.update(_density_for_occupancy(model), generator=generator)
 
 
 def _write_png(path: Path, rgb: torch.Tensor) -> None:
@@ -222,6 +234,12 @@ def train(
         kept = model.occupancy.carve(src.c2w, src.K, src.rgba[:, 3].view(src.n, src.h, src.w), ds.near)
         if progress:
             print(f"space carving from the training masks: {100 * kept:.1f}% of the box kept", file=sys.stderr)
+    # a capture without alpha (every pixel opaque) says nothing about where the object ends
+    has_alpha = bool(frames.images[..., 3].min() < 1.0)
+    if progress and not has_alpha and (cfg.opacity_weight > 0 or cfg.random_background):
+        print("the training images have no transparent pixels: opacity loss and random background off",
+              file=sys.stderr)
+    ray_scale = max(float(ds.far - ds.near), 1e-6)
     val_frames = ds.splits.get("val")
     fixed_bg = background_color(cfg.background, device)
     budget = cfg.minutes * 60.0 if cfg.minutes > 0 else float("inf")
@@ -237,7 +255,7 @@ def train(
             for g in opt.param_groups:
                 g["lr"] = lr_at(cfg, step) * g["scale"]
             o, d, rgba = src.sample(cfg.rays, gen)
-            if cfg.background == "random":
+            if cfg.background == "random" or (cfg.random_background and has_alpha):
                 bg = torch.rand(cfg.rays, 3, generator=gen, device=device)
             else:
                 bg = fixed_bg
@@ -249,6 +267,12 @@ def train(
                 raise TrainingDiverged(f"step {step}: {e}; last good checkpoint kept in {run / 'checkpoints'}")
             mse = torch.mean((out["rgb"] - target) ** 2)
             loss = mse + torch.mean((out["rgb_coarse"] - target) ** 2)
+            if has_alpha and cfg.opacity_weight > 0:
+                alpha = rgba[:, 3]
+                loss = loss + cfg.opacity_weight * (
+                    opacity_loss(out["opacity"], alpha) + opacity_loss(out["opacity_coarse"], alpha))
+            if cfg.distortion_weight > 0:
+                loss = loss + cfg.distortion_weight * distortion_loss(out["weights"], out["edges"], ray_scale)
             if cfg.field == "grid" and cfg.tv_weight > 0:
                 loss = loss + cfg.tv_weight * (model.fine.tv_loss(32, gen) + model.coarse.tv_loss(32, gen))
             if not torch.isfinite(loss):
@@ -259,7 +283,7 @@ def train(
             opt.step()
             step += 1
             if model.occupancy is not None and step >= cfg.occ_warmup and step % cfg.occ_every == 0:
-                model.occupancy.update(_density_for_occupancy(model), generator=gen)
+                update_occupancy(model, gen)
             wall += time.perf_counter() - t0
             last_psnr = psnr_from_mse(float(mse.detach()))
             bar.update(1)

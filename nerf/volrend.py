@@ -104,3 +104,73 @@ def composite(
     depth_sum = (weights * t_mid).sum(dim=-1)
     depth = torch.where(opacity > 1e-6, depth_sum / opacity.clamp_min(1e-6), torch.zeros_like(opacity))
     return {"rgb": color, "opacity": opacity, "depth": depth}
+
+
+def median_depth(sigma: Tensor, edges: Tensor) -> Tensor:
+    """Where the transmittance crosses 0.5: the median of the ray's termination distribution.
+
+    Exact for the piecewise-constant density of the intervals: in the interval ``k`` where the
+    optical depth ``tau_<k + tau_k`` first reaches ``ln 2``, the crossing lies at the fraction
+    ``(ln 2 - tau_<k) / tau_k`` of the interval.
+
+    Parameters
+    ----------
+    sigma : (..., n)
+    edges : (..., n + 1)
+        Sorted interval edges in the ray parameter.
+
+    Returns
+    -------
+    (...,) the ray parameter of the crossing; 0 where the opacity stays below 0.5.
+    """
+    ln2 = 0.6931471805599453
+    deltas = edges[..., 1:] - edges[..., :-1]
+    tau = optical_thickness(sigma, deltas)
+    before = _exclusive_sum(tau)
+    crossed = (before + tau) >= ln2
+    ok = crossed[..., -1] if crossed.shape[-1] else torch.zeros(sigma.shape[:-1], dtype=torch.bool, device=sigma.device)
+    k = crossed.to(torch.uint8).argmax(dim=-1, keepdim=True)  # first crossing (0 if none)
+    tau_k = tau.gather(-1, k).squeeze(-1)
+    frac = ((ln2 - before.gather(-1, k).squeeze(-1)) / tau_k.clamp_min(1e-30)).clamp(0, 1)
+    t = edges.gather(-1, k).squeeze(-1) + frac * deltas.gather(-1, k).squeeze(-1)
+    return torch.where(ok, t, torch.zeros_like(t))
+
+
+def opacity_loss(opacity: Tensor, alpha: Tensor) -> Tensor:
+    """Mean squared difference between rendered opacity and the images' alpha.
+
+    opacity, alpha : (n_rays,) in [0, 1] -> scalar. Pushes rays through transparent pixels to
+    zero density (no fog or floaters where the images see background) and rays through the
+    object to full opacity.
+    """
+    return torch.mean((opacity - alpha) ** 2)
+
+
+def distortion_loss(weights: Tensor, edges: Tensor, scale: float | Tensor = 1.0) -> Tensor:
+    """The distortion loss of mip-NeRF 360 in the O(n) form of DVGOv2, mean over rays.
+
+    ``sum_{i,j} w_i w_j |m_i - m_j| + 1/3 sum_i w_i^2 d_i`` with interval midpoints ``m`` and
+    lengths ``d`` in units of ``scale`` (the ray parameter divided by ``scale``, e.g. the scene's
+    far - near, so that the loss does not depend on the scene's size). It is smallest when each
+    ray's weight sits in one short interval: it pulls the density into a thin surface and removes
+    the fog in front of and behind it. The double sum over sorted midpoints is
+    ``2 sum_i w_i (m_i W_<i - (wm)_<i)`` with exclusive cumulative sums, so it costs O(n).
+
+    Parameters
+    ----------
+    weights : (n_rays, n)
+    edges : (n_rays, n + 1) sorted
+    scale : float or 0-d tensor > 0
+
+    Returns
+    -------
+    scalar tensor
+    """
+    s = edges / scale
+    mid = 0.5 * (s[..., 1:] + s[..., :-1])
+    d = s[..., 1:] - s[..., :-1]
+    w_before = _exclusive_sum(weights)
+    wm_before = _exclusive_sum(weights * mid)
+    bi = 2.0 * (weights * (mid * w_before - wm_before)).sum(dim=-1)
+    uni = (weights.pow(2) * d).sum(dim=-1) / 3.0
+    return (bi + uni).mean()

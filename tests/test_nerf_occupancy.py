@@ -108,3 +108,56 @@ def test_carving_with_opaque_views_carves_nothing():
     c2w, K, size = _camera_ring(n=4)
     g = OccupancyGrid(torch.tensor([[-1.5] * 3, [1.5] * 3]), resolution=16)
     assert g.carve(c2w, K, torch.ones(4, size, size), near=2.5) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("res_density,res_cells", [(13, 5), (16, 8), (9, 9), (7, 12)])
+def test_grid_cell_max_density_is_the_exact_bound(res_density, res_cells):
+    """The per-cell bound of a grid field against its naive twin: the max over the grid vertices
+    whose intervals touch the cell; it is never exceeded by the density at points in the cell."""
+    from nerf.fields import GridField
+
+    f = GridField(AABB, res_density=res_density)
+    gen = torch.Generator().manual_seed(res_density)
+    with torch.no_grad():
+        f.density_grid.copy_(torch.randn(f.density_grid.shape, generator=gen) * 3)
+    bound = f.cell_max_density(res_cells)
+    assert bound.shape == (res_cells,) * 3
+    lo, hi = AABB[0], AABB[1]
+    r = res_density
+    vert_u = torch.arange(r, dtype=torch.float64) / (r - 1)  # vertex positions in [0, 1]
+    raw = f.density_grid[0, 0].detach().permute(2, 1, 0).double()  # [ix, iy, iz]
+    scale = (r / 2.0) / float((0.5 * (hi - lo)).amax())
+    for ix in range(res_cells):
+        for iy in range(res_cells):
+            for iz in range(res_cells):
+                sel = []
+                for j in (ix, iy, iz):
+                    a, b = j / res_cells, (j + 1) / res_cells
+                    # vertex i's interval [u_{i-1}, u_{i+1}] overlaps the cell's open interval
+                    left = torch.cat([vert_u[:1], vert_u[:-1]])
+                    right = torch.cat([vert_u[1:], vert_u[-1:]])
+                    sel.append(((left < b - 1e-12) & (right > a + 1e-12)).nonzero().squeeze(-1))
+                naive = raw[sel[0]][:, sel[1]][:, :, sel[2]].max()
+                want = torch.nn.functional.softplus(naive) * scale
+                assert float(bound[ix, iy, iz]) == pytest.approx(float(want), rel=1e-5)
+                u = (torch.rand(500, 3, generator=gen) + torch.tensor([ix, iy, iz])) / res_cells
+                pts = lo + u * (hi - lo)
+                assert float(f.density(pts).max()) <= float(bound[ix, iy, iz]) * (1 + 1e-5)
+
+
+def test_update_from_max_never_drops_a_cell_that_holds_density():
+    from nerf.fields import GridField
+
+    f = GridField(AABB, res_density=32)
+    with torch.no_grad():
+        f.density_grid.fill_(-30.0)  # empty
+        f.density_grid[0, 0, 10:12, 20:22, 5:7] = 8.0  # one dense voxel
+    g = OccupancyGrid(AABB, resolution=16, threshold=0.01)
+    g.update_from_max(f.cell_max_density(16))
+    # every point where the field is dense enough lies in an occupied cell
+    gen = torch.Generator().manual_seed(0)
+    pts = AABB[0] + torch.rand(200_000, 3, generator=gen) * (AABB[1] - AABB[0])
+    dense = f.density(pts) * float(g.cell_size.amax()) > 0.01
+    assert dense.sum() > 10
+    assert bool(g.occupied(pts[dense]).all())
+    assert g.occupied_fraction() < 0.05
