@@ -9,7 +9,8 @@ Grid
 Smoothing
     A trained grid field is noisy at the scale of its voxels (the images constrain the integral of
     the density along rays, not its value at a point), so its iso-surfaces are porous. For a run,
-    the sampled grid is smoothed with a Gaussian of ``smooth`` grid voxels before extraction.
+    the sampled grid is smoothed with a Gaussian of ``smooth`` voxels of the field's own density
+    grid (0.5 by default), whatever the extraction resolution.
 Default level
     For a trained run (``eval mesh --run``), the level is calibrated on the training views, on the
     (smoothed) grid itself: the median, over training rays that hit the object (alpha > 0.99), of
@@ -558,7 +559,7 @@ class MeshConfig:
     chunk: int = _f(2**18, "points per density query")
     pad: bool = _f(True, "zero-density border so surfaces close")
     use_occupancy: bool = _f(True, "query only occupied cells (dilated) when the run has a grid")
-    smooth: float = _f(1.0, "mc: Gaussian smoothing of the density grid, in grid voxels (0 = none)")
+    smooth: float = _f(0.5, "mc: Gaussian smoothing (sigma) of the density before extraction, in voxels of the field's density grid (of the extraction grid for MLP fields); 0 = none")
     level_transmittance: float = _f(0.95, "mc: calibrate the level where the training rays' transmittance first falls below this")
     fill: bool = _f(True, "mc: outer surface only (flood-fill the empty space from outside; no shells inside solids)")
     keep_largest: bool = _f(False, "keep only the largest component")
@@ -641,7 +642,10 @@ def _mc_from_run(run, cfg: MeshConfig, fld, device):
     aabb = _check_aabb(model.aabb)
     grid, axes = density_grid(fld.density, aabb, cfg.res, cfg.chunk, occ, cfg.progress, device)
     if cfg.smooth > 0:
-        grid = ndimage.gaussian_filter(grid, cfg.smooth, mode="constant", cval=0.0)
+        step = np.array([a[1] - a[0] for a in axes])  # extraction voxel per axis
+        r = getattr(fld, "res_density", None)
+        voxel = (aabb[1] - aabb[0]) / (r - 1) if r else step
+        grid = ndimage.gaussian_filter(grid, cfg.smooth * voxel / step, mode="constant", cval=0.0)
     level = cfg.level
     if level is None:
         frames = _train_frames(run)

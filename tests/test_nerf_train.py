@@ -273,3 +273,22 @@ def test_train_cli_preset_named_in_the_config_file(data_dir, tmp_path):
     assert c["preset"] == "mlp-small" and c["field"] == "mlp"
     assert c["n_harmonic_xyz"] == PRESETS["mlp-small"]["n_harmonic_xyz"]  # from the preset
     assert (c["hidden"], c["skips"], c["hidden_dir"]) == (16, [], 8)  # file, file, flag
+
+
+def test_tiny_run_depth_on_the_sphere(run_dir):
+    """The median depth of a short run on the built-in sphere is within 1% of the scene's diagonal
+    of the analytic depth (datagen's depth maps of the unit sphere), and finite everywhere."""
+    r = load_run(run_dir)
+    ds = load_dataset(r.data_dir, splits=("test",), load_depth=True)
+    fr = ds.splits["test"]
+    diag = 2.0 * math.sqrt(3.0)  # the unit sphere's bounding box
+    errs = []
+    for i in range(fr.n):
+        out = render_image(r.model, torch.from_numpy(fr.c2w[i]), fr.intrinsics(i), fr.width, fr.height,
+                           r.config, torch.ones(3))
+        assert torch.isfinite(out["depth_median"]).all() and torch.isfinite(out["depth"]).all()
+        gt = torch.from_numpy(fr.depth[i])
+        mask = (torch.from_numpy(fr.images[i, ..., 3]) > 0.5) & (gt > 0)
+        errs.append((out["depth_median"] - gt)[mask].abs())
+    mae = float(torch.cat(errs).mean())
+    assert mae < 0.01 * diag, f"median depth MAE {mae:.4f} = {100 * mae / diag:.2f}% of the diagonal"
