@@ -1,4 +1,4 @@
-"""``python -m eval {psnr,mesh,geometry}``: the evaluation commands (parse, then call)."""
+"""``python -m eval {psnr,mesh,geometry,report}``: the evaluation commands (parse, then call)."""
 
 from __future__ import annotations
 
@@ -23,6 +23,8 @@ COMMANDS = {
              "extract a colored mesh from a run (marching cubes)"),
     "geometry": ("eval.geometry", "GeometryConfig", "eval_geometry",
                  "Chamfer / F-score of a mesh against the GT"),
+    "report": ("eval.report", "ReportConfig", "eval_report",
+               "one self-contained HTML page of a run (RUN/report.html)"),
 }
 
 
