@@ -1,4 +1,5 @@
-"""``nerf``: train a coarse/fine NeRF (``nerf train``), render a run (``nerf render``).
+"""``nerf``: train a coarse/fine NeRF (``nerf train``), render a run (``nerf render``), view a run
+live in the browser (``nerf view``).
 
 ``nerf eval ...`` is the same as ``python -m eval ...`` (``eval`` is also a bash builtin).
 """
@@ -75,11 +76,35 @@ def _render(argv: list[str]) -> int:
     return 0
 
 
+def _view(argv: list[str]) -> int:
+    from nerf.view import ViewConfig
+
+    p = _Parser(prog="nerf view", description=ViewConfig.__doc__)
+    p.add_argument("--config", type=Path, default=None, help="JSON file of config fields")
+    add_config_args(p, ViewConfig)
+    args = p.parse_args(argv)
+    cfg = config_from_args(ViewConfig, args, config_file=args.config)
+    import logging
+
+    from nerf.view import view
+
+    logging.basicConfig(level=logging.INFO, format="%(message)s", stream=sys.stderr)
+    logging.getLogger("websockets").setLevel(logging.WARNING)
+
+    def ready(url: str) -> None:
+        print(f"viewer: {url}  (Ctrl-C stops it)", flush=True)
+
+    n = view(cfg, ready=ready)
+    print(f"viewer stopped ({n} renders)", flush=True)
+    return 0
+
+
 def _main(argv: list[str]) -> int:
     if not argv or argv[0] in ("-h", "--help"):
         print("usage: nerf {train,render,eval} ...\n\n"
               "  train   train a coarse/fine NeRF on a dataset (nerf train --help)\n"
               "  render  render a trained run's views and a video (nerf render --help)\n"
+              "  view    a live browser viewer of a run or a dataset (nerf view --help)\n"
               "  eval    the eval commands: psnr, mesh, geometry (same as python -m eval)")
         return 0 if argv else 2
     cmd, rest = argv[0], argv[1:]
@@ -87,11 +112,13 @@ def _main(argv: list[str]) -> int:
         return _train(rest)
     if cmd == "render":
         return _render(rest)
+    if cmd == "view":
+        return _view(rest)
     if cmd == "eval":
         from eval.cli import main as eval_main
 
         return eval_main(rest)
-    raise UserError(f"unknown command {cmd!r}; use train, render or eval")
+    raise UserError(f"unknown command {cmd!r}; use train, render, view or eval")
 
 
 def main(argv: list[str] | None = None) -> int:
