@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The main job on the built-in default scene: datagen -> nerf train -> eval psnr / mesh / geometry.
+# The main job on the built-in default scene: datagen -> nerf train -> eval psnr / mesh / geometry
+# -> nerf render --path spiral -> eval report (RUN/report.html, printed last).
 # Usage: bash scripts/demo.sh [OUT_DIR]      (default: demo/; set MINUTES=3 to train longer)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -19,10 +20,18 @@ $PY -m eval mesh --run "$OUT/run" --out "$OUT/run/mesh.ply" --res 192
 T4=$(date +%s)
 $PY -m eval geometry --run "$OUT/run"
 T5=$(date +%s)
+rm -rf "$OUT/run/spiral"
+$PY -m nerf render --run "$OUT/run" --path spiral --out "$OUT/run/spiral" --frames 24
+T6=$(date +%s)
+$PY -m eval report --run "$OUT/run"
+T7=$(date +%s)
 echo
-echo "stage times (s): datagen $((T1-T0)), train $((T2-T1)), eval psnr $((T3-T2)), eval mesh $((T4-T3)), eval geometry $((T5-T4))"
+echo "stage times (s): datagen $((T1-T0)), train $((T2-T1)), eval psnr $((T3-T2)), eval mesh $((T4-T3)), eval geometry $((T5-T4)), spiral $((T6-T5)), report $((T7-T6))"
 echo "dataset:           $OUT/data (RGBA PNGs, depth .npy, mesh.ply)"
 echo "validation renders: $OUT/run/val/"
 echo "test-view pictures: $OUT/run/eval_test/ (ground truth | render | error | depth), metrics.json"
 echo "extracted mesh:     $OUT/run/mesh.ply (open it in MeshLab)"
 echo "geometry report:    $OUT/run/geometry.json and geometry.png"
+echo "spiral render:      $OUT/run/spiral/video.gif"
+echo "report (open it in a browser, no server needed):"
+echo "$OUT/run/report.html"
