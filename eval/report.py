@@ -247,7 +247,7 @@ def scene_payload(mesh_path: Path | None, cams: dict | None, max_faces: int) -> 
             "faces": _b64(f.astype("<u2" if len(v) < 2**16 else "<u4")),
             "index_bits": 16 if len(v) < 2**16 else 32,
             "colors": _b64(c) if c is not None else None,
-            "n_vertices": int(len(v)), "n_faces": int(len(f)), "n_faces_file": int(len(m.faces)),
+            "n_vertices": len(v), "n_faces": len(f), "n_faces_file": len(m.faces),
         }
         pts.append(v)
     if cams is not None:
@@ -336,9 +336,9 @@ def curves_png(rows: list[dict]) -> bytes | None:
         ax.set_xlabel(labels[x])
         ax.grid(alpha=0.3)
         ax = axs[1, j]
-        for key, style in (("psnr", dict(color="tab:blue", lw=1.2, label="train PSNR")),
-                           ("val_psnr", dict(color="tab:green", marker="o", ms=4, lw=1,
-                                             label="validation PSNR"))):
+        for key, style in (("psnr", {"color": "tab:blue", "lw": 1.2, "label": "train PSNR"}),
+                           ("val_psnr", {"color": "tab:green", "marker": "o", "ms": 4, "lw": 1,
+                                         "label": "validation PSNR"})):
             s = series(key, x)
             if s is not None:
                 ax.plot(*s, **style)
@@ -448,7 +448,7 @@ def _section_training(run: Path, cfg: dict) -> str:
         groups: dict[str, list[Path]] = {}
         for p in pngs:
             groups.setdefault(re.sub(r"_view\d+$", "", p.stem), []).append(p)
-        newest = sorted(groups)[-1]
+        newest = max(groups)
         imgs = "".join(f'<figure><img src="{_image_uri(p)}" alt="{E(p.name)}"><figcaption>{E(p.name)}'
                        "</figcaption></figure>" for p in groups[newest][:8])
         parts.append(f"<h3>newest validation renders ({E(newest)}; ground truth | render)</h3>"

@@ -68,7 +68,7 @@ def bare_run(report_run, tmp_path_factory) -> Path:
 
 
 def _scene_data(html: str) -> dict:
-    m = re.search(r'<script type="application/json" id="scene-data">(.*?)</script>', html, re.S)
+    m = re.search(r'<script type="application/json" id="scene-data">(.*?)</script>', html, re.DOTALL)
     assert m, "no scene data"
     return json.loads(m.group(1))
 
@@ -112,7 +112,7 @@ def test_report_of_a_bare_run_lists_the_commands(bare_run):
                 f"python -m nerf render --run {r} --path spiral --out {r}/spiral",
                 f"python -m eval geometry --run {r}",
                 f"python -m eval mesh --run {r} --out {r}/mesh.ply",
-                f"python -m nerf train --data"):
+                "python -m nerf train --data"):
         assert cmd in html, cmd
     assert 'alt="training curves"' in html  # what the run has is still shown
     assert _scene_data(html)["mesh"] is None  # the cameras alone are drawn
@@ -179,7 +179,7 @@ def test_decimation_caps_faces_and_keeps_the_surface():
     assert np.all(np.abs(r - 1) < 0.05), (r.min(), r.max())  # cluster means stay near the sphere
     assert np.all(c[:, 2] <= 30)  # colours are means of the originals
     assert len(np.unique(np.sort(f, 1), axis=0)) == len(f)  # no duplicate faces
-    v2, f2, c2 = decimate_vertex_clustering(m.vertices, m.faces, col, 10**6)
+    _, f2, c2 = decimate_vertex_clustering(m.vertices, m.faces, col, 10**6)
     assert len(f2) == len(m.faces) and c2 is col  # under the cap: unchanged
 
 
