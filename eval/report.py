@@ -57,7 +57,7 @@ class ReportConfig:
 
     run: str = _f("", "run directory")
     out: str = _f("", "output HTML file; default RUN/report.html")
-    spiral: str = _f("", "folder of a spiral render (video.gif); default RUN/spiral, else any RUN/*/video.gif")
+    spiral: str = _f("", "folder of a spiral render (video.gif); default RUN/spiral, else RUN/*spiral*/")
     max_faces: int = _f(50_000, "mesh faces shown in the 3D view at most (decimated above)")
     max_cameras: int = _f(500, "training cameras drawn as frustums at most (evenly subsampled)")
     progress: bool = _f(True, "show a progress bar")
@@ -505,7 +505,7 @@ def _find_spiral(run: Path, spiral: str) -> Path | None:
         p = Path(spiral)
         p = p / "video.gif" if p.is_dir() else p
         return p if p.is_file() else None
-    for cand in [run / "spiral" / "video.gif", *sorted(run.glob("*/video.gif"))]:
+    for cand in [run / "spiral" / "video.gif", *sorted(run.glob("*spiral*/video.gif"))]:
         if cand.is_file():
             return cand
     return None

@@ -69,6 +69,31 @@ def test_view_needs_run_or_data():
         view(ViewConfig())
 
 
+def test_view_of_a_dataset_alone_starts_and_stops(report_run):
+    pytest.importorskip("viser")
+    from nerf.checkpoint import load_run
+    from nerf.view import ViewConfig, view
+
+    stop, urls = threading.Event(), []
+
+    def ready(url):
+        urls.append(url)
+        stop.set()
+
+    n = view(ViewConfig(data=str(load_run(report_run).data_dir), port=0), stop=stop, ready=ready)
+    assert n == 0 and len(urls) == 1 and urls[0].startswith("http://127.0.0.1:")
+
+
+def test_view_of_a_non_run_is_one_line_error(tmp_path):
+    from _badinput_util import assert_user_error, diff_snapshots, run_cli, snapshot
+
+    (tmp_path / "plain").mkdir()
+    before = snapshot(tmp_path)
+    assert_user_error(run_cli("nerf", "view", "--run", tmp_path / "plain", "--port", "0"),
+                      "plain/config.json", "not a run directory")
+    assert not diff_snapshots(before, snapshot(tmp_path))
+
+
 def _listening(port: int) -> list[str]:
     """Local addresses (hex, as /proc/net/tcp*) listening on ``port``."""
     out = []
