@@ -165,7 +165,11 @@ def decimate_vertex_clustering(vertices: np.ndarray, faces: np.ndarray, colors: 
         ff = inv.reshape(-1)[f]
         ok = (ff[:, 0] != ff[:, 1]) & (ff[:, 1] != ff[:, 2]) & (ff[:, 0] != ff[:, 2])
         ff = ff[ok]
-        _, first = np.unique(np.sort(ff, 1), axis=0, return_index=True)
+        srt = np.sort(ff, 1)
+        if len(inv) and int(inv.max()) < 2**21:  # pack the sorted corners into one int64 key
+            _, first = np.unique((srt[:, 0] << 42) | (srt[:, 1] << 21) | srt[:, 2], return_index=True)
+        else:
+            _, first = np.unique(srt, axis=0, return_index=True)
         return inv.reshape(-1), ff[np.sort(first)]
 
     small, big = ext / 4096, ext / 2
@@ -177,7 +181,7 @@ def decimate_vertex_clustering(vertices: np.ndarray, faces: np.ndarray, colors: 
             big, best = mid, (inv, ff)
         else:
             small = mid
-        if big / small < 1.02:
+        if big / small < 1.03:
             break
     inv, ff = best
     k = int(inv.max()) + 1
@@ -259,8 +263,9 @@ def scene_payload(mesh_path: Path | None, cams: dict | None, max_faces: int) -> 
     if pts:
         p = np.concatenate(pts, 0).astype(np.float64)
         lo, hi = p.min(0), p.max(0)
-        centre = (v.min(0) + v.max(0)) / 2 if out["mesh"] else (lo + hi) / 2  # orbit the mesh
-        out["target"] = [float(x) for x in centre]
+        if out["mesh"]:  # orbit and frame the mesh; the cameras are a wheel turn away
+            lo, hi = v.min(0).astype(np.float64), v.max(0).astype(np.float64)
+        out["target"] = [float(x) for x in (lo + hi) / 2]
         out["radius"] = float(np.linalg.norm(hi - lo) / 2) or 1.0
     return out
 
@@ -664,7 +669,7 @@ _VIEW_JS = """
     var side = Math.abs(up.z) < 0.9 ? new THREE.Vector3(0, 0, 1) : new THREE.Vector3(1, 0, 0);
     var dir = new THREE.Vector3().crossVectors(up, side).normalize().multiplyScalar(0.8)
       .add(up.clone().multiplyScalar(0.5)).add(side.clone().multiplyScalar(0.6)).normalize();
-    camera.position.copy(target).add(dir.multiplyScalar(r * 2.2));
+    camera.position.copy(target).add(dir.multiplyScalar(r * 2.8));
     scene.add(new THREE.HemisphereLight(0xffffff, 0x888888, 1.6));
     var light = new THREE.DirectionalLight(0xffffff, 1.4); camera.add(light); light.position.set(0.3, 1, 0.5);
     scene.add(camera);
