@@ -207,14 +207,9 @@ def markdown(summary: dict, args, cmd: str, elapsed: float) -> str:
                         _f(100 * r["probe"]["ratio"], "{:.0f} %")] for r in pr]), ""]
     mr = [(r["scene"], k, v) for r in summary["rows"] if r["mesh"] for k, v in r["mesh"].items()]
     if mr:
-        md += ["## Mesh extraction (default config, fine field, occupancy-masked query and calibrated iso-level as `eval mesh`)\n",
-               _table(["scene", "res", "density query s", "marching cubes s", "total s", "faces", "F-score (1 %)",
-                       "Chamfer-L1"],
-                      [[s, k, _f(v.get("query_s"), "{:.1f}"), _f(v.get("marching_cubes_s"), "{:.1f}"),
-                        _f(v.get("total_s"), "{:.1f}"),
-                        str(v.get("faces", v.get("error", "-"))) + (
-                            "" if v.get("level_note") in (None, "calibrated")
-                            else " (mid-range level: no surface at the default level)"),
+        md += ["## Mesh extraction (default config: `eval mesh` with its defaults)\n",
+               _table(["scene", "res", "total s", "faces", "F-score (1 %)", "Chamfer-L1"],
+                      [[s, k, _f(v.get("total_s"), "{:.1f}"), str(v.get("faces", v.get("error", "-"))),
                         _f(v.get("fscore"), "{:.3f}"), _f(v.get("chamfer_l1"), "{:.4f}")] for s, k, v in mr]), ""]
     if summary["failed"]:
         md += ["## Failed jobs\n"] + [f"- {f['kind']} {f['scene']} {f['config']}: {f['error']}"

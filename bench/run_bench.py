@@ -415,10 +415,11 @@ def job_train(job: dict) -> dict:
     # final evaluation on every test view (a pixel subset of them where that would be too slow)
     from nerf.checkpoint import load_run
 
-    model = load_run(run).model
+    loaded = load_run(run)
+    model = loaded.model
     res.update(_final_eval(job, test, es, series, lambda e: render_ours(model, cfg, e, job["chunk"])))
     if name == "default" and job.get("mesh_res"):
-        res["mesh"] = mesh_metrics(model, ds, job["mesh_res"])
+        res["mesh"] = mesh_metrics(loaded, ds, job["mesh_res"])
     res["maxrss_mb"] = maxrss_mb()
     return res
 
@@ -510,42 +511,30 @@ def job_dense(job: dict) -> dict:
             "eval_s": time.perf_counter() - t0}
 
 
-def mesh_metrics(model, ds, resolutions: list[int]) -> dict:
-    """extract_mesh at each resolution, split into density query and marching cubes; F-score vs GT."""
+def mesh_metrics(run, ds, resolutions: list[int]) -> dict:
+    """``eval mesh`` (its defaults: smoothed, calibrated level, outer surface, decimated) at each
+    resolution, timed; F-score vs GT."""
     from eval.geometry import compare_meshes, load_mesh
-    from eval.mesh import calibrated_level, default_level, density_grid, marching_cubes_grid
+    from eval.mesh import MeshConfig, mesh_from_run
 
     gt = load_mesh(ds.mesh_path) if ds.mesh_path else None
     out = {}
-    # the level eval mesh uses by default: calibrated on the training views
-    calibrated = calibrated_level(model, model.fine, ds.splits["train"]) if "train" in ds.splits else None
     for res in resolutions:
         t0 = time.perf_counter()
-        # exactly eval.mesh.extract_mesh, timed in its two halves
-        grid, axes = density_grid(model.fine.density, model.aabb, res, 2**18, model.occupancy, False, "cpu")
-        t1 = time.perf_counter()
-        level, note = (calibrated, "calibrated") if calibrated is not None else (default_level(model.aabb.numpy(), res), None)
-        lo, hi = float(grid.min()), float(grid.max())
-        if not lo < level < hi:
-            # too little trained to reach the default level: time marching cubes at mid-range
-            note = f"no surface at the default level {level:.3g} (density range [{lo:.3g}, {hi:.3g}]); mid-range level"
-            level = 0.5 * (lo + hi)
-        t1 = time.perf_counter()
         try:
-            mesh = marching_cubes_grid(grid, axes, level, pad=True)
+            mesh = mesh_from_run(run, MeshConfig(run=str(run.run_dir), res=res, progress=False))
         except Exception as e:  # noqa: BLE001 - a failed extraction is a result, not a crash
-            out[str(res)] = {"query_s": t1 - t0, "error": str(e)}
+            out[str(res)] = {"total_s": time.perf_counter() - t0, "error": str(e)}
             continue
-        t2 = time.perf_counter()
-        rec = {"query_s": t1 - t0, "marching_cubes_s": t2 - t1, "total_s": t2 - t0, "level": level,
-               "level_note": note, "vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces))}
+        t1 = time.perf_counter()
+        rec = {"total_s": t1 - t0, "vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces))}
         if gt is not None:
             g = compare_meshes(mesh, gt, n_points=100_000)
             rec.update(fscore=g["fscore"], precision=g["precision"], recall=g["recall"],
-                       chamfer_l1=g["chamfer_l1"], tau=g["tau"], compare_s=time.perf_counter() - t2)
+                       chamfer_l1=g["chamfer_l1"], tau=g["tau"], compare_s=time.perf_counter() - t1)
         out[str(res)] = rec
-        print(f"[mesh] res {res}: query {rec['query_s']:.1f}s, mc {rec['marching_cubes_s']:.1f}s, "
-              f"F {rec.get('fscore', float('nan')):.3f}", file=sys.stderr, flush=True)
+        print(f"[mesh] res {res}: {rec['total_s']:.1f}s, F {rec.get('fscore', float('nan')):.3f}",
+              file=sys.stderr, flush=True)
     return out
 
 

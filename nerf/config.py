@@ -46,8 +46,6 @@ class TrainConfig:
     density_act: str = _f("softplus", "density activation: relu, softplus or trunc_exp (exp clamped at e^15)", choices=("relu", "softplus", "trunc_exp"))
     view_dependent: bool = _f(True, "colour depends on the view direction (false for diffuse scenes)")
     n_coarse: int = _f(64, "coarse samples per ray (stratified, jittered in training, midpoints at test)")
-    blur_weights: bool = _f(True, "fine samples from the coarse weights after mip-NeRF's 2-tap max and blur, so the bins next to the coarse surface are sampled too")
-    resample_padding: float = _f(0.01, "with blur_weights: floor added to the blurred coarse weights, times their max")
     n_fine: int = _f(64, "fine samples per ray (importance-sampled from the coarse weights)")
     background: str = _f("white", "background composited under the images' alpha: white, black, or random (per ray in training; white at evaluation)", choices=("white", "black", "random"))
     random_background: bool = _f(True, "train on a random background colour per ray where the images have alpha, so a plain background cannot be explained by fog (evaluation stays on --background)")
@@ -84,7 +82,7 @@ PRESETS: dict[str, dict] = {
         color_min_weight=0.0,
         iters=20000,
         # PyTorch3D trains on the images as they are: none of the geometry terms
-        random_background=False, opacity_weight=0.0, distortion_weight=0.0, blur_weights=False,
+        random_background=False, opacity_weight=0.0, distortion_weight=0.0,
     ),
     # A small MLP NeRF that runs on a CPU (still slow to learn: see bench/).
     "mlp-small": dict(

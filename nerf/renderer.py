@@ -25,7 +25,7 @@ from torch.nn import functional as F
 
 from nerf.config import TrainConfig
 from nerf.rays import image_rays, ray_aabb
-from nerf.sampling import blur_weights, merge_samples, sample_pdf, stratified_samples
+from nerf.sampling import merge_samples, sample_pdf, stratified_samples
 from nerf.volrend import composite, median_depth, render_transmittance, render_weights
 
 
@@ -115,8 +115,7 @@ def render_rays(
     w_c, out_c, n_c = shade(model.coarse, pts_c, viewdirs, mask_c, edges_c, t_c, background, cfg, cfg.early_stop)
 
     # --- fine pass: importance samples from the coarse weights, merged with the coarse samples
-    w_pdf = blur_weights(w_c, cfg.resample_padding) if cfg.blur_weights else w_c
-    t_f = sample_pdf(edges_c, w_pdf, cfg.n_fine, deterministic=not train, generator=generator)
+    t_f = sample_pdf(edges_c, w_c, cfg.n_fine, deterministic=not train, generator=generator)
     t, edges = merge_samples(t_c, t_f, t_near, t_far)
     pts = origins[:, None] + t[..., None] * dirs[:, None]
     mask = hit[:, None].expand_as(t).clone()
@@ -203,8 +202,7 @@ def render_rays_reference(model, origins, dirs, cfg, background):
     sigma_c, rgb_c = eval_field_masked(model.coarse, origins[:, None] + t_c[..., None] * dirs[:, None], viewdirs, ones_c, cfg)
     sigma_c = sigma_c * hit[:, None]
     w_c, _, _ = render_weights(sigma_c, edges_c[:, 1:] - edges_c[:, :-1])
-    w_pdf = blur_weights(w_c, cfg.resample_padding) if cfg.blur_weights else w_c
-    t_f = sample_pdf(edges_c, w_pdf, cfg.n_fine, deterministic=True)
+    t_f = sample_pdf(edges_c, w_c, cfg.n_fine, deterministic=True)
     t, edges = merge_samples(t_c, t_f, t_near, t_far)
     ones = torch.ones_like(t, dtype=torch.bool)
     sigma, rgb = eval_field_masked(model.fine, origins[:, None] + t[..., None] * dirs[:, None], viewdirs, ones, cfg)

@@ -106,20 +106,6 @@ def sample_pdf(
     return t.to(edges.dtype)
 
 
-def blur_weights(weights: Tensor, padding: float = 0.01) -> Tensor:
-    """mip-NeRF's resampling padding: a 2-tap max filter, a 2-tap blur, and a floor.
-
-    ``w'_k = (max(w_{k-1}, w_k) + max(w_k, w_{k+1})) / 2 + padding * max_k w_k`` over
-    (n_rays, n_bins). The fine pass then also samples the bins next to the coarse surface, so a
-    coarse surface that sits one bin too deep cannot hide the true surface from the fine field.
-    """
-    w = weights.detach()
-    left = torch.cat([w[..., :1], w[..., :-1]], dim=-1)
-    right = torch.cat([w[..., 1:], w[..., -1:]], dim=-1)
-    out = 0.5 * (torch.maximum(left, w) + torch.maximum(w, right))
-    return out + padding * out.amax(dim=-1, keepdim=True)
-
-
 def merge_samples(t_coarse: Tensor, t_fine: Tensor, t_near: Tensor, t_far: Tensor) -> tuple[Tensor, Tensor]:
     """Union of coarse and fine sample points, sorted, with edges halfway between neighbours.
 
