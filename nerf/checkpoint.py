@@ -116,10 +116,15 @@ def config_to_dict(cfg: TrainConfig) -> dict:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
 
+# facts about how a run was trained that config.json records besides the fields (under torchrun)
+RUN_FACTS = ("world_size", "backend")
+
+
 def config_from_dict(d: dict, source: str) -> TrainConfig:
+    """A run's ``config.json`` (or a checkpoint's config) as a TrainConfig; RUN_FACTS are dropped."""
     from datagen._cli import config_from_dict as build
 
-    return build(TrainConfig, d, source)
+    return build(TrainConfig, {k: v for k, v in d.items() if k not in RUN_FACTS}, source)
 
 
 # fields whose change makes a checkpoint unusable (the architecture and the scene)

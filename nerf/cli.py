@@ -24,7 +24,9 @@ class _Parser(argparse.ArgumentParser):
 def _train(argv: list[str]) -> int:
     p = _Parser(
         prog="nerf train",
-        description="Train a coarse/fine NeRF on a posed dataset. Precedence: defaults <- --preset <- --config <- flags.",
+        description="Train a coarse/fine NeRF on a posed dataset. Precedence: defaults <- --preset <- --config <- flags. "
+        "Data-parallel on several processes or machines: torchrun --nproc_per_node N -m nerf train ... "
+        "(gloo on CPU, nccl on CUDA; --rays is the global batch; rank 0 writes the run).",
     )
     p.add_argument("--config", type=Path, default=None, help="JSON file of config fields")
     p.add_argument("--resume", action="store_true", help="continue from the newest good checkpoint in --out")
@@ -50,11 +52,17 @@ def _train(argv: list[str]) -> int:
 
         saved = config_from_dict(json.loads(Path(cfg.out, "config.json").read_text()), str(Path(cfg.out, "config.json")))
         cfg = config_from_args(TrainConfig, args, base=saved)
+    from nerf import distributed
     from nerf.train import train
 
-    res = train(cfg, resume=args.resume, progress=not args.no_progress, overwrite=args.overwrite)
-    val = f", val PSNR {res.val_psnr:.2f} dB" if res.val_psnr is not None else ""
-    print(f"trained {res.step} steps in {res.wall_time:.1f} s (train PSNR {res.last_psnr:.2f} dB{val}) -> {res.run_dir}")
+    try:
+        res = train(cfg, resume=args.resume, progress=not args.no_progress, overwrite=args.overwrite)
+    finally:
+        main = distributed.is_main()
+        distributed.cleanup()
+    if main:
+        val = f", val PSNR {res.val_psnr:.2f} dB" if res.val_psnr is not None else ""
+        print(f"trained {res.step} steps in {res.wall_time:.1f} s (train PSNR {res.last_psnr:.2f} dB{val}) -> {res.run_dir}")
     return 0
 
 

@@ -54,10 +54,13 @@ class OccupancyGrid(nn.Module):
         density_fn: Callable[[Tensor], Tensor],
         generator: torch.Generator | None = None,
         chunk: int = 2**17,
+        reduce: Callable[[Tensor], Tensor] | None = None,
     ) -> None:
         """Measure every cell once at a jittered point and refresh ``binary``.
 
-        ``density_fn`` maps world points (n, 3) to sigma (n,) (per world unit).
+        ``density_fn`` maps world points (n, 3) to sigma (n,) (per world unit). ``reduce``, if
+        given, combines the new densities (r, r, r) of every training process before they are
+        used (data-parallel training passes an all-reduce max, so all ranks keep one grid).
         """
         r = self.resolution
         dev = self.aabb.device
@@ -67,6 +70,8 @@ class OccupancyGrid(nn.Module):
         xyz = self.aabb[0] + (idx + jitter) * self.cell_size
         sig = torch.cat([density_fn(xyz[i : i + chunk]).float() for i in range(0, xyz.shape[0], chunk)])
         sig = torch.nan_to_num(sig, nan=0.0, posinf=1e10).reshape(r, r, r)
+        if reduce is not None:
+            sig = reduce(sig)
         old = self.density
         new = torch.where(torch.isnan(old), sig, torch.maximum(old * self.decay, sig))
         self.density.copy_(new)

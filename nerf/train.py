@@ -15,6 +15,7 @@ import torch
 
 from datagen.dataset import Frames, load_dataset
 from datagen.errors import UserError
+from nerf import distributed
 from nerf.checkpoint import (
     background_color,
     check_compatible,
@@ -136,6 +137,20 @@ def _set_rng_state(gen: torch.Generator, state: dict) -> None:
         np.random.set_state(("MT19937", np.asarray(state["numpy"], dtype=np.uint32), 624))
 
 
+def _rank_rng(data: dict, rank: int, n_ranks: int) -> dict:
+    """This rank's saved RNG states: its own if the run had ``n_ranks`` processes, else rank 0's."""
+    ranks = data.get("rng_ranks")
+    return ranks[rank] if ranks is not None and len(ranks) == n_ranks else data["rng"]
+
+
+def _run_config(cfg: TrainConfig, n_ranks: int) -> dict:
+    """``config.json``: every field; under torchrun also ``world_size`` and ``backend``."""
+    d = config_to_dict(cfg)
+    if n_ranks > 1:
+        d.update(world_size=n_ranks, backend=distributed.backend())
+    return d
+
+
 def _discard_checkpoint_of(run: Path, step: int) -> None:
     """A checkpoint whose parameters produced a non-finite loss is not a good checkpoint."""
     from nerf.checkpoint import ckpt_dir
@@ -170,15 +185,17 @@ def train(
             raise UserError(f"--{name.replace('_', '-')}: must be positive, got {getattr(cfg, name)}")
     if cfg.minutes < 0:
         raise UserError(f"--minutes: must be >= 0, got {cfg.minutes}")
-    device = resolve_device(cfg.device)
-    torch.set_num_threads(cfg.threads or os.cpu_count() or 1)
+    device = distributed.setup(resolve_device(cfg.device))  # torchrun: join the group (else no-op)
+    n_ranks, my_rank, main = distributed.world_size(), distributed.rank(), distributed.is_main()
+    local_rays = distributed.rays_per_rank(cfg.rays, n_ranks)  # --rays is the global batch
+    torch.set_num_threads(cfg.threads or distributed.default_threads())
     ds = load_dataset(cfg.data, splits=("train", "val"), load_depth=False)
     frames = ds.splits["train"]
     run = Path(cfg.out)
     cfg_path = run / "config.json"
     start_step, wall = 0, 0.0
     gen = torch.Generator(device=device)
-    gen.manual_seed(cfg.seed)
+    gen.manual_seed(distributed.rank_seed(cfg.seed, my_rank))
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     model = NeRFModel(cfg, ds.aabb, ds.near, ds.far).to(device)
@@ -195,85 +212,109 @@ def train(
         check_compatible(data.get("config", {}), cfg, str(path))
         model.load_state_dict(data["model"])
         opt.load_state_dict(data["optimizer"])
-        _set_rng_state(gen, data["rng"])
         start_step, wall = int(data["step"]), float(data.get("wall_time", 0.0))
-        print(f"resuming from {path} (step {start_step})", file=sys.stderr)
-    if overwrite and not resume and run.exists():
+        _set_rng_state(gen, _rank_rng(data, my_rank, n_ranks))
+        if my_rank > 0 and len(data.get("rng_ranks", ())) != n_ranks:  # another world size
+            gen.manual_seed(distributed.rank_seed(cfg.seed, my_rank, start_step))
+        if main:
+            print(f"resuming from {path} (step {start_step})", file=sys.stderr)
+    distributed.broadcast_module(model)  # every rank starts from rank 0's parameters
+    distributed.barrier()  # every rank has checked and read the run before rank 0 writes it
+    if main and overwrite and not resume and run.exists():
         import shutil
 
         if not (run / "config.json").is_file() and any(run.iterdir()):
             raise UserError(f"{run}: --overwrite refuses to delete a non-empty folder that is not a run (no config.json)")
         shutil.rmtree(run)
-    run.mkdir(parents=True, exist_ok=True)
-    cfg_path.write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")
     metrics_path = run / "metrics.jsonl"
-    if found is None and metrics_path.exists():
-        metrics_path.unlink()
+    if main:
+        run.mkdir(parents=True, exist_ok=True)
+        cfg_path.write_text(json.dumps(_run_config(cfg, n_ranks), indent=2) + "\n")
+        if found is None and metrics_path.exists():
+            metrics_path.unlink()
 
     def checkpoint(step: int) -> None:
+        extra = {"rng_ranks": distributed.gather_objects(_rng_state(gen))} if n_ranks > 1 else {}
+        if not main:
+            return
         save_checkpoint(run, step, {
             "model": model.state_dict(), "optimizer": opt.state_dict(), "wall_time": wall,
             "config": config_to_dict(cfg), "rng": _rng_state(gen),
             "scene": {"aabb": torch.as_tensor(ds.aabb).tolist(), "near": ds.near, "far": ds.far},
+            **extra,
         }, keep=cfg.keep_ckpts)
 
     src = _RaySource(frames, device)
     if model.occupancy is not None and cfg.carve and found is None:
         kept = model.occupancy.carve(src.c2w, src.K, src.rgba[:, 3].view(src.n, src.h, src.w), ds.near)
-        if progress:
+        if progress and main:
             print(f"space carving from the training masks: {100 * kept:.1f}% of the box kept", file=sys.stderr)
     val_frames = ds.splits.get("val")
     fixed_bg = background_color(cfg.background, device)
     budget = cfg.minutes * 60.0 if cfg.minutes > 0 else float("inf")
     from tqdm import tqdm
 
-    bar = tqdm(total=cfg.iters, initial=start_step, disable=not progress, file=sys.stderr,
+    bar = tqdm(total=cfg.iters, initial=start_step, disable=not (progress and main), file=sys.stderr,
                dynamic_ncols=True, unit="step", mininterval=0.5)
     step, last_psnr, val_psnr = start_step, float("nan"), None
     model.train()
-    with open(metrics_path, "a") as mfh:
-        while step < cfg.iters and wall < budget:
+
+    def out_of_time() -> bool:  # rank 0's clock decides for every rank
+        return budget < float("inf") and distributed.rank0_decides(wall >= budget, device)
+
+    with open(metrics_path if main else os.devnull, "a") as mfh:
+        while step < cfg.iters and not out_of_time():
             t0 = time.perf_counter()
             for g in opt.param_groups:
                 g["lr"] = lr_at(cfg, step) * g["scale"]
-            o, d, rgba = src.sample(cfg.rays, gen)
+            o, d, rgba = src.sample(local_rays, gen)
             if cfg.background == "random":
-                bg = torch.rand(cfg.rays, 3, generator=gen, device=device)
+                bg = torch.rand(local_rays, 3, generator=gen, device=device)
             else:
                 bg = fixed_bg
             target = composite_on(rgba, bg)
+            err = None
             try:
                 out = render_rays(model, o, d, cfg, True, bg, gen)
             except FloatingPointError as e:
-                _discard_checkpoint_of(run, step)
-                raise TrainingDiverged(f"step {step}: {e}; last good checkpoint kept in {run / 'checkpoints'}")
+                err = e
+            if not distributed.all_ranks_true(err is None, device):  # every rank stops together
+                if main:
+                    _discard_checkpoint_of(run, step)
+                raise TrainingDiverged(f"step {step}: {err or 'the field returned NaN or Inf on another rank'}; last good checkpoint kept in {run / 'checkpoints'}")
             mse = torch.mean((out["rgb"] - target) ** 2)
             loss = mse + torch.mean((out["rgb_coarse"] - target) ** 2)
             if cfg.field == "grid" and cfg.tv_weight > 0:
                 loss = loss + cfg.tv_weight * (model.fine.tv_loss(32, gen) + model.coarse.tv_loss(32, gen))
-            if not torch.isfinite(loss):
-                _discard_checkpoint_of(run, step)
+            if not distributed.all_ranks_true(bool(torch.isfinite(loss)), device):
+                if main:
+                    _discard_checkpoint_of(run, step)
                 raise TrainingDiverged(f"step {step}: loss is {float(loss)}; last good checkpoint kept in {run / 'checkpoints'}")
             opt.zero_grad(set_to_none=True)
             loss.backward()
+            distributed.average_gradients(model.parameters())  # under torchrun; else no-op
             opt.step()
             step += 1
             if model.occupancy is not None and step >= cfg.occ_warmup and step % cfg.occ_every == 0:
-                model.occupancy.update(_density_for_occupancy(model), generator=gen)
+                model.occupancy.update(_density_for_occupancy(model), generator=gen,
+                                       reduce=distributed.max_over_ranks)
             wall += time.perf_counter() - t0
-            last_psnr = psnr_from_mse(float(mse.detach()))
             bar.update(1)
+            if step % cfg.log_every == 0 or step == cfg.iters or (cfg.val_every > 0 and step % cfg.val_every == 0):
+                # a host sync, only when shown; under torchrun the mean over the ranks' shares
+                shown_mse, shown_loss = distributed.mean_over_ranks(torch.stack([mse.detach(), loss.detach()])).tolist()
+                last_psnr = psnr_from_mse(shown_mse)
             if step % cfg.log_every == 0 or step == cfg.iters:
-                bar.set_postfix(loss=f"{float(loss.detach()):.4f}", psnr=f"{last_psnr:.2f}", refresh=False)
+                bar.set_postfix(loss=f"{shown_loss:.4f}", psnr=f"{last_psnr:.2f}", refresh=False)
             rec = None
             if step % cfg.log_every == 0:
-                rec = {"step": step, "time": round(wall, 3), "loss": float(loss.detach()), "psnr": last_psnr,
+                rec = {"step": step, "time": round(wall, 3), "loss": shown_loss, "psnr": last_psnr,
                        "samples_per_ray": float(out["n_evals"].float().mean()), "lr": lr_at(cfg, step)}
                 if model.occupancy is not None:
                     rec["occupied"] = model.occupancy.occupied_fraction()
-            if cfg.val_every > 0 and val_frames is not None and step % cfg.val_every == 0:
+            if main and cfg.val_every > 0 and val_frames is not None and step % cfg.val_every == 0:
                 val_psnr = validate(model, val_frames, cfg, device, run / "val", step)
-                rec = rec or {"step": step, "time": round(wall, 3), "loss": float(loss.detach()), "psnr": last_psnr}
+                rec = rec or {"step": step, "time": round(wall, 3), "loss": shown_loss, "psnr": last_psnr}
                 rec["val_psnr"] = val_psnr
             if rec is not None:
                 mfh.write(json.dumps(rec) + "\n")
@@ -283,7 +324,9 @@ def train(
             if callback is not None:
                 callback(step, wall, model)
         bar.close()
-        if val_frames is not None and cfg.val_every > 0 and (val_psnr is None or step % cfg.val_every != 0):
+        if step > start_step:
+            last_psnr = psnr_from_mse(distributed.mean_over_ranks(mse.detach()).item())
+        if main and val_frames is not None and cfg.val_every > 0 and (val_psnr is None or step % cfg.val_every != 0):
             val_psnr = validate(model, val_frames, cfg, device, run / "val", step)
             mfh.write(json.dumps({"step": step, "time": round(wall, 3), "val_psnr": val_psnr}) + "\n")
     checkpoint(step)

@@ -28,7 +28,8 @@ $PIP install -q "torch==2.13.0"
 # pyrender 0.1.45 pins PyOpenGL==3.1.0, whose OSMesa binding cannot create a context
 # (no OSMesaCreateContextAttribs). pyproject.toml lists pyrender's real dependencies with
 # PyOpenGL>=3.1.7; pyrender itself goes in with --no-deps so pip never downgrades PyOpenGL.
-$PIP install -q -e ".[test]"
+# the cluster extra (Ray) too, so that CI runs the tests marked `ray`
+$PIP install -q -e ".[test,cluster]"
 $PIP install -q --no-deps "pyrender==0.1.45"
 $VENV/bin/python -c "import OpenGL, pyrender; assert tuple(int(x) for x in OpenGL.__version__.split('.')[:3]) >= (3,1,7), OpenGL.__version__"
 rm -f "$VENV"/.setup-*
