@@ -117,6 +117,14 @@ class MakeSceneConfig:
         default=False,
         metadata={"help": "replace an existing --out (only once the new dataset is complete)"},
     )
+    workers: int = field(
+        default=1,
+        metadata={
+            "help": "processes that render the views, each with its own OSMesa context; same bytes "
+            "as 1. Pays with free cores and enough work: about 1.5x on 2 cores from ~100 views at "
+            "128 px (see bench/results/scaleout.md); 1 renders in this process"
+        },
+    )
 
 
 def _versions() -> dict:
@@ -166,7 +174,7 @@ def validate(cfg: MakeSceneConfig) -> None:
         raise UserError("--mesh and --preset: give one of them, not both")
     if cfg.preset is not None:
         choice("preset", cfg.preset, tuple(PRESETS))
-    for name in ("views", "size", "supersample"):
+    for name in ("views", "size", "supersample", "workers"):
         positive(name, getattr(cfg, name))
     for name in ("val_views", "test_views", "ambient", "jitter", "radius"):
         non_negative(name, getattr(cfg, name))
@@ -347,7 +355,7 @@ def make_scene(cfg: MakeSceneConfig, progress: bool = True, stats: dict | None =
         znear = max(0.5 * (radius - r_object), 1e-3)
         zfar = radius + 2.0 * r_box
         t_render = time.perf_counter()
-        renderer = MeshRenderer(
+        renderer_args = (
             meshes,
             k,
             znear,
@@ -357,7 +365,19 @@ def make_scene(cfg: MakeSceneConfig, progress: bool = True, stats: dict | None =
             cfg.lights,
             cfg.ambient,
             cfg.background,
-        )  # before the bar: may fail (no GL)
+        )
+        jobs = []  # (name, pose) of every view, in file order
+        for split, c2w in poses.items():
+            (tmp / split).mkdir()
+            digits = max(3, len(str(len(c2w) - 1)))
+            jobs += [(f"{split}/r_{i:0{digits}d}", pose) for i, pose in enumerate(c2w)]
+        workers = min(cfg.workers, len(jobs))
+        # one renderer here, or one per worker process; made before the bar: may fail (no GL)
+        views = (
+            _render_in_processes(workers, renderer_args, tmp, jobs, outputs)
+            if workers > 1
+            else _render_here(MeshRenderer(*renderer_args), tmp, jobs, outputs)
+        )
         bar = tqdm(
             total=n_total,
             desc="rendering",
@@ -366,28 +386,30 @@ def make_scene(cfg: MakeSceneConfig, progress: bool = True, stats: dict | None =
             disable=not progress,
             dynamic_ncols=True,
         )
-        with renderer, bar, _deferred_interrupt() as check_interrupt:
-            for split, c2w in poses.items():
-                (tmp / split).mkdir()
-                digits = max(3, len(str(len(c2w) - 1)))
-                frames = []
-                for i, pose in enumerate(c2w):
-                    check_interrupt()
-                    name = f"{split}/r_{i:0{digits}d}"
-                    frame = _write_view(tmp, name, renderer.render(pose), outputs)
-                    frame["transform_matrix"] = pose
-                    frames.append(frame)
+        frames = {}
+        with bar, _deferred_interrupt() as check_interrupt:
+            try:
+                for name, frame in views:
+                    frames[name] = frame
                     bar.update(1)
-                meta = dataset.split_json(
-                    frames, k.width, k.height, k.fx, k.fy, k.cx, k.cy, aabb, near, far, "mesh.ply"
-                )
-                dataset.write_json(tmp / f"transforms_{split}.json", meta)
+                    check_interrupt()
+            finally:
+                views.close()
+        for split, c2w in poses.items():
+            split_frames = []
+            for name, pose in jobs:
+                if name.split("/", 1)[0] == split:
+                    split_frames.append({**frames[name], "transform_matrix": pose})
+            meta = dataset.split_json(
+                split_frames, k.width, k.height, k.fx, k.fy, k.cx, k.cy, aabb, near, far, "mesh.ply"
+            )
+            dataset.write_json(tmp / f"transforms_{split}.json", meta)
         render_s = time.perf_counter() - t_render
         settings = {
             key: val
             for key, val in dataclasses.asdict(cfg).items()
-            if key not in ("out", "overwrite")
-        }  # so the same scene elsewhere is identical
+            if key not in ("out", "overwrite", "workers")
+        }  # so the same scene elsewhere (or with other --workers) is identical
         info = {
             "generator": "datagen make-scene",
             "settings": settings,
@@ -436,6 +458,51 @@ def make_scene(cfg: MakeSceneConfig, progress: bool = True, stats: dict | None =
     if stats is not None:
         stats.update(views=n_total, render_s=render_s, total_s=time.perf_counter() - t_start)
     return out
+
+
+def _render_here(renderer, root: Path, jobs: list, outputs: tuple[str, ...]):
+    """Render and write ``jobs`` ((name, c2w) pairs) with one renderer; yields (name, frame)."""
+    with renderer:
+        for name, pose in jobs:
+            yield name, _write_view(root, name, renderer.render(pose), outputs)
+
+
+_WORKER: dict = {}  # the renderer of a worker process (made on its first view)
+
+
+def _worker_init() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops the pool
+
+
+def _worker_view(job):
+    """In a worker process: render one view with this process's own OSMesa context and write it."""
+    from datagen.render import MeshRenderer
+
+    name, pose = job
+    if "renderer" not in _WORKER:
+        _WORKER["renderer"] = MeshRenderer(*_WORKER["args"])
+    return name, _write_view(_WORKER["root"], name, _WORKER["renderer"].render(pose), _WORKER["outputs"])
+
+
+def _render_in_processes(workers: int, renderer_args: tuple, root: Path, jobs: list, outputs):
+    """Render and write ``jobs`` in ``workers`` forked processes; yields (name, frame) as done.
+
+    The processes are forked (the meshes are not pickled) before any GL context exists in this
+    process; each makes its own renderer. A failure in a worker (no GL, a bad texture) is raised
+    here; closing the generator stops the pool.
+    """
+    import multiprocessing as mp
+
+    _WORKER.update(args=renderer_args, root=root, outputs=outputs)
+    ctx = mp.get_context("fork")
+    pool = ctx.Pool(workers, initializer=_worker_init)
+    try:
+        yield from pool.imap_unordered(_worker_view, jobs, chunksize=1)
+        pool.close()
+        pool.join()
+    finally:
+        pool.terminate()
+        _WORKER.clear()
 
 
 def _pid_alive(pid: int) -> bool:

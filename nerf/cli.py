@@ -55,11 +55,10 @@ def _train(argv: list[str]) -> int:
     from nerf import distributed
     from nerf.train import train
 
-    try:
-        res = train(cfg, resume=args.resume, progress=not args.no_progress, overwrite=args.overwrite)
-    finally:
-        main = distributed.is_main()
-        distributed.cleanup()
+    # on an error the process exits without leaving the group; torchrun then stops the other ranks
+    res = train(cfg, resume=args.resume, progress=not args.no_progress, overwrite=args.overwrite)
+    main = distributed.is_main()
+    distributed.cleanup()
     if main:
         val = f", val PSNR {res.val_psnr:.2f} dB" if res.val_psnr is not None else ""
         print(f"trained {res.step} steps in {res.wall_time:.1f} s (train PSNR {res.last_psnr:.2f} dB{val}) -> {res.run_dir}")

@@ -207,6 +207,8 @@ def train(
         found = load_latest(run, device)
     elif run.exists() and any(run.iterdir()) and not overwrite:
         raise UserError(f"{run}: run directory exists and is not empty (use --resume or --overwrite)")
+    elif overwrite and run.exists() and not (run / "config.json").is_file() and any(run.iterdir()):
+        raise UserError(f"{run}: --overwrite refuses to delete a non-empty folder that is not a run (no config.json)")
     if found is not None:
         path, data = found
         check_compatible(data.get("config", {}), cfg, str(path))
@@ -223,8 +225,6 @@ def train(
     if main and overwrite and not resume and run.exists():
         import shutil
 
-        if not (run / "config.json").is_file() and any(run.iterdir()):
-            raise UserError(f"{run}: --overwrite refuses to delete a non-empty folder that is not a run (no config.json)")
         shutil.rmtree(run)
     metrics_path = run / "metrics.jsonl"
     if main:
