@@ -1,4 +1,4 @@
-"""``datagen`` command line: ``make-scene`` and ``list-presets``. Parses, then calls the library."""
+"""``datagen`` command line: ``make-scene``, ``make-scenes`` and ``list-presets``. Parses, then calls the library."""
 
 from __future__ import annotations
 
@@ -31,6 +31,18 @@ def _build_parser() -> argparse.ArgumentParser:
     ms.add_argument("--config", default=None, help="JSON file of config fields (flags win)")
     ms.add_argument("--quiet", action="store_true", help="no progress bar or throughput line")
     add_config_args(ms, MakeSceneConfig)
+    from datagen.make_scenes import MakeScenesConfig
+
+    many = sub.add_parser(
+        "make-scenes",
+        help="one dataset per line of a JSON-lines manifest, each a Ray task",
+        description="Make one dataset per manifest line at OUT/<name>/, each as a Ray task "
+        "(atomic; a task whose worker dies is retried; complete scenes are skipped). Needs Ray: "
+        'pip install -e ".[cluster]".',
+    )
+    many.add_argument("--config", default=None, help="JSON file of config fields (flags win)")
+    many.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_config_args(many, MakeScenesConfig)
     sub.add_parser("list-presets", help="list the built-in scenes")
     return parser
 
@@ -46,6 +58,8 @@ def _main(argv: list[str] | None) -> int:
             mark = " [default]" if name == DEFAULT_PRESET else ""
             print(f"{name:<{width}}  {desc}{mark}")
         return 0
+    if args.command == "make-scenes":
+        return _make_scenes(args)
     from datagen.make_scene import MakeSceneConfig, describe_throughput, make_scene
 
     cfg = config_from_args(MakeSceneConfig, args, config_file=args.config)
@@ -53,6 +67,22 @@ def _main(argv: list[str] | None) -> int:
     out = make_scene(cfg, progress=not args.quiet, stats=stats)
     if not args.quiet:
         print(f"{describe_throughput(stats)}; wrote {out}", file=sys.stderr)
+    return 0
+
+
+def _make_scenes(args) -> int:
+    from datagen.make_scenes import MakeScenesConfig, make_scenes, summary
+
+    cfg = config_from_args(MakeScenesConfig, args, config_file=args.config)
+    jobs = make_scenes(cfg, progress=not args.quiet)
+    for line in summary(jobs):
+        print(line, file=sys.stderr)
+    failed = sum(j.status == "failed" for j in jobs)
+    done = sum(j.status == "ok" for j in jobs)
+    skipped = sum(j.status == "skipped" for j in jobs)
+    print(f"{done} made, {skipped} skipped, {failed} failed -> {cfg.out}", file=sys.stderr)
+    if failed:
+        raise UserError(f"{cfg.manifest}: {failed} of {len(jobs)} scenes failed (lines above)")
     return 0
 
 
