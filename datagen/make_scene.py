@@ -472,6 +472,9 @@ _WORKER: dict = {}  # the renderer of a worker process (made on its first view)
 
 def _worker_init() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops the pool
+    # one rasteriser thread per process (llvmpipe reads this when the first context is made):
+    # the processes already use the cores, and threads only contend
+    os.environ.setdefault("LP_NUM_THREADS", "1")
 
 
 def _worker_view(job):
