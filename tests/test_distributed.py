@@ -204,6 +204,17 @@ def test_torchrun_cli_resume_across_world_sizes(data16, tmp_path):
     assert json.loads((run / "config.json").read_text())["world_size"] == 2
 
 
+def test_torchrun_minutes_stops_every_rank_at_the_same_step(data16, tmp_path):
+    """Rank 0's clock decides; ranks that stopped at different steps would hang in a collective."""
+    run = tmp_path / "run"
+    p = _torchrun(2, "train", "--data", data16, "--out", run, *TINY_FLAGS, "--iters", "100000",
+                  "--minutes", "0.02", "--ckpt-every", "100000", "--val-every", "0")
+    assert p.returncode == 0, p.stderr[-3000:]
+    last = _metrics(run)[-1]["step"]
+    assert 0 < last < 100000
+    assert list_checkpoints(run)[0].name == f"ckpt_{last:07d}.pt"
+
+
 def test_torchrun_rays_must_divide(data16, tmp_path):
     p = _torchrun(2, "train", "--data", data16, "--out", tmp_path / "run", *TINY_FLAGS, "--rays", "127")
     assert p.returncode != 0
