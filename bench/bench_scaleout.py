@@ -87,14 +87,18 @@ def tree_hash(root: Path) -> str:
 
 # ----------------------------------------------------------------------------- 1. training
 
+TRAIN = {}  # --train-steps, --train-rays
+
+
 def train_runs(tmp: Path, quick: bool) -> dict:
     data = tmp / "prim64"
     sh(PY, "-m", "datagen", "make-scene", "--preset", "primitives", "--size", "64", "--views", "60",
        "--val-views", "2", "--test-views", "10", "--quiet", "--out", data)
-    steps = 100 if quick else 300
-    common = ["--data", data, "--iters", steps, "--rays", 4096, "--val-every", 0, "--ckpt-every", 10**6,
+    steps, rays = (100, 2048) if quick else (300, 4096)
+    steps, rays = TRAIN.get("steps") or steps, TRAIN.get("rays") or rays
+    common = ["--data", data, "--iters", steps, "--rays", rays, "--val-every", 0, "--ckpt-every", 10**6,
               "--log-every", 25, "--device", "cpu", "--no-progress", "--overwrite"]
-    res = {"steps": steps, "rays": 4096, "scene": "primitives 64 px, 60 train / 10 test views"}
+    res = {"steps": steps, "rays": rays, "scene": "primitives 64 px, 60 train / 10 test views"}
     for n in (1, 2):
         run = tmp / f"train{n}"
         t0 = time.perf_counter()
@@ -116,8 +120,8 @@ def train_runs(tmp: Path, quick: bool) -> dict:
     import torch.multiprocessing as mp
     from test_distributed import _rank_main  # the test hook: one stream, global draw, sliced
 
-    k = 20 if quick else 50
-    kw = dict(data=str(data), iters=k, rays=2048, val_every=0, ckpt_every=10**6, log_every=1,
+    k, mrays = (10, 1024) if quick else (50, 2048)
+    kw = dict(data=str(data), iters=k, rays=mrays, val_every=0, ckpt_every=10**6, log_every=1,
               threads=1, device="cpu", occ_warmup=4, occ_every=4)
     outs = {}
     for n in (1, 2):
@@ -130,7 +134,7 @@ def train_runs(tmp: Path, quick: bool) -> dict:
     l1 = [json.loads(x)["loss"] for x in (tmp / "mrun1" / "metrics.jsonl").read_text().splitlines()]
     l2 = [json.loads(x)["loss"] for x in (tmp / "mrun2" / "metrics.jsonl").read_text().splitlines()]
     rel = max(abs(a - b) / abs(a) for a, b in zip(l1, l2))
-    res["matched"] = {"steps": k, "rays": 2048, "max_param_diff": diff, "max_rel_loss_diff": rel,
+    res["matched"] = {"steps": k, "rays": mrays, "max_param_diff": diff, "max_rel_loss_diff": rel,
                       "final_loss_1": l1[-1], "final_loss_2": l2[-1]}
     return res
 
@@ -239,7 +243,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer steps and views (about 4 min)")
     ap.add_argument("--only", default="train,datagen,ray", help="comma-separated parts to run")
+    ap.add_argument("--train-steps", type=int, default=0, help="training steps (0: 300, --quick 100)")
+    ap.add_argument("--train-rays", type=int, default=0, help="global batch (0: 4096, --quick 2048)")
     args = ap.parse_args()
+    TRAIN.update(steps=args.train_steps, rays=args.train_rays)
     import torch
 
     res = {"torch": torch.__version__, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
@@ -250,13 +257,17 @@ def main() -> None:
         for name, fn in (("train", train_runs), ("datagen", datagen_workers), ("ray", ray_scenes)):
             if name in parts:
                 t0 = time.perf_counter()
-                res[name] = fn(tmp, args.quick)
+                try:
+                    res[name] = fn(tmp, args.quick)
+                except (Exception, SystemExit) as e:  # keep the other parts' figures
+                    res[name + "_error"] = str(e)[-2000:]
                 print(f"[{name}] {time.perf_counter() - t0:.0f} s", file=sys.stderr)
-    out = ROOT / "bench" / "results"
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "scaleout.json").write_text(json.dumps(res, indent=2, default=str) + "\n")
+                out = ROOT / "bench" / "results"
+                out.mkdir(parents=True, exist_ok=True)
+                (out / "scaleout.json").write_text(json.dumps(res, indent=2, default=str) + "\n")
     if all(k in res for k in ("train", "datagen", "ray")):
         text = report(res)
+        out = ROOT / "bench" / "results"
         (out / "scaleout.md").write_text(text)
         print(text)
     else:

@@ -187,19 +187,25 @@ def _start_ray(ray, cfg: MakeScenesConfig) -> bool:
     if ray.is_initialized():
         return False
     common = dict(log_to_driver=False, logging_level=logging.WARNING, include_dashboard=False)
-    try:
-        if cfg.ray_address:
-            ray.init(address=cfg.ray_address, **common)
-        else:
-            ray.init(
-                num_cpus=cfg.workers or os.cpu_count() or 1,
-                _node_ip_address="127.0.0.1",
-                object_store_memory=128 * 2**20,
-                **common,
-            )
-    except Exception as e:  # noqa: BLE001 - any failure to join or start is one line
-        where = f"--ray-address: {cfg.ray_address}" if cfg.ray_address else "local Ray"
-        raise UserError(f"{where}: cannot start or join Ray ({' '.join(str(e).split())[:200]})") from None
+    tries = 1 if cfg.ray_address else 3  # a local raylet on a loaded machine can miss Ray's 30 s
+    for attempt in range(tries):
+        try:
+            if cfg.ray_address:
+                ray.init(address=cfg.ray_address, **common)
+            else:
+                ray.init(
+                    num_cpus=cfg.workers or os.cpu_count() or 1,
+                    _node_ip_address="127.0.0.1",
+                    object_store_memory=128 * 2**20,
+                    **common,
+                )
+            return True
+        except Exception as e:  # noqa: BLE001 - any failure to join or start is one line
+            ray.shutdown()
+            if attempt + 1 < tries:
+                continue
+            where = f"--ray-address: {cfg.ray_address}" if cfg.ray_address else "local Ray"
+            raise UserError(f"{where}: cannot start or join Ray ({' '.join(str(e).split())[:200]})") from None
     return True
 
 
