@@ -120,9 +120,9 @@ class MakeSceneConfig:
     workers: int = field(
         default=1,
         metadata={
-            "help": "processes that render the views, each with its own OSMesa context; same bytes "
-            "as 1. Pays with free cores and enough work: about 1.5x on 2 cores from ~100 views at "
-            "128 px (see bench/results/scaleout.md); 1 renders in this process"
+            "help": "processes that render the views, each with its own OSMesa context; same files "
+            "as 1. Pays only with idle cores and 50+ views (1.65x for 54 views at 64 px on 2 idle "
+            "cores; no gain on a busy machine: bench/results/scaleout.md); 1 = in this process"
         },
     )
 
