@@ -214,7 +214,8 @@ def report(r: dict) -> str:
         "# Scale-out figures (issue #11)",
         "",
         f"Machine: {os.cpu_count()} cores, torch {r['torch']}, {r['date']}. Load: {r['load']}.",
-        "Rerun: `.venv/bin/python bench/bench_scaleout.py` (this file and `scaleout.json`).",
+        "Rerun: `.venv/bin/python bench/bench_scaleout.py` (this file and `scaleout.json`); "
+        f"arguments of this run: `{' '.join(sys.argv[1:])}`.",
         "",
         "| what | 1 process | 2 processes | ratio (2 / 1) | notes |",
         "|---|---|---|---|---|",
