@@ -54,10 +54,13 @@ class OccupancyGrid(nn.Module):
         density_fn: Callable[[Tensor], Tensor],
         generator: torch.Generator | None = None,
         chunk: int = 2**17,
+        reduce: Callable[[Tensor], Tensor] | None = None,
     ) -> None:
         """Measure every cell once at a jittered point and refresh ``binary``.
 
-        ``density_fn`` maps world points (n, 3) to sigma (n,) (per world unit).
+        ``density_fn`` maps world points (n, 3) to sigma (n,) (per world unit). ``reduce``, if
+        given, combines the new densities (r, r, r) of every training process before they are
+        used (data-parallel training passes an all-reduce max, so all ranks keep one grid).
         """
         r = self.resolution
         dev = self.aabb.device
@@ -66,17 +69,20 @@ class OccupancyGrid(nn.Module):
         jitter = torch.rand(idx.shape, device=dev, generator=generator)
         xyz = self.aabb[0] + (idx + jitter) * self.cell_size
         sig = torch.cat([density_fn(xyz[i : i + chunk]).float() for i in range(0, xyz.shape[0], chunk)])
-        self._refresh(torch.nan_to_num(sig, nan=0.0, posinf=1e10).reshape(r, r, r))
+        sig = torch.nan_to_num(sig, nan=0.0, posinf=1e10).reshape(r, r, r)
+        self._refresh(reduce(sig) if reduce is not None else sig)
 
     @torch.no_grad()
-    def update_from_max(self, cell_density: Tensor) -> None:
+    def update_from_max(self, cell_density: Tensor, reduce: Callable[[Tensor], Tensor] | None = None) -> None:
         """Refresh ``binary`` from a bound on the density over each cell (no sampling).
 
         ``cell_density (r, r, r)`` is the largest density in each cell (e.g.
         ``GridField.cell_max_density``): a cell whose bound is below the threshold cannot hold
-        surface, so none is ever switched off by an unlucky sample point.
+        surface, so none is ever switched off by an unlucky sample point. ``reduce`` as in
+        :meth:`update`.
         """
-        self._refresh(torch.nan_to_num(cell_density.float(), nan=0.0, posinf=1e10))
+        sig = torch.nan_to_num(cell_density.float(), nan=0.0, posinf=1e10)
+        self._refresh(reduce(sig) if reduce is not None else sig)
 
     def _refresh(self, sig: Tensor) -> None:
         old = self.density
