@@ -20,7 +20,7 @@ COMMANDS = {
     "psnr": ("eval.psnr", "PsnrConfig", "eval_psnr",
              "image metrics of a run's renders, or of two image folders"),
     "mesh": ("eval.mesh", "MeshConfig", "eval_mesh",
-             "extract a colored mesh from a run (marching cubes)"),
+             "extract a colored mesh from a run (TSDF fusion of rendered depth, or marching cubes)"),
     "geometry": ("eval.geometry", "GeometryConfig", "eval_geometry",
                  "Chamfer / F-score of a mesh against the GT"),
     "report": ("eval.report", "ReportConfig", "eval_report",

@@ -552,7 +552,7 @@ class MeshConfig:
 
     run: str = _f("", "run directory (newest checkpoint is used)")
     out: str = _f("", "output mesh (.ply/.obj/.glb); empty: RUN/mesh.ply")
-    method: str = _f("mc", "mc: marching cubes on the density; tsdf: fuse the rendered median depth of the training views (Open3D)", choices=["mc", "tsdf"])
+    method: str = _f("tsdf", "tsdf: fuse the rendered median depth of the training views (Open3D; wins in bench/results/geometry); mc: marching cubes on the density", choices=["tsdf", "mc"])
     res: int = _f(256, "grid points per axis over the model's aabb (tsdf: voxel = box / res)")
     level: float | None = _f(None, "density iso-level; default: calibrated on the training views (the density where rays become opaque), else ln2/voxel")
     network: str = _f("fine", "which field to extract", choices=["fine", "coarse"])

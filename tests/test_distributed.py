@@ -134,7 +134,8 @@ def test_two_ranks_match_one_rank_and_only_rank0_writes(data16, tmp_path):
     """K steps of batch B on 2 gloo ranks = K steps of batch B on 1 process (float tolerance)."""
     import torch.multiprocessing as mp
 
-    kw = dict(TINY, data=str(data16))
+    # a fixed background: random background colours are drawn per rank from the local batch
+    kw = dict(TINY, data=str(data16), random_background=False)
     one = tmp_path / "one"
     one.mkdir()
     mp.spawn(_rank_main, args=(1, _free_port(), dict(kw, out=str(tmp_path / "run1")), str(one)), nprocs=1)

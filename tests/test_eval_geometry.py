@@ -163,9 +163,21 @@ def sphere_run(tmp_path_factory):
     return run, data, radius, centre
 
 
+def test_run_mesh_tsdf_default(sphere_run, tmp_path):
+    """The default extractor (TSDF of the rendered median depth) on a ball of the GT radius."""
+    run, data, radius, centre = sphere_run
+    out = tmp_path / "tsdf.ply"
+    p = _cli("mesh", "--run", str(run), "--res", "48", "--progress", "false", "--out", str(out))
+    assert p.returncode == 0, p.stderr
+    m = trimesh.load(out, process=False)
+    d = np.linalg.norm(m.vertices - centre, axis=1)
+    assert abs(d.mean() - radius) < 0.05 * radius
+    assert m.visual.kind == "vertex" and len(m.faces) > 100
+
+
 def test_run_mesh_geometry_psnr(sphere_run):
     run, data, radius, centre = sphere_run
-    p = _cli("mesh", "--run", str(run), "--res", "48", "--progress", "false")
+    p = _cli("mesh", "--run", str(run), "--method", "mc", "--res", "48", "--progress", "false")
     assert p.returncode == 0, p.stderr
     m = trimesh.load(run / "mesh.ply", process=False)
     d = np.linalg.norm(m.vertices - centre, axis=1)

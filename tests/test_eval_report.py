@@ -38,7 +38,8 @@ def full_run(root: Path) -> Path:
         run = Path(root) / "report_run"
         train(tiny_config(data, run, iters=20, log_every=2, val_every=10), overwrite=True, progress=False)
         assert eval_main(["psnr", "--run", str(run)]) == 0
-        assert eval_main(["mesh", "--run", str(run), "--out", str(run / "mesh.ply"), "--res", "48"]) == 0
+        assert eval_main(["mesh", "--run", str(run), "--out", str(run / "mesh.ply"), "--res", "48",
+                          "--method", "mc"]) == 0  # a 20-step run is not yet opaque enough for tsdf
         assert eval_main(["geometry", "--run", str(run), "--n-points", "5000"]) == 0
         assert nerf_main(["render", "--run", str(run), "--path", "spiral", "--out", str(run / "spiral"),
                           "--frames", "4", "--size", "24", "--device", "cpu"]) == 0
