@@ -89,7 +89,9 @@ def test_report_has_every_piece(report_run, report_page):
     assert 'alt="geometry.png" src="data:image/png;base64,' in html
     assert 'alt="training curves" src="data:image/png;base64,' in html
     geo = json.loads((report_run / "geometry.json").read_text())
-    assert f"{geo['fscore']:.4g}" in html
+    from eval.report import _fmt
+
+    assert _fmt(geo["fscore"]) in html  # the page's number format (small values in e-notation)
     scene = _scene_data(html)
     assert 0 < scene["mesh"]["n_faces"] <= 3000 < scene["mesh"]["n_faces_file"]
     assert scene["mesh"]["colors"] is not None
