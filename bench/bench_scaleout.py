@@ -121,7 +121,8 @@ def train_runs(tmp: Path, quick: bool) -> dict:
     from test_distributed import _rank_main  # the test hook: one stream, global draw, sliced
 
     k, mrays = (10, 1024) if quick else (50, 2048)
-    kw = dict(data=str(data), iters=k, rays=mrays, val_every=0, ckpt_every=10**6, log_every=1,
+    # a fixed background: random background colours are drawn per rank from the local batch
+    kw = dict(data=str(data), iters=k, rays=mrays, val_every=0, ckpt_every=10**6, log_every=1, random_background=False,
               threads=1, device="cpu", occ_warmup=4, occ_every=4)
     outs = {}
     for n in (1, 2):
