@@ -121,7 +121,7 @@ class MakeSceneConfig:
         default=1,
         metadata={
             "help": "processes that render the views, each with its own OSMesa context; same files "
-            "as 1. Pays only with idle cores and 50+ views (1.65x for 54 views at 64 px on 2 idle "
+            "as 1. Pays only with idle cores and 50+ views (1.35x for 80 views at 128 px on 2 idle "
             "cores; no gain on a busy machine: bench/results/scaleout.md); 1 = in this process"
         },
     )
