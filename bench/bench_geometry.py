@@ -70,28 +70,6 @@ def make_scene(name: str, args) -> Path:
     return out
 
 
-def test_psnr(model, cfg, frames) -> float:
-    """Mean PSNR over every view of ``frames`` (whole images, the run's eval background)."""
-    import numpy as np
-    import torch
-
-    from nerf.checkpoint import background_color
-    from nerf.renderer import render_image
-    from nerf.train import composite_on, psnr_from_mse
-
-    bg = background_color(cfg.background)
-    was = model.training
-    model.eval()
-    vals = []
-    for i in range(frames.n):
-        gt = composite_on(torch.from_numpy(frames.images[i]), bg)
-        out = render_image(model, torch.from_numpy(frames.c2w[i]), frames.intrinsics(i), frames.width,
-                           frames.height, cfg, bg)
-        vals.append(psnr_from_mse(float(((out["rgb"] - gt) ** 2).mean())))
-    model.train(was)
-    return float(np.mean(vals))
-
-
 def run_job(scene: str, data: Path, name: str, overrides: dict, minutes: float, args) -> dict:
     """Train, then score views, depth and both meshes; every number of one table row."""
     import dataclasses
@@ -104,7 +82,7 @@ def run_job(scene: str, data: Path, name: str, overrides: dict, minutes: float, 
     from eval.psnr import PsnrConfig, eval_run
     from nerf.checkpoint import load_run
     from nerf.config import TrainConfig
-    from nerf.train import train
+    from nerf.train import train, validate
 
     torch.set_num_threads(args.threads)
     slug = name.split(" ")[0]
@@ -116,9 +94,12 @@ def run_job(scene: str, data: Path, name: str, overrides: dict, minutes: float, 
     at = {"psnr": None, "step": None}
     cpu0 = os.times()
 
+    every_view = dataclasses.replace(cfg, val_views=test.n)
+
     def callback(step, wall, model):
-        if at["psnr"] is None and wall >= args.psnr_at:
-            at["psnr"], at["step"], at["wall"] = test_psnr(model, cfg, test), step, wall
+        if at["psnr"] is None and wall >= args.psnr_at:  # mean PSNR over every test view
+            at["psnr"], at["step"], at["wall"] = validate(model, test, every_view, model.aabb.device,
+                                                          None, step), step, wall
 
     t0 = time.perf_counter()
     result = train(cfg, progress=False, overwrite=True, callback=callback)

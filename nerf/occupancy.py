@@ -69,8 +69,7 @@ class OccupancyGrid(nn.Module):
         jitter = torch.rand(idx.shape, device=dev, generator=generator)
         xyz = self.aabb[0] + (idx + jitter) * self.cell_size
         sig = torch.cat([density_fn(xyz[i : i + chunk]).float() for i in range(0, xyz.shape[0], chunk)])
-        sig = torch.nan_to_num(sig, nan=0.0, posinf=1e10).reshape(r, r, r)
-        self._refresh(reduce(sig) if reduce is not None else sig)
+        self._refresh(sig.reshape(r, r, r), reduce)
 
     @torch.no_grad()
     def update_from_max(self, cell_density: Tensor, reduce: Callable[[Tensor], Tensor] | None = None) -> None:
@@ -81,10 +80,12 @@ class OccupancyGrid(nn.Module):
         surface, so none is ever switched off by an unlucky sample point. ``reduce`` as in
         :meth:`update`.
         """
-        sig = torch.nan_to_num(cell_density.float(), nan=0.0, posinf=1e10)
-        self._refresh(reduce(sig) if reduce is not None else sig)
+        self._refresh(cell_density.float(), reduce)
 
-    def _refresh(self, sig: Tensor) -> None:
+    def _refresh(self, sig: Tensor, reduce: Callable[[Tensor], Tensor] | None) -> None:
+        sig = torch.nan_to_num(sig, nan=0.0, posinf=1e10)
+        if reduce is not None:
+            sig = reduce(sig)
         old = self.density
         new = torch.where(torch.isnan(old), sig, torch.maximum(old * self.decay, sig))
         self.density.copy_(new)

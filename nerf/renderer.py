@@ -96,8 +96,8 @@ def render_rays(
     -------
     dict with ``rgb (n_rays, 3)``, ``rgb_coarse (n_rays, 3)``, ``opacity (n_rays,)``,
     ``opacity_coarse (n_rays,)``, ``depth (n_rays,)`` (expected z-depth where ``dirs`` come from
-    ``nerf.rays``), ``depth_median (n_rays,)`` (where the transmittance crosses 0.5; 0 where the
-    opacity stays below 0.5), the fine pass's ``weights (n_rays, n)`` and interval ``edges
+    ``nerf.rays``), ``depth_median (n_rays,)`` (test time only: where the transmittance crosses
+    0.5; 0 where the opacity stays below 0.5), the fine pass's ``weights (n_rays, n)`` and interval ``edges
     (n_rays, n + 1)`` (for the distortion loss), and ``n_evals (n_rays,)``: field evaluations of each ray (coarse + fine, density-only pre-passes
     included) and ``n_prepass (n_rays,)``: how many of those were pre-pass (no gradient).
     """
@@ -132,7 +132,7 @@ def render_rays(
             mask &= torch.gather(trans_edges, 1, bin_idx) > cfg.early_stop
     # fields with a cheap density (the grid): exact early termination from a fine density pre-pass
     w_f, out, n_f = shade(model.fine, pts, viewdirs, mask, edges, t, background, cfg,
-                          cfg.early_stop if fine_split else 0.0)
+                          cfg.early_stop if fine_split else 0.0, with_median=not train)
     out["weights"], out["edges"] = w_f, edges
     out["rgb_coarse"] = out_c["rgb"]
     out["opacity_coarse"] = out_c["opacity"]
@@ -141,7 +141,8 @@ def render_rays(
     return out
 
 
-def shade(field, pts, viewdirs, mask, edges, t_mid, background, cfg: TrainConfig, early_stop: float):
+def shade(field, pts, viewdirs, mask, edges, t_mid, background, cfg: TrainConfig, early_stop: float,
+          with_median: bool = False):
     """One pass: evaluate ``field`` at the masked samples, render weights, composite.
 
     For fields with separate ``density`` and ``color`` (the grid field), work no output needs is
@@ -151,8 +152,8 @@ def shade(field, pts, viewdirs, mask, edges, t_mid, background, cfg: TrainConfig
 
     pts : (n_rays, n, 3), viewdirs : (n_rays, 3), mask : (n_rays, n) bool,
     edges : (n_rays, n + 1), t_mid : (n_rays, n).
-    Returns weights (n_rays, n), the composite dict, and field evaluations per ray (n_rays,),
-    counting the pre-pass.
+    Returns weights (n_rays, n), the composite dict (with ``depth_median`` when ``with_median``:
+    no training loss needs it), and field evaluations per ray (n_rays,), counting the pre-pass.
     """
     deltas = edges[:, 1:] - edges[:, :-1]
     split = has_split_color(field)
@@ -183,8 +184,9 @@ def shade(field, pts, viewdirs, mask, edges, t_mid, background, cfg: TrainConfig
         w, _, _ = render_weights(sigma, deltas)
     # evaluations: the density-only pre-pass (if any) plus the main pass
     out = composite(w, rgb, t_mid, background)
-    with torch.no_grad():
-        out["depth_median"] = median_depth(sigma.detach(), edges)
+    if with_median:
+        with torch.no_grad():
+            out["depth_median"] = median_depth(sigma.detach(), edges)
     out["n_prepass"] = n_pre
     return w, out, n_pre + mask.sum(-1)
 
