@@ -45,14 +45,16 @@ class TrainConfig:
     tv_weight: float = _f(1e-5, "grid: weight of the density grid's total-variation loss (0 = off)")
     density_act: str = _f("softplus", "density activation: relu, softplus or trunc_exp (exp clamped at e^15)", choices=("relu", "softplus", "trunc_exp"))
     view_dependent: bool = _f(True, "colour depends on the view direction (false for diffuse scenes)")
-    n_coarse: int = _f(64, "coarse samples per ray (stratified, jittered in training, midpoints at test)")
-    n_fine: int = _f(64, "fine samples per ray (importance-sampled from the coarse weights)")
+    sampler: str = _f("sparse", "sparse: the coarse pass marches only occupied cells (ragged, packed samples) and the fine pass evaluates n_fine resampled intervals; dense: PyTorch3D's n_coarse stratified + n_fine importance samples per ray, masked", choices=("sparse", "dense"))
+    march_step: float = _f(2.0, "sparse sampler: coarse step in voxels of the fine density grid (2 = one voxel of the coarse grid)")
+    n_coarse: int = _f(64, "dense sampler: coarse samples per ray (stratified, jittered in training, midpoints at test)")
+    n_fine: int = _f(16, "fine samples per ray (sparse: intervals resampled from the coarse weights; dense: importance samples merged with the coarse ones)")
     background: str = _f("white", "background composited under the images' alpha: white, black, or random (per ray in training; white at evaluation)", choices=("white", "black", "random"))
     random_background: bool = _f(True, "train on a random background colour per ray where the images have alpha, so a plain background cannot be explained by fog (evaluation stays on --background)")
     opacity_weight: float = _f(0.1, "weight of the opacity loss: mean squared difference between the rendered opacity (coarse and fine) and the images' alpha; off where the dataset has no alpha (0 = off)")
-    distortion_weight: float = _f(0.1, "weight of mip-NeRF 360's distortion loss on the fine weights (ray parameter in units of far - near; 0 = off)")
+    distortion_weight: float = _f(0.3, "weight of mip-NeRF 360's distortion loss on the fine weights (ray parameter in units of far - near; 0 = off)")
     occupancy: bool = _f(True, "skip empty space with an occupancy grid")
-    occ_res: int = _f(64, "occupancy grid resolution")
+    occ_res: int = _f(128, "occupancy grid resolution (cells per side; the default matches res_density)")
     occ_threshold: float = _f(0.01, "a cell is occupied when sigma * cell size exceeds this")
     occ_every: int = _f(8, "update the occupancy grid every N steps")
     occ_decay: float = _f(0.5, "occupancy grid memory: cell density = max(decay * old, new) at each update")
@@ -76,7 +78,7 @@ PRESETS: dict[str, dict] = {
     # PyTorch3D's NeRF project, lego configuration (configs/lego.yaml).
     "vanilla": dict(
         field="mlp", n_layers=8, hidden=256, hidden_dir=128, skips=(5,), n_harmonic_xyz=10,
-        n_harmonic_dir=4, n_coarse=64, n_fine=64, rays=1024, lr=5e-4, lr_final=5e-5,
+        n_harmonic_dir=4, sampler="dense", n_coarse=64, n_fine=64, rays=1024, lr=5e-4, lr_final=5e-5,
         lr_decay_steps=5000, density_act="relu", occupancy=False, early_stop=0.0, tv_weight=0.0,
         occ_every=16,
         color_min_weight=0.0,
@@ -87,7 +89,7 @@ PRESETS: dict[str, dict] = {
     # A small MLP NeRF that runs on a CPU (still slow to learn: see bench/).
     "mlp-small": dict(
         field="mlp", n_layers=4, hidden=128, hidden_dir=64, skips=(2,), n_harmonic_xyz=8,
-        n_harmonic_dir=4, n_coarse=32, n_fine=64, rays=1024, lr=5e-4, lr_final=5e-5,
+        n_harmonic_dir=4, sampler="dense", n_coarse=32, n_fine=64, occ_res=64, rays=1024, lr=5e-4, lr_final=5e-5,
         lr_decay_steps=10000, density_act="softplus", tv_weight=0.0,
     ),
 }

@@ -1,11 +1,11 @@
 """Radiance fields: modules that map world points (and view directions) to density and colour.
 
-Protocol shared by every field (and used by ``eval``)::
+Protocol shared by every field (``nerf.renderer.Field``, used by ``eval`` too)::
 
     field.density(xyz_world)     (n, 3) -> sigma (n,)            >= 0, per world unit
     field(xyz_world, dirs_world) (n, 3), (n, 3) unit -> (sigma (n,), rgb (n, 3) in [0, 1])
-    field.color(xyz_world, dirs_world) -> rgb (n, 3)   (optional: fields whose colour does not
-                                                        share work with the density)
+    field.color(xyz_world, dirs_world) -> rgb (n, 3)
+    field.cheap_density          True where density() is a small part of a full evaluation
 
 Each field works in its box's own coordinates ``[-1, 1]^3`` (``encoding.normalize_to_box``) and
 outputs densities per unit of that box, divided by the box's half extent: the same scene at any
@@ -41,6 +41,8 @@ class NeRFField(nn.Module):
     direction (``n_harmonic_dir`` frequencies); ``view_dependent=False`` drops the direction input
     for diffuse scenes.
     """
+
+    cheap_density = False  # density() runs the whole trunk
 
     def __init__(
         self,
@@ -92,6 +94,10 @@ class NeRFField(nn.Module):
     def density(self, xyz_world: Tensor) -> Tensor:
         return self._sigma(self._trunk(xyz_world))
 
+    def color(self, xyz_world: Tensor, dirs_world: Tensor) -> Tensor:
+        """rgb (n, 3): the whole network runs again (use ``forward`` for density and colour)."""
+        return self(xyz_world, dirs_world)[1]
+
     def forward(self, xyz_world: Tensor, dirs_world: Tensor) -> tuple[Tensor, Tensor]:
         h = self._trunk(xyz_world)
         sigma = self._sigma(h)
@@ -110,6 +116,8 @@ class GridField(nn.Module):
     same way, decoded by a small MLP that also takes the embedded view direction unless
     ``view_dependent=False``.
     """
+
+    cheap_density = True  # density() is one trilinear read; colour does not share work with it
 
     def __init__(
         self,
@@ -144,11 +152,9 @@ class GridField(nn.Module):
         """Trilinear read of ``grid (1, c, r, r, r)`` at box coordinates ``x (n, 3)`` -> (n, c).
 
         Grid axes are (z, y, x) as ``grid_sample`` expects; index [..., k, j, i] is the point
-        with x = -1 + 2 i / (r - 1) (``align_corners=True``).
+        with x = -1 + 2 i / (r - 1) (``align_corners=True``). See :func:`grid_read`.
         """
-        g = x.view(1, -1, 1, 1, 3)
-        out = F.grid_sample(grid, g, mode="bilinear", padding_mode="border", align_corners=True)
-        return out.view(grid.shape[1], -1).t()
+        return grid_read(grid, x)
 
     def density(self, xyz_world: Tensor) -> Tensor:
         x = normalize_to_box(xyz_world, self.aabb)
@@ -197,6 +203,78 @@ class GridField(nn.Module):
         dy = (g[:, 1:] - g[:, :-1]).pow(2).mean()
         dx = (g[:, :, 1:] - g[:, :, :-1]).pow(2).mean()
         return dx + dy + dz
+
+
+def grid_read(grid: Tensor, x: Tensor, split: int | None = None) -> Tensor:
+    """Trilinear read of ``grid (1, c, d, h, w)`` at normalised coordinates ``x (n, 3)`` -> (n, c).
+
+    As ``F.grid_sample(..., align_corners=True, padding_mode="border")``: ``x[:, 0]`` indexes
+    ``w``, ``x[:, 2]`` indexes ``d``. On the CPU two things make it faster (bench/bench_speed.py):
+
+    * PyTorch's CPU ``grid_sampler_3d`` parallelises over the batch dimension only, so one grid of
+      batch 1 runs on one core: the points are split into ``split`` (default: the number of torch
+      threads) batches over the same grid (``expand``, no copy);
+    * its backward fills and reduces a gradient of the full (expanded) grid per call; here the
+      backward scatters the 8 corner weights of each point into one gradient (``TrilinearRead``).
+
+    Same values and gradients (tests/test_nerf_fields.py checks both against ``grid_sample``).
+    """
+    if x.is_cuda or x.requires_grad or not (torch.is_grad_enabled() and grid.requires_grad):
+        return _grid_sample(grid, x, split)
+    return TrilinearRead.apply(grid, x, split)
+
+
+def _grid_sample(grid: Tensor, x: Tensor, split: int | None) -> Tensor:
+    n, c = x.shape[0], grid.shape[1]
+    k = split if split is not None else (1 if x.is_cuda else torch.get_num_threads())
+    k = max(1, min(int(k), n // 2048))  # small batches: one call
+    m = -(-n // k)  # points per batch, the last padded
+    xp = torch.cat([x, x.new_zeros(m * k - n, 3)]) if m * k > n else x
+    out = F.grid_sample(grid.expand(k, -1, -1, -1, -1), xp.view(k, m, 1, 1, 3), mode="bilinear",
+                        padding_mode="border", align_corners=True)  # (k, c, m, 1, 1)
+    return out.view(k, c, m).permute(0, 2, 1).reshape(k * m, c)[:n]
+
+
+def trilinear_corners(x: Tensor, shape: tuple[int, int, int]) -> tuple[Tensor, Tensor]:
+    """Flat indices (n, 8) into a ``(d, h, w)`` grid of the 8 vertices around each point, and their
+    trilinear weights (n, 8), for ``x (n, 3)`` in ``[-1, 1]`` (outside: clamped to the border)."""
+    d, h, w = shape
+    size = torch.tensor([w - 1, h - 1, d - 1], dtype=x.dtype, device=x.device)
+    u = torch.minimum(((x + 1) * 0.5 * size).clamp_min(0), size)
+    i0 = torch.minimum(u.floor(), (size - 1).clamp_min(0))
+    f, i0 = u - i0, i0.long()
+    idx, wts = [], []
+    for dz in (0, 1):
+        for dy in (0, 1):
+            for dx in (0, 1):
+                idx.append(((i0[:, 2] + dz) * h + (i0[:, 1] + dy)) * w + (i0[:, 0] + dx))
+                wts.append((f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1])
+                           * (f[:, 2] if dz else 1 - f[:, 2]))
+    return torch.stack(idx, 1), torch.stack(wts, 1)
+
+
+class TrilinearRead(torch.autograd.Function):
+    """``grid_sample`` forward; backward by scattering into one gradient (see :func:`grid_read`).
+    Gradients flow to the grid only (the points are data)."""
+
+    @staticmethod
+    def forward(ctx, grid: Tensor, x: Tensor, split: int | None) -> Tensor:
+        ctx.save_for_backward(x)
+        ctx.grid_shape = grid.shape
+        return _grid_sample(grid, x, split)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out: Tensor):
+        (x,) = ctx.saved_tensors
+        _, c, d, h, w = ctx.grid_shape
+        idx, wts = trilinear_corners(x, (d, h, w))
+        vals = grad_out[:, None, :] * wts[..., None].to(grad_out.dtype)  # (n, 8, c)
+        if c == 1:
+            g = grad_out.new_zeros(d * h * w).index_add_(0, idx.reshape(-1), vals.reshape(-1))
+            return g.view(1, 1, d, h, w), None, None
+        g = grad_out.new_zeros(d * h * w, c).index_add_(0, idx.reshape(-1), vals.reshape(-1, c))
+        return g.t().reshape(1, c, d, h, w), None, None
 
 
 def _window_max(values: Tensor, axis: int, n_cells: int) -> Tensor:

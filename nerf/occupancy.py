@@ -4,7 +4,8 @@ The grid keeps a decaying maximum of the density at one jittered point per cell
 (``max(decay * old, new)``; nerfacc uses decay 0.95 over 20k steps, a CPU run of a few hundred
 steps needs the faster 0.5 so that early fog is forgotten quickly); a
 cell is occupied when its optical thickness over one cell, ``sigma * cell_size``, exceeds
-``min(threshold, mean over cells)`` (all cells are occupied until the first update). Cells are indexed ``[ix, iy, iz]``; cell
+``min(threshold, mean over cells)``, grown by one cell (``dilate``); all cells are occupied
+until the first update. Cells are indexed ``[ix, iy, iz]``; cell
 ``(i, j, k)`` covers ``aabb_min + (i..i+1, j..j+1, k..k+1) * cell_size``.
 """
 
@@ -44,6 +45,26 @@ class OccupancyGrid(nn.Module):
         """bool (n,): the point lies in an occupied cell inside the box."""
         idx, inside = self.cell_index(xyz)
         return self.binary[idx[:, 0], idx[:, 1], idx[:, 2]] & inside
+
+    def occupied_box(self) -> Tensor:
+        """The box (2, 3) around every occupied cell (the whole box while all are occupied).
+
+        Rays are clipped to it: a ray that misses it needs no sample at all. Cached until the
+        grid changes.
+        """
+        key = (int(self.n_updates), self.binary.data_ptr())
+        if getattr(self, "_box_key", None) != key:
+            r = self.resolution
+            lo = torch.zeros(3, dtype=torch.long, device=self.binary.device)
+            hi = torch.full((3,), r, dtype=torch.long, device=self.binary.device)
+            if bool(self.binary.any()):
+                for axis in range(3):
+                    other = tuple(a for a in range(3) if a != axis)
+                    used = self.binary.any(dim=other[1]).any(dim=other[0]).nonzero().squeeze(1)
+                    lo[axis], hi[axis] = used[0], used[-1] + 1
+            self._box = torch.stack([self.aabb[0] + lo * self.cell_size, self.aabb[0] + hi * self.cell_size])
+            self._box_key = key
+        return self._box
 
     def occupied_fraction(self) -> float:
         return float(self.binary.float().mean())
@@ -93,7 +114,7 @@ class OccupancyGrid(nn.Module):
         # as nerfacc: the threshold is min(threshold, mean), so a field that is still empty
         # everywhere (early in training) never switches every cell off
         thre = torch.clamp(tau.mean(), max=self.threshold)
-        binary = (tau > thre) & self.hull
+        binary = dilate(tau > thre) & self.hull
         if bool(binary.any()):  # a field that is exactly 0 everywhere keeps the previous grid
             self.binary.copy_(binary)
         self.n_updates += 1
@@ -159,3 +180,11 @@ class OccupancyGrid(nn.Module):
         self.binary &= self.hull
         self.n_updates += 1
         return float(self.hull.float().mean())
+
+
+def dilate(binary: Tensor) -> Tensor:
+    """Grow a boolean grid (r, r, r) by one cell along every axis (its 26 neighbours), so that a
+    sample in the cell next to an occupied one is kept: a step can cross the corner of a cell
+    without a sample point inside it."""
+    x = binary[None, None].float()
+    return torch.nn.functional.max_pool3d(x, 3, stride=1, padding=1)[0, 0] > 0

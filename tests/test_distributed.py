@@ -73,6 +73,9 @@ def _patch_matched_draw(rank: int, world: int) -> None:
     strat, pdf = renderer.stratified_samples, renderer.sample_pdf
     renderer.stratified_samples = lambda *a, perturb=True, **k: strat(*a, perturb=False, **k)
     renderer.sample_pdf = lambda *a, deterministic=False, **k: pdf(*a, deterministic=True, **k)
+    march, edges = renderer.march_rays, renderer.sample_edges_packed
+    renderer.march_rays = lambda *a, perturb=True, **k: march(*a, perturb=False, **k)
+    renderer.sample_edges_packed = lambda *a, deterministic=False, **k: edges(*a, deterministic=True, **k)
 
 
 def _forbid_writes_under(run: Path) -> None:

@@ -36,9 +36,13 @@ def test_update_marks_dense_cells_and_forgets_with_decay():
     g.update(ball, generator=torch.Generator().manual_seed(0))
     centres = g.cell_centres().reshape(-1, 3)
     inside = centres.norm(dim=-1) < 0.3
-    far = centres.norm(dim=-1) > 0.6
+    # a cell whose jittered point fell in the ball, grown by one cell (0.125 here, diagonal
+    # 0.22): its centre lies within 0.4 + 1.5 diagonals of the ball's centre, nothing beyond
+    far = centres.norm(dim=-1) > 0.4 + 1.5 * 0.125 * 3**0.5
     occ = g.binary.reshape(-1)
     assert occ[inside].all() and not occ[far].any()
+    ring = (centres.norm(dim=-1) > 0.42) & (centres.norm(dim=-1) < 0.48)  # outside the ball
+    assert ring.any() and occ[ring].all()
     # the ball disappears: cells keep decay * old for one update, then fall below the threshold
     for _ in range(12):
         g.update(lambda x: torch.where(x.norm(dim=-1) < 0.4, 1e-6, 0.0), generator=torch.Generator().manual_seed(1))

@@ -1,8 +1,8 @@
-"""``nerf.renderer``: the optimised renderer against its slow twin, rays that miss the scene,
+"""``nerf.renderer``: the optimised renderers against their slow twins, rays that miss the scene,
 chunking, the cameras' rays against the dataset's analytic depth, and extreme densities.
 
-(a) ``render_rays`` (box skip, occupancy grid, early termination, colour only where the weight
-    is large) against ``render_rays_reference`` (every sample evaluated) on every pixel of a val
+(a) Both samplers (box skip, occupancy grid, early termination, colour only where the weight
+    is large) against their references (every sample evaluated) on every pixel of a val
     view, each skip switched on alone and all together, on the trained sphere run and on an
     "opaque" copy of it (densities raised inside the sphere, so that early termination skips).
 (b) Rays that miss the box render exactly the background, with no network evaluation.
@@ -29,7 +29,13 @@ from nerf.checkpoint import load_run
 from nerf.config import TrainConfig
 from nerf.model import NeRFModel
 from nerf.rays import camera_rays, image_rays, ray_aabb
-from nerf.renderer import render_image, render_rays, render_rays_reference
+from nerf.renderer import (
+    render_image,
+    render_options,
+    render_rays,
+    render_rays_dense_reference,
+    render_rays_sparse_reference,
+)
 from nerf.train import _density_for_occupancy
 
 WHITE = torch.ones(3)
@@ -73,22 +79,29 @@ def opaque_copy(model, shift: float = 5.0):
     return m
 
 
-def _fast(model, o, d, cfg, bg=WHITE, occupancy=True):
+def _opts(cfg, **kw):
+    """The run's render options with the dense sampler (section (a) up to the sparse tests)."""
+    return dataclasses.replace(render_options(cfg), **{"sampler": "dense", **kw})
+
+
+def _fast(model, o, d, opts, bg=WHITE, occupancy=True):
     with torch.no_grad():
         if occupancy:
-            return render_rays(model, o, d, cfg, False, bg)
+            return render_rays(model, o, d, opts, background=bg)
         with no_occupancy(model):
-            return render_rays(model, o, d, cfg, False, bg)
+            return render_rays(model, o, d, opts, background=bg)
 
 
-def _ref(model, o, d, cfg, bg=WHITE):
+def _ref(model, o, d, opts, bg=WHITE):
     with torch.no_grad():
-        return render_rays_reference(model, o, d, cfg, bg)
+        if opts.sampler == "sparse":
+            return render_rays_sparse_reference(model, o, d, opts, bg)
+        return render_rays_dense_reference(model, o, d, opts, bg)
 
 
-def _n_ref(cfg) -> int:
-    """Evaluations per ray of the reference: every coarse sample, then every merged sample."""
-    return cfg.n_coarse + (cfg.n_coarse + cfg.n_fine)
+def _n_ref(opts) -> int:
+    """Evaluations per ray of the dense reference: every coarse sample, then every merged sample."""
+    return opts.n_coarse + (opts.n_coarse + opts.n_fine)
 
 
 def _diff(a, b, key="rgb"):
@@ -99,9 +112,9 @@ def _diff(a, b, key="rgb"):
 # ----------------------------------------------------------------------------- (a) fast vs slow twin
 
 
-def test_no_skipping_equals_reference(run, val_rays):
+def test_dense_no_skipping_equals_reference(run, val_rays):
     o, d = val_rays
-    cfg = dataclasses.replace(run.config, early_stop=0.0, color_min_weight=0.0)
+    cfg = _opts(run.config, early_stop=0.0, color_min_weight=0.0)
     for model in (run.model, opaque_copy(run.model)):
         ref = _ref(model, o, d, cfg)
         fast = _fast(model, o, d, cfg, occupancy=False)
@@ -113,9 +126,9 @@ def test_no_skipping_equals_reference(run, val_rays):
         assert torch.equal(fast["n_evals"], hit.to(fast["n_evals"].dtype) * _n_ref(cfg))
 
 
-def test_early_stop_alone_matches_reference(run, val_rays):
+def test_dense_early_stop_alone_matches_reference(run, val_rays):
     o, d = val_rays
-    cfg = dataclasses.replace(run.config, color_min_weight=0.0)
+    cfg = _opts(run.config, color_min_weight=0.0)
     assert cfg.early_stop == 1e-4
     # the trained sphere (opaque: the opacity and distortion losses make it so) and a copy made
     # more opaque still: samples behind transmittance 1e-4 are skipped, the colours stay within
@@ -136,12 +149,12 @@ def test_early_stop_alone_matches_reference(run, val_rays):
     1e-4,
     pytest.param(1e-2),
 ])
-def test_early_stop_error_is_bounded_by_its_threshold(run, val_rays, early_stop):
+def test_dense_early_stop_error_is_bounded_by_its_threshold(run, val_rays, early_stop):
     """Samples behind transmittance ``early_stop`` carry at most that much weight in total: the
     opacity may fall by at most ``early_stop``, and the colour move by at most as much."""
     o, d = val_rays
     opaque = opaque_copy(run.model)
-    cfg = dataclasses.replace(run.config, early_stop=early_stop, color_min_weight=0.0)
+    cfg = _opts(run.config, early_stop=early_stop, color_min_weight=0.0)
     ref = _ref(opaque, o, d, cfg)
     fast = _fast(opaque, o, d, cfg, occupancy=False)
     lost = ref["opacity"] - fast["opacity"]
@@ -152,9 +165,9 @@ def test_early_stop_error_is_bounded_by_its_threshold(run, val_rays, early_stop)
     assert _diff(fast, ref)[1] <= tol
 
 
-def test_color_min_weight_alone_matches_reference(run, val_rays):
+def test_dense_color_min_weight_alone_matches_reference(run, val_rays):
     o, d = val_rays
-    cfg = dataclasses.replace(run.config, early_stop=0.0)
+    cfg = _opts(run.config, early_stop=0.0)
     assert cfg.color_min_weight == 1e-4
     for model in (run.model, opaque_copy(run.model)):
         ref = _ref(model, o, d, cfg)
@@ -169,14 +182,14 @@ def test_color_min_weight_alone_matches_reference(run, val_rays):
 
 def _everything_on(run, val_rays, cfg=None):
     o, d = val_rays
-    cfg = cfg or run.config
+    cfg = cfg or _opts(run.config)
     assert int(run.model.occupancy.n_updates) > 0 and run.model.occupancy.occupied_fraction() < 1.0
     ref = _ref(run.model, o, d, cfg)
     fast = _fast(run.model, o, d, cfg)
     return (*_diff(fast, ref), float(fast["n_evals"].float().mean()))
 
 
-def test_everything_on_close_to_reference(run, val_rays):
+def test_dense_everything_on_close_to_reference(run, val_rays):
     """All skips at once (occupancy grid included): a regression guard at the measured tolerance.
 
     Measured (200-step run, val view 0): rgb mean 5.5e-3, max 3.2e-2. The error is fog that the
@@ -184,8 +197,8 @@ def test_everything_on_close_to_reference(run, val_rays):
     while the fog in them reaches 3x the threshold): training never sees it, so never clears it,
     and the reference renders it. This is the occupancy grid's approximation, bounded here.
     """
-    cfg = run.config
-    assert cfg.occupancy and cfg.early_stop > 0 and cfg.color_min_weight > 0
+    cfg = _opts(run.config)
+    assert run.config.occupancy and cfg.early_stop > 0 and cfg.color_min_weight > 0
     mean, mx, _ = _everything_on(run, val_rays)
     assert mean < 1e-2 and mx < 0.1, (mean, mx)
     # the occupancy grid alone skips evaluations (measured 66.7 of 72 on this 16^3 grid: the
@@ -194,6 +207,91 @@ def test_everything_on_close_to_reference(run, val_rays):
     mean, mx, n_fast = _everything_on(run, val_rays, no_es)
     assert n_fast < 0.95 * _n_ref(cfg), n_fast
     assert mean < 1e-2 and mx < 0.1, (mean, mx)
+
+
+# ----------------------------------------------------------------------------- (a') the sparse sampler
+
+
+def _sparse(cfg, **kw):
+    return dataclasses.replace(render_options(cfg), **{"sampler": "sparse", **kw})
+
+
+def fully_occupied(model):
+    m = copy.deepcopy(model)
+    m.occupancy.binary.fill_(True)
+    m.occupancy.n_updates += 1
+    return m
+
+
+def test_sparse_no_skipping_equals_reference(run, val_rays):
+    """With every cell occupied (or no grid) and no thresholds, the packed renderer evaluates the
+    same samples as its dense twin and gives the same colours, depths and median depths."""
+    o, d = val_rays
+    opts = _sparse(run.config, early_stop=0.0, color_min_weight=0.0)
+    for model in (run.model, opaque_copy(run.model)):
+        ref = _ref(model, o, d, opts)
+        for fast in (_fast(model, o, d, opts, occupancy=False), _fast(fully_occupied(model), o, d, opts)):
+            for key in ("rgb", "opacity", "depth", "depth_median", "rgb_coarse"):
+                assert _diff(fast, ref, key)[1] <= 1e-5, key
+        # every step of every ray that enters the box is evaluated once, plus n_fine for the rays
+        # whose coarse weights are not all zero (all of them here: softplus is never exactly 0)
+        t0, t1, hit = ray_aabb(o, d, model.aabb, model.near, model.far)
+        from nerf.march import step_for_voxel
+        from nerf.renderer import march_voxel
+
+        step = step_for_voxel(d, opts.march_step * march_voxel(model))
+        n_steps = torch.where(hit, torch.ceil((t1 - t0) / step), torch.zeros_like(t0)).long()
+        expected = n_steps + (n_steps > 0).long() * opts.n_fine
+        assert int((fast["n_evals"] - expected).abs().max()) <= opts.n_fine  # rounding at t_far
+
+
+def test_sparse_everything_on_close_to_reference(run, val_rays):
+    """All skips at once: the issue's bound (mean colour difference <= 1e-2 at test time), with
+    far fewer evaluations than the reference (measured: see the assertion messages)."""
+    o, d = val_rays
+    opts = _sparse(run.config)
+    assert opts.early_stop > 0 and opts.color_min_weight > 0 and int(run.model.occupancy.n_updates) > 0
+    for model in (run.model, opaque_copy(run.model)):
+        ref = _ref(model, o, d, opts)
+        fast = _fast(model, o, d, opts)
+        mean, mx = _diff(fast, ref)
+        assert mean <= 1e-2, (mean, mx)
+        full = _fast(model, o, d, _sparse(run.config, early_stop=0.0, color_min_weight=0.0), occupancy=False)
+        n_fast, n_full = float(fast["n_evals"].float().mean()), float(full["n_evals"].float().mean())
+        assert n_fast < 0.95 * n_full, (n_fast, n_full)
+        assert bool((fast["n_color"] <= fast["n_evals"]).all())
+
+
+def test_sparse_early_stop_alone_is_close(run, val_rays):
+    """Early termination alone on the opaque copy: the samples it drops carry little weight (the
+    fine intervals move a little with them)."""
+    o, d = val_rays
+    opaque = opaque_copy(run.model)
+    opts = _sparse(run.config, color_min_weight=0.0)
+    ref = _ref(opaque, o, d, opts)
+    fast = _fast(opaque, o, d, opts, occupancy=False)
+    mean, mx = _diff(fast, ref)
+    assert mean <= 1e-3, (mean, mx)
+    # the coarse evaluations it saves (n_fine=1 so that the coarse pass dominates the count)
+    a = _fast(opaque, o, d, _sparse(run.config, color_min_weight=0.0, n_fine=1), occupancy=False)
+    b = _fast(opaque, o, d, _sparse(run.config, color_min_weight=0.0, n_fine=1, early_stop=0.0), occupancy=False)
+    n_a, n_b = float(a["n_evals"].float().mean()), float(b["n_evals"].float().mean())
+    assert n_a < 0.8 * n_b, (n_a, n_b)
+
+
+def test_sparse_training_pass_reaches_both_fields(run, val_rays):
+    model = copy.deepcopy(run.model)
+    o, d = val_rays[0][::7], val_rays[1][::7]
+    g = torch.Generator().manual_seed(0)
+    out = render_rays(model, o, d, _sparse(run.config), background=WHITE, train=True, generator=g)
+    assert "depth_median" not in out  # test time only
+    assert out["weights"].shape == (len(o), run.config.n_fine)
+    assert out["edges"].shape == (len(o), run.config.n_fine + 1)
+    (out["rgb"].sum() + out["rgb_coarse"].sum()).backward()
+    for f in (model.coarse, model.fine):
+        for name in ("density_grid", "color_grid"):
+            grad = getattr(f, name).grad
+            assert grad is not None and bool(torch.isfinite(grad).all()) and float(grad.abs().sum()) > 0, name
 
 
 # ----------------------------------------------------------------------------- (b) rays that miss
@@ -218,8 +316,9 @@ def _missing_rays():
     return o, d
 
 
+@pytest.mark.parametrize("sampler", ["sparse", "dense"])
 @pytest.mark.parametrize("train", [False, True])
-def test_rays_that_miss_get_the_background(run, val_rays, train):
+def test_rays_that_miss_get_the_background(run, val_rays, train, sampler):
     mo, md = _missing_rays()
     t0, t1, hit = ray_aabb(mo, md, run.model.aabb, run.model.near, run.model.far)
     assert not hit.any()
@@ -227,9 +326,10 @@ def test_rays_that_miss_get_the_background(run, val_rays, train):
     o, d = torch.cat([mo, ho]), torch.cat([md, hd])
     bg = torch.rand(len(o), 3, generator=torch.Generator().manual_seed(1))
     g = torch.Generator().manual_seed(0)
+    opts = _opts(run.config, sampler=sampler)
     for model in (run.model, opaque_copy(run.model)):
         with torch.no_grad():
-            out = render_rays(model, o, d, run.config, train, bg, g)
+            out = render_rays(model, o, d, opts, background=bg, train=train, generator=g)
         n = len(mo)
         assert torch.equal(out["rgb"][:n], bg[:n])
         assert torch.equal(out["rgb_coarse"][:n], bg[:n])
@@ -240,23 +340,26 @@ def test_rays_that_miss_get_the_background(run, val_rays, train):
         # render exactly the background too
         assert (out["n_evals"][n:] > 0).any()
         none = (out["n_evals"] == 0).nonzero().squeeze(-1)
+        assert len(none) > n
         assert torch.equal(out["rgb"][none], bg[none])
+        assert torch.equal(out["opacity"][none], torch.zeros(len(none)))
     # the reference agrees
-    with torch.no_grad():
-        ref = render_rays_reference(run.model, mo, md, run.config, bg[: len(mo)])
+    ref = _ref(run.model, mo, md, opts, bg[: len(mo)])
     assert torch.equal(ref["rgb"], bg[: len(mo)])
 
 
 # ----------------------------------------------------------------------------- (c) chunking
 
 
-def test_render_image_independent_of_chunk(run):
+@pytest.mark.parametrize("sampler", ["sparse", "dense"])
+def test_render_image_independent_of_chunk(run, sampler):
     fr = load_dataset(run.data_dir, splits=("val",), load_depth=False).splits["val"]
-    args = (run.model, torch.from_numpy(fr.c2w[1]), fr.intrinsics(1), fr.width, fr.height, run.config, WHITE)
+    opts = _opts(run.config, sampler=sampler)
+    args = (run.model, torch.from_numpy(fr.c2w[1]), fr.intrinsics(1), fr.width, fr.height, opts, WHITE)
     a = render_image(*args, chunk=37)
     b = render_image(*args, chunk=100000)
     assert a["rgb"].shape == (fr.height, fr.width, 3)
-    for key in ("rgb", "depth", "opacity"):
+    for key in ("rgb", "depth", "opacity", "depth_median"):
         assert float((a[key] - b[key]).abs().max()) <= 1e-6, key
     assert torch.equal(a["n_evals"], b["n_evals"])
 
@@ -320,21 +423,22 @@ def test_rays_reproduce_the_datagen_depth(sphere_dataset):
 
 def _tiny_model(sphere_dataset, **kw):
     cfg = TrainConfig(res_density=16, res_color=8, coarse_res_density=8, coarse_res_color=8, n_coarse=16,
-                      n_fine=16, occ_res=8, **kw)
+                      n_fine=16, occ_res=16, **kw)
     torch.manual_seed(0)
     return NeRFModel(cfg, sphere_dataset.aabb, sphere_dataset.near, sphere_dataset.far), cfg
 
 
 def _check_finite_render(model, cfg, o, d, bg):
     g = torch.Generator().manual_seed(0)
+    opts = render_options(cfg)
     with torch.no_grad():
-        out = render_rays(model, o, d, cfg, False, bg)
+        out = render_rays(model, o, d, opts, background=bg)
     for k, v in out.items():
         assert torch.isfinite(v.float()).all(), k
     assert ((out["rgb"] >= 0) & (out["rgb"] <= 1)).all()
     assert ((out["opacity"] >= 0) & (out["opacity"] <= 1 + 1e-6)).all()
     model.zero_grad(set_to_none=True)
-    tr = render_rays(model, o, d, cfg, True, bg, g)
+    tr = render_rays(model, o, d, opts, background=bg, train=True, generator=g)
     for k, v in tr.items():
         assert torch.isfinite(v.float()).all(), k
     (tr["rgb"].square().mean() + tr["rgb_coarse"].square().mean()).backward()
@@ -344,14 +448,15 @@ def _check_finite_render(model, cfg, o, d, bg):
     return out
 
 
+@pytest.mark.parametrize("sampler", ["sparse", "dense"])
 @pytest.mark.parametrize("act", ["relu", "softplus", "trunc_exp"])
 @pytest.mark.parametrize("raw", [1e4, -1e4])
 @pytest.mark.parametrize("bf16", [False, True])
-def test_extreme_grid_densities_are_finite(sphere_dataset, act, raw, bf16):
+def test_extreme_grid_densities_are_finite(sphere_dataset, act, raw, bf16, sampler):
     fr = sphere_dataset.splits["val"]
     o, d = image_rays(torch.from_numpy(fr.c2w[0]), fr.intrinsics(0), fr.width, fr.height)
     o, d = o[::3], d[::3]
-    model, cfg = _tiny_model(sphere_dataset, density_act=act, bf16=bf16)
+    model, cfg = _tiny_model(sphere_dataset, density_act=act, bf16=bf16, sampler=sampler)
     with torch.no_grad():
         for f in (model.coarse, model.fine):
             f.density_grid.fill_(raw)
@@ -374,7 +479,7 @@ def test_extreme_mlp_densities_are_finite(sphere_dataset, bias, bf16):
     fr = sphere_dataset.splits["val"]
     o, d = image_rays(torch.from_numpy(fr.c2w[0]), fr.intrinsics(0), fr.width, fr.height)
     o, d = o[::5], d[::5]
-    model, cfg = _tiny_model(sphere_dataset, bf16=bf16, **MLP_SMALL)
+    model, cfg = _tiny_model(sphere_dataset, bf16=bf16, sampler="dense", **MLP_SMALL)
     with torch.no_grad():
         for f in (model.coarse, model.fine):
             f.density_head.bias.fill_(bias)
@@ -385,10 +490,11 @@ def test_extreme_mlp_densities_are_finite(sphere_dataset, bias, bf16):
         assert (out["opacity"] <= 1e-6).all()
 
 
-def test_bf16_close_to_float32(run, val_rays):
+@pytest.mark.parametrize("sampler", ["sparse", "dense"])
+def test_bf16_close_to_float32(run, val_rays, sampler):
     o, d = val_rays
-    a = _fast(run.model, o, d, run.config)
-    b = _fast(run.model, o, d, dataclasses.replace(run.config, bf16=True))
+    a = _fast(run.model, o, d, _opts(run.config, sampler=sampler))
+    b = _fast(run.model, o, d, _opts(run.config, sampler=sampler, bf16=True))
     assert torch.isfinite(b["rgb"]).all()
     # bf16 has 8 bits of mantissa: the colour MLP's outputs move by ~1e-2 at most
     assert _diff(a, b)[0] < 1e-2
