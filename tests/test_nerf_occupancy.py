@@ -36,9 +36,9 @@ def test_update_marks_dense_cells_and_forgets_with_decay():
     g.update(ball, generator=torch.Generator().manual_seed(0))
     centres = g.cell_centres().reshape(-1, 3)
     inside = centres.norm(dim=-1) < 0.3
-    # a cell whose jittered point fell in the ball, grown by one cell (0.125 here, diagonal
-    # 0.22): its centre lies within 0.4 + 1.5 diagonals of the ball's centre, nothing beyond
-    far = centres.norm(dim=-1) > 0.4 + 1.5 * 0.125 * 3**0.5
+    # a cell whose jittered point fell in the ball, grown by one cell: its centre lies within
+    # 0.4 + 1.5 cell diagonals of the ball's centre, nothing beyond
+    far = centres.norm(dim=-1) > 0.4 + 1.5 * float(g.cell_size.norm())
     occ = g.binary.reshape(-1)
     assert occ[inside].all() and not occ[far].any()
     ring = (centres.norm(dim=-1) > 0.42) & (centres.norm(dim=-1) < 0.48)  # outside the ball
