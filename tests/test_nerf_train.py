@@ -256,7 +256,7 @@ def test_train_cli_precedence(data_dir, tmp_path):
         assert c[key] == preset[key] != getattr(default, key), key
     # the rest are the defaults
     assert c["res_density"] == default.res_density and c["seed"] == default.seed
-    assert c["occ_res"] == default.occ_res and c["log_every"] == default.log_every
+    assert c["occ_every"] == default.occ_every and c["log_every"] == default.log_every
 
 
 def test_train_cli_preset_named_in_the_config_file(data_dir, tmp_path):
