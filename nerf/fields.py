@@ -184,9 +184,10 @@ class GridField(nn.Module):
         -------
         (resolution, resolution, resolution) indexed ``[ix, iy, iz]``, per world unit.
         """
-        raw = self.density_grid[0, 0].permute(2, 1, 0)  # (z, y, x) -> [ix, iy, iz]
+        raw = self.density_grid[0, 0]  # (z, y, x)
         for axis in range(3):
             raw = _window_max(raw, axis, resolution)
+        raw = raw.permute(2, 1, 0).contiguous()  # -> [ix, iy, iz]
         return density_activation(raw, self.density_act) * (self.res_density / 2.0) / _box_scale(self.aabb)
 
     def tv_loss(self, crop: int = 0, generator: torch.Generator | None = None) -> Tensor:
@@ -282,16 +283,15 @@ def _window_max(values: Tensor, axis: int, n_cells: int) -> Tensor:
 
     ``values`` holds ``r`` vertices along ``axis`` at ``i / (r - 1)`` of the box; cell ``j`` covers
     ``[j, j + 1] / n_cells``, overlapped by the intervals of vertices ``floor(j (r - 1) / n)`` to
-    ``ceil((j + 1) (r - 1) / n)``. Returns the same shape with ``n_cells`` along ``axis``.
+    ``ceil((j + 1) (r - 1) / n)``. Returns the same shape with ``n_cells`` along ``axis``
+    (contiguous: one gather per vertex offset, on the axis moved first).
     """
-    r = values.shape[axis]
+    v = values.movedim(axis, 0).contiguous()
+    r = v.shape[0]
     j = torch.arange(n_cells, device=values.device)
     lo = torch.div(j * (r - 1), n_cells, rounding_mode="floor")
     hi = torch.div((j + 1) * (r - 1) + n_cells - 1, n_cells, rounding_mode="floor").clamp(max=r - 1)
-    width = int((hi - lo).max()) + 1
-    out = None
-    for k in range(width):
-        idx = torch.minimum(lo + k, hi)
-        v = values.index_select(axis, idx)
-        out = v if out is None else torch.maximum(out, v)
-    return out
+    out = v[lo]
+    for k in range(1, int((hi - lo).max()) + 1):
+        out = torch.maximum(out, v[torch.minimum(lo + k, hi)])
+    return out.movedim(0, axis).contiguous()

@@ -58,10 +58,10 @@ class OccupancyGrid(nn.Module):
             lo = torch.zeros(3, dtype=torch.long, device=self.binary.device)
             hi = torch.full((3,), r, dtype=torch.long, device=self.binary.device)
             if bool(self.binary.any()):
-                for axis in range(3):
-                    other = tuple(a for a in range(3) if a != axis)
-                    used = self.binary.any(dim=other[1]).any(dim=other[0]).nonzero().squeeze(1)
-                    lo[axis], hi[axis] = used[0], used[-1] + 1
+                xy, z = self.binary.any(dim=2), self.binary.any(dim=1).any(dim=0)
+                for axis, used in enumerate((xy.any(dim=1), xy.any(dim=0), z)):
+                    idx = used.nonzero().squeeze(1)
+                    lo[axis], hi[axis] = idx[0], idx[-1] + 1
             self._box = torch.stack([self.aabb[0] + lo * self.cell_size, self.aabb[0] + hi * self.cell_size])
             self._box_key = key
         return self._box
@@ -185,6 +185,12 @@ class OccupancyGrid(nn.Module):
 def dilate(binary: Tensor) -> Tensor:
     """Grow a boolean grid (r, r, r) by one cell along every axis (its 26 neighbours), so that a
     sample in the cell next to an occupied one is kept: a step can cross the corner of a cell
-    without a sample point inside it."""
-    x = binary[None, None].float()
-    return torch.nn.functional.max_pool3d(x, 3, stride=1, padding=1)[0, 0] > 0
+    without a sample point inside it. Separable: a 3-wide OR along each axis in turn."""
+    out = binary.clone()
+    for axis in range(3):
+        grown = out.clone()
+        n = out.shape[axis]
+        grown.narrow(axis, 1, n - 1).logical_or_(out.narrow(axis, 0, n - 1))
+        grown.narrow(axis, 0, n - 1).logical_or_(out.narrow(axis, 1, n - 1))
+        out = grown
+    return out
