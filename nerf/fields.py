@@ -139,7 +139,10 @@ class GridField(nn.Module):
         r = res_density
         self.density_grid = nn.Parameter(torch.full((1, 1, r, r, r), float(density_init)))
         rc = res_color
-        self.color_grid = nn.Parameter(torch.zeros(1, color_channels, rc, rc, rc))
+        # channels-last: each vertex's features side by side (a trilinear read gathers 8 vertices;
+        # the backward scatters into this layout with no transpose; bench/bench_speed.py)
+        self.color_grid = nn.Parameter(torch.zeros(1, color_channels, rc, rc, rc).contiguous(
+            memory_format=torch.channels_last_3d))
         d_dir = harmonic_dim(3, n_harmonic_dir) if view_dependent else 0
         self.color_mlp = nn.Sequential(
             nn.Linear(color_channels + d_dir, hidden), nn.ReLU(), nn.Linear(hidden, 3)
@@ -262,6 +265,7 @@ class TrilinearRead(torch.autograd.Function):
     def forward(ctx, grid: Tensor, x: Tensor, split: int | None) -> Tensor:
         ctx.save_for_backward(x)
         ctx.grid_shape = grid.shape
+        ctx.channels_last = grid.dim() == 5 and grid.is_contiguous(memory_format=torch.channels_last_3d)
         return _grid_sample(grid, x, split)
 
     @staticmethod
@@ -275,7 +279,8 @@ class TrilinearRead(torch.autograd.Function):
             g = grad_out.new_zeros(d * h * w).index_add_(0, idx.reshape(-1), vals.reshape(-1))
             return g.view(1, 1, d, h, w), None, None
         g = grad_out.new_zeros(d * h * w, c).index_add_(0, idx.reshape(-1), vals.reshape(-1, c))
-        return g.t().reshape(1, c, d, h, w), None, None
+        g = g.view(1, d, h, w, c).permute(0, 4, 1, 2, 3)  # channels-last strides, no copy
+        return (g if ctx.channels_last else g.contiguous()), None, None
 
 
 def _window_max(values: Tensor, axis: int, n_cells: int) -> Tensor:
