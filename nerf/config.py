@@ -27,7 +27,8 @@ class TrainConfig:
     rays: int = _f(4096, "rays per training step, drawn at random across all training images")
     lr: float = _f(1e-3, "initial learning rate of the MLP parameters (the grids: lr * grid_lr_scale)")
     lr_final: float = _f(1e-4, "learning rate reached at step lr_decay_steps (exponential decay, pure function of the step)")
-    lr_decay_steps: int = _f(3000, "steps over which lr decays to lr_final (continues decaying after)")
+    lr_decay_steps: int = _f(3000, "steps (or epochs, see lr_decay_unit) over which lr decays to lr_final (continues decaying after)")
+    lr_decay_unit: str = _f("step", "unit of lr_decay_steps: step, or epoch (one step per training image: PyTorch3D's NeRF steps its scheduler once per epoch of its one-image batches)", choices=("step", "epoch"))
     grid_lr_scale: float = _f(100.0, "grid parameters' learning rate = lr * grid_lr_scale")
     field: str = _f("grid", "field type: grid (dense voxel grids + small MLP) or mlp (harmonic embedding MLP)", choices=("grid", "mlp"))
     n_layers: int = _f(8, "mlp: layers of the trunk")
@@ -79,7 +80,7 @@ PRESETS: dict[str, dict] = {
     "vanilla": dict(
         field="mlp", n_layers=8, hidden=256, hidden_dir=128, skips=(5,), n_harmonic_xyz=10,
         n_harmonic_dir=4, sampler="dense", n_coarse=64, n_fine=64, rays=1024, lr=5e-4, lr_final=5e-5,
-        lr_decay_steps=5000, density_act="relu", occupancy=False, early_stop=0.0, tv_weight=0.0,
+        lr_decay_steps=5000, lr_decay_unit="epoch", density_act="relu", occupancy=False, early_stop=0.0, tv_weight=0.0,
         occ_every=16,
         color_min_weight=0.0,
         iters=20000,
@@ -103,6 +104,12 @@ def preset_config(name: str) -> TrainConfig:
     return dataclasses.replace(TrainConfig(), preset=name, **PRESETS[name])
 
 
-def lr_at(cfg: TrainConfig, step: int) -> float:
-    """Exponential decay, a pure function of the step: lr * (lr_final / lr) ** (step / decay_steps)."""
-    return cfg.lr * (cfg.lr_final / cfg.lr) ** (step / max(1, cfg.lr_decay_steps))
+def lr_at(cfg: TrainConfig, step: int, n_images: int = 1) -> float:
+    """Exponential decay, a pure function of the step: ``lr * (lr_final / lr) ** (u / lr_decay_steps)``.
+
+    ``u`` is the step, or with ``lr_decay_unit="epoch"`` the number of whole epochs done,
+    ``step // n_images`` (PyTorch3D's ``LambdaLR`` is stepped once per epoch, an epoch being one
+    step per training image).
+    """
+    u = step if cfg.lr_decay_unit == "step" else step // max(1, n_images)
+    return cfg.lr * (cfg.lr_final / cfg.lr) ** (u / max(1, cfg.lr_decay_steps))

@@ -178,7 +178,10 @@ def average_gradients(params) -> None:
     i = 0
     for p, h in zip(params, has_list):
         k = p.numel()
-        p.grad = flat[i : i + k].view_as(p).to(p.dtype) if h else None
+        g = flat[i : i + k].view_as(p).to(p.dtype)
+        # a gradient in the parameter's own memory layout (the colour grids are channels-last):
+        # the fused optimisers step over raw memory
+        p.grad = (g if p.is_contiguous() else torch.empty_like(p).copy_(g)) if h else None
         i += k
 
 

@@ -69,6 +69,14 @@ class OccupancyGrid(nn.Module):
     def occupied_fraction(self) -> float:
         return float(self.binary.float().mean())
 
+    def update_every_n_steps(self, step: int, update: Callable[[], None], n: int = 8, warmup: int = 16) -> bool:
+        """Run ``update()`` (one of the refreshes below) when ``step`` is due: from ``warmup`` on,
+        every ``n`` steps (nerfacc's ``update_every_n_steps``). Returns whether it ran."""
+        if step < warmup or step % n != 0:
+            return False
+        update()
+        return True
+
     @torch.no_grad()
     def update(
         self,

@@ -178,6 +178,232 @@ def _discard_checkpoint_of(run: Path, step: int) -> None:
         bad.unlink()
 
 
+@dataclass
+class _Loop:
+    """Everything one training run holds, built once by :func:`_prepare` (no two-phase init)."""
+
+    cfg: TrainConfig
+    run: Path
+    device: torch.device
+    n_ranks: int
+    rank: int
+    main: bool
+    local_rays: int
+    ds: object
+    model: NeRFModel
+    opt: torch.optim.Optimizer
+    gen: torch.Generator
+    src: _RaySource
+    options: object
+    has_alpha: bool
+    ray_scale: float
+    start_step: int = 0
+    wall: float = 0.0
+    resumed: bool = False
+
+
+def check_config(cfg: TrainConfig) -> None:
+    """Raise ``UserError`` (naming the flag) for settings no run can use."""
+    if not cfg.data:
+        raise UserError("--data: required")
+    if not cfg.out:
+        raise UserError("--out: required")
+    for name in ("iters", "rays", "n_coarse", "n_fine", "chunk", "keep_ckpts", "ckpt_every", "log_every",
+                 "occ_every"):
+        if getattr(cfg, name) <= 0:
+            raise UserError(f"--{name.replace('_', '-')}: must be positive, got {getattr(cfg, name)}")
+    if cfg.minutes < 0:
+        raise UserError(f"--minutes: must be >= 0, got {cfg.minutes}")
+    if not cfg.march_step > 0:
+        raise UserError(f"--march-step: must be positive, got {cfg.march_step}")
+
+
+def _check_run_dir(run: Path, resume: bool, overwrite: bool) -> None:
+    if resume:
+        return
+    if run.exists() and any(run.iterdir()) and not overwrite:
+        raise UserError(f"{run}: run directory exists and is not empty (use --resume or --overwrite)")
+    if overwrite and run.exists() and not (run / "config.json").is_file() and any(run.iterdir()):
+        raise UserError(f"{run}: --overwrite refuses to delete a non-empty folder that is not a run (no config.json)")
+
+
+def _restore(loop: _Loop) -> None:
+    """Load the newest checkpoint of the run into the model, optimiser and random streams."""
+    cfg_path = loop.run / "config.json"
+    if cfg_path.is_file():
+        check_compatible(json.loads(cfg_path.read_text()), loop.cfg, str(cfg_path))
+    found = load_latest(loop.run, loop.device)
+    if found is None:
+        return
+    path, data = found
+    check_compatible(data.get("config", {}), loop.cfg, str(path))
+    loop.model.load_state_dict(data["model"])
+    fused = [g.get("fused") for g in loop.opt.param_groups]
+    loop.opt.load_state_dict(data["optimizer"])
+    for g, f in zip(loop.opt.param_groups, fused):  # a checkpoint of another torch keeps our kernel
+        g["fused"] = f
+    loop.start_step, loop.wall, loop.resumed = int(data["step"]), float(data.get("wall_time", 0.0)), True
+    _set_rng_state(loop.gen, _rank_rng(data, loop.rank, loop.n_ranks))
+    if loop.rank > 0 and len(data.get("rng_ranks", ())) != loop.n_ranks:  # another world size
+        loop.gen.manual_seed(distributed.rank_seed(loop.cfg.seed, loop.rank, loop.start_step))
+    if loop.main:
+        print(f"resuming from {path} (step {loop.start_step})", file=sys.stderr)
+
+
+def _prepare(cfg: TrainConfig, resume: bool, overwrite: bool, progress: bool) -> _Loop:
+    """Check the settings, join torchrun's group, load the data, build or restore the model and
+    write the run's config; the run directory is touched by rank 0 only."""
+    check_config(cfg)
+    device = distributed.setup(resolve_device(cfg.device))  # torchrun: join the group (else no-op)
+    n_ranks, my_rank = distributed.world_size(), distributed.rank()
+    torch.set_num_threads(cfg.threads or distributed.default_threads())
+    ds = load_dataset(cfg.data, splits=("train", "val"), load_depth=False)
+    frames = ds.splits["train"]
+    run = Path(cfg.out)
+    _check_run_dir(run, resume, overwrite)
+    gen = torch.Generator(device=device)
+    gen.manual_seed(distributed.rank_seed(cfg.seed, my_rank))
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    model = NeRFModel(cfg, ds.aabb, ds.near, ds.far).to(device)
+    loop = _Loop(cfg, run, device, n_ranks, my_rank, distributed.is_main(),
+                 distributed.rays_per_rank(cfg.rays, n_ranks), ds, model, make_optimizer(model, cfg), gen,
+                 _RaySource(frames, device), render_options(cfg),
+                 # a capture without alpha (every pixel opaque) says nothing about where the object ends
+                 bool(frames.images[..., 3].min() < 1.0), max(float(ds.far - ds.near), 1e-6))
+    if resume:
+        _restore(loop)
+    distributed.broadcast_module(model)  # every rank starts from rank 0's parameters
+    distributed.barrier()  # every rank has checked and read the run before rank 0 writes it
+    if loop.main:
+        if overwrite and not resume and run.exists():
+            import shutil
+
+            shutil.rmtree(run)
+        run.mkdir(parents=True, exist_ok=True)
+        (run / "config.json").write_text(json.dumps(_run_config(cfg, n_ranks), indent=2) + "\n")
+        if not loop.resumed and (run / "metrics.jsonl").exists():
+            (run / "metrics.jsonl").unlink()
+    _carve_and_announce(loop, progress and loop.main)
+    return loop
+
+
+def _carve_and_announce(loop: _Loop, verbose: bool) -> None:
+    cfg, src, occ = loop.cfg, loop.src, loop.model.occupancy
+    if occ is not None and cfg.carve and not loop.resumed:
+        kept = occ.carve(src.c2w, src.K, src.rgba[:, 3].view(src.n, src.h, src.w), loop.ds.near)
+        if verbose:
+            print(f"space carving from the training masks: {100 * kept:.1f}% of the box kept", file=sys.stderr)
+    if verbose and not loop.has_alpha and (cfg.opacity_weight > 0 or cfg.random_background):
+        print("the training images have no transparent pixels: opacity loss and random background off",
+              file=sys.stderr)
+
+
+def _checkpoint(loop: _Loop, step: int) -> None:
+    extra = {"rng_ranks": distributed.gather_objects(_rng_state(loop.gen))} if loop.n_ranks > 1 else {}
+    if not loop.main:
+        return
+    ds = loop.ds
+    save_checkpoint(loop.run, step, {
+        "model": loop.model.state_dict(), "optimizer": loop.opt.state_dict(), "wall_time": loop.wall,
+        "config": config_to_dict(loop.cfg), "rng": _rng_state(loop.gen),
+        "scene": {"aabb": torch.as_tensor(ds.aabb).tolist(), "near": ds.near, "far": ds.far},
+        **extra,
+    }, keep=loop.cfg.keep_ckpts)
+
+
+def _diverged(loop: _Loop, step: int, ok: bool, why) -> None:
+    """Every rank stops together when one saw a non-finite value; the bad checkpoint goes.
+    ``why()`` (called only then) says what went wrong."""
+    if distributed.all_ranks_true(ok, loop.device):
+        return
+    if loop.main:
+        _discard_checkpoint_of(loop.run, step)
+    raise TrainingDiverged(f"step {step}: {why()}; last good checkpoint kept in {loop.run / 'checkpoints'}")
+
+
+def training_loss(out: dict, target: torch.Tensor, alpha: torch.Tensor, loop: _Loop) -> tuple[torch.Tensor, torch.Tensor]:
+    """The fine colour MSE (what PSNR reports) and the total loss: colour of both passes, opacity
+    against alpha, distortion of the fine weights, total variation of the density grids."""
+    cfg, model = loop.cfg, loop.model
+    mse = torch.mean((out["rgb"] - target) ** 2)
+    loss = mse + torch.mean((out["rgb_coarse"] - target) ** 2)
+    if loop.has_alpha and cfg.opacity_weight > 0:
+        loss = loss + cfg.opacity_weight * (opacity_loss(out["opacity"], alpha) + opacity_loss(out["opacity_coarse"], alpha))
+    if cfg.distortion_weight > 0:
+        loss = loss + cfg.distortion_weight * distortion_loss(out["weights"], out["edges"], loop.ray_scale)
+    if cfg.field == "grid" and cfg.tv_weight > 0:
+        loss = loss + cfg.tv_weight * (model.fine.tv_loss(32, loop.gen) + model.coarse.tv_loss(32, loop.gen))
+    return mse, loss
+
+
+def train_step(loop: _Loop, step: int) -> tuple[dict, torch.Tensor, torch.Tensor]:
+    """One optimisation step at ``step``: draw rays, render, loss, gradients (averaged over the
+    ranks under torchrun), Adam, and the occupancy grid's own schedule. Returns the render, the
+    colour MSE and the loss."""
+    cfg, model, gen = loop.cfg, loop.model, loop.gen
+    for g in loop.opt.param_groups:
+        g["lr"] = lr_at(cfg, step, loop.src.n) * g["scale"]
+    o, d, rgba = loop.src.sample(loop.local_rays, gen)
+    if cfg.background == "random" or (cfg.random_background and loop.has_alpha):
+        bg = torch.rand(loop.local_rays, 3, generator=gen, device=loop.device)
+    else:
+        bg = background_color(cfg.background, loop.device)
+    err = None
+    try:
+        out = render_rays(model, o, d, loop.options, background=bg, train=True, generator=gen)
+    except FloatingPointError as e:
+        err = e
+    _diverged(loop, step, err is None, lambda: str(err or "the field returned NaN or Inf on another rank"))
+    mse, loss = training_loss(out, composite_on(rgba, bg), rgba[:, 3], loop)
+    _diverged(loop, step, bool(torch.isfinite(loss.detach())), lambda: f"loss is {float(loss.detach())}")
+    loop.opt.zero_grad(set_to_none=True)
+    loss.backward()
+    distributed.average_gradients(model.parameters())  # under torchrun; else no-op
+    loop.opt.step()
+    if model.occupancy is not None:
+        model.occupancy.update_every_n_steps(
+            step + 1, lambda: update_occupancy(model, gen, reduce=distributed.max_over_ranks),
+            n=cfg.occ_every, warmup=cfg.occ_warmup)
+    return out, mse, loss
+
+
+class _Progress:
+    """The progress bar of whichever limit ends the run: seconds under ``--minutes``, else steps."""
+
+    def __init__(self, cfg: TrainConfig, start_step: int, wall: float, enabled: bool):
+        from tqdm import tqdm
+
+        self.by_time = cfg.minutes > 0
+        total, initial, unit = ((round(cfg.minutes * 60.0), min(wall, cfg.minutes * 60.0), "s") if self.by_time
+                                else (cfg.iters, start_step, "step"))
+        fmt = "{l_bar}{bar}| {n:.0f}/{total_fmt} s [{elapsed}<{remaining}{postfix}]" if self.by_time else None
+        self.bar = tqdm(total=total, initial=initial, disable=not enabled, file=sys.stderr, dynamic_ncols=True,
+                        unit=unit, mininterval=0.5, bar_format=fmt)
+        self.total = total
+
+    def update(self, step: int, dt: float, **postfix) -> None:
+        if self.by_time:
+            self.bar.update(min(dt, max(0.0, self.total - self.bar.n)))
+            postfix = {"step": step, **postfix}
+        else:
+            self.bar.update(1)
+        if postfix:
+            self.bar.set_postfix(**postfix, refresh=False)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def _log_record(loop: _Loop, step: int, out: dict, shown_loss: float, psnr: float) -> dict:
+    rec = {"step": step, "time": round(loop.wall, 3), "loss": shown_loss, "psnr": psnr,
+           "samples_per_ray": float(out["n_evals"].float().mean()),
+           "color_per_ray": float(out["n_color"].float().mean()), "lr": lr_at(loop.cfg, step, loop.src.n)}
+    if loop.model.occupancy is not None:
+        rec["occupied"] = loop.model.occupancy.occupied_fraction()
+    return rec
+
+
 def train(
     cfg: TrainConfig,
     resume: bool = False,
@@ -191,177 +417,50 @@ def train(
     training clock (benchmarks evaluate there); the model is in train mode and must be left so.
 
     Layout of the run: ``config.json``, ``metrics.jsonl`` (one JSON object per logged step:
-    step, time (training seconds, validation excluded), loss, psnr, val_psnr, samples_per_ray,
-    lr, occupied), ``checkpoints/``, ``val/`` (PNG: ground truth | render).
+    step, time (training seconds, validation excluded), loss, psnr, val_psnr, samples_per_ray
+    (field evaluations per training ray, every pass counted), color_per_ray, lr, occupied),
+    ``checkpoints/``, ``val/`` (PNG: ground truth | render).
     """
-    if not cfg.data:
-        raise UserError("--data: required")
-    if not cfg.out:
-        raise UserError("--out: required")
-    for name in ("iters", "rays", "n_coarse", "n_fine", "chunk", "keep_ckpts", "ckpt_every", "log_every", "occ_every"):
-        if getattr(cfg, name) <= 0:
-            raise UserError(f"--{name.replace('_', '-')}: must be positive, got {getattr(cfg, name)}")
-    if cfg.minutes < 0:
-        raise UserError(f"--minutes: must be >= 0, got {cfg.minutes}")
-    device = distributed.setup(resolve_device(cfg.device))  # torchrun: join the group (else no-op)
-    n_ranks, my_rank, main = distributed.world_size(), distributed.rank(), distributed.is_main()
-    local_rays = distributed.rays_per_rank(cfg.rays, n_ranks)  # --rays is the global batch
-    torch.set_num_threads(cfg.threads or distributed.default_threads())
-    ds = load_dataset(cfg.data, splits=("train", "val"), load_depth=False)
-    frames = ds.splits["train"]
-    run = Path(cfg.out)
-    cfg_path = run / "config.json"
-    start_step, wall = 0, 0.0
-    gen = torch.Generator(device=device)
-    gen.manual_seed(distributed.rank_seed(cfg.seed, my_rank))
-    torch.manual_seed(cfg.seed)
-    np.random.seed(cfg.seed)
-    model = NeRFModel(cfg, ds.aabb, ds.near, ds.far).to(device)
-    opt = make_optimizer(model, cfg)
-    found = None
-    if resume:
-        if cfg_path.is_file():
-            check_compatible(json.loads(cfg_path.read_text()), cfg, str(cfg_path))
-        found = load_latest(run, device)
-    elif run.exists() and any(run.iterdir()) and not overwrite:
-        raise UserError(f"{run}: run directory exists and is not empty (use --resume or --overwrite)")
-    elif overwrite and run.exists() and not (run / "config.json").is_file() and any(run.iterdir()):
-        raise UserError(f"{run}: --overwrite refuses to delete a non-empty folder that is not a run (no config.json)")
-    if found is not None:
-        path, data = found
-        check_compatible(data.get("config", {}), cfg, str(path))
-        model.load_state_dict(data["model"])
-        fused = [g.get("fused") for g in opt.param_groups]
-        opt.load_state_dict(data["optimizer"])
-        for g, f in zip(opt.param_groups, fused):  # a checkpoint of another torch keeps our kernel
-            g["fused"] = f
-        start_step, wall = int(data["step"]), float(data.get("wall_time", 0.0))
-        _set_rng_state(gen, _rank_rng(data, my_rank, n_ranks))
-        if my_rank > 0 and len(data.get("rng_ranks", ())) != n_ranks:  # another world size
-            gen.manual_seed(distributed.rank_seed(cfg.seed, my_rank, start_step))
-        if main:
-            print(f"resuming from {path} (step {start_step})", file=sys.stderr)
-    distributed.broadcast_module(model)  # every rank starts from rank 0's parameters
-    distributed.barrier()  # every rank has checked and read the run before rank 0 writes it
-    if main and overwrite and not resume and run.exists():
-        import shutil
-
-        shutil.rmtree(run)
-    metrics_path = run / "metrics.jsonl"
-    if main:
-        run.mkdir(parents=True, exist_ok=True)
-        cfg_path.write_text(json.dumps(_run_config(cfg, n_ranks), indent=2) + "\n")
-        if found is None and metrics_path.exists():
-            metrics_path.unlink()
-
-    def checkpoint(step: int) -> None:
-        extra = {"rng_ranks": distributed.gather_objects(_rng_state(gen))} if n_ranks > 1 else {}
-        if not main:
-            return
-        save_checkpoint(run, step, {
-            "model": model.state_dict(), "optimizer": opt.state_dict(), "wall_time": wall,
-            "config": config_to_dict(cfg), "rng": _rng_state(gen),
-            "scene": {"aabb": torch.as_tensor(ds.aabb).tolist(), "near": ds.near, "far": ds.far},
-            **extra,
-        }, keep=cfg.keep_ckpts)
-
-    src = _RaySource(frames, device)
-    if model.occupancy is not None and cfg.carve and found is None:
-        kept = model.occupancy.carve(src.c2w, src.K, src.rgba[:, 3].view(src.n, src.h, src.w), ds.near)
-        if progress and main:
-            print(f"space carving from the training masks: {100 * kept:.1f}% of the box kept", file=sys.stderr)
-    # a capture without alpha (every pixel opaque) says nothing about where the object ends
-    has_alpha = bool(frames.images[..., 3].min() < 1.0)
-    if progress and not has_alpha and (cfg.opacity_weight > 0 or cfg.random_background):
-        print("the training images have no transparent pixels: opacity loss and random background off",
-              file=sys.stderr)
-    ray_scale = max(float(ds.far - ds.near), 1e-6)
-    options = render_options(cfg)
-    val_frames = ds.splits.get("val")
-    fixed_bg = background_color(cfg.background, device)
+    loop = _prepare(cfg, resume, overwrite, progress)
+    val_frames = loop.ds.splits.get("val")
     budget = cfg.minutes * 60.0 if cfg.minutes > 0 else float("inf")
-    from tqdm import tqdm
-
-    bar = tqdm(total=cfg.iters, initial=start_step, disable=not (progress and main), file=sys.stderr,
-               dynamic_ncols=True, unit="step", mininterval=0.5)
-    step, last_psnr, val_psnr = start_step, float("nan"), None
-    model.train()
+    bar = _Progress(cfg, loop.start_step, loop.wall, progress and loop.main)
+    step, last_psnr, val_psnr, mse = loop.start_step, float("nan"), None, None
+    loop.model.train()
 
     def out_of_time() -> bool:  # rank 0's clock decides for every rank
-        return budget < float("inf") and distributed.rank0_decides(wall >= budget, device)
+        return budget < float("inf") and distributed.rank0_decides(loop.wall >= budget, loop.device)
 
-    with open(metrics_path if main else os.devnull, "a") as mfh:
+    with open(loop.run / "metrics.jsonl" if loop.main else os.devnull, "a") as mfh:
         while step < cfg.iters and not out_of_time():
             t0 = time.perf_counter()
-            for g in opt.param_groups:
-                g["lr"] = lr_at(cfg, step) * g["scale"]
-            o, d, rgba = src.sample(local_rays, gen)
-            if cfg.background == "random" or (cfg.random_background and has_alpha):
-                bg = torch.rand(local_rays, 3, generator=gen, device=device)
-            else:
-                bg = fixed_bg
-            target = composite_on(rgba, bg)
-            err = None
-            try:
-                out = render_rays(model, o, d, options, background=bg, train=True, generator=gen)
-            except FloatingPointError as e:
-                err = e
-            if not distributed.all_ranks_true(err is None, device):  # every rank stops together
-                if main:
-                    _discard_checkpoint_of(run, step)
-                raise TrainingDiverged(f"step {step}: {err or 'the field returned NaN or Inf on another rank'}; last good checkpoint kept in {run / 'checkpoints'}")
-            mse = torch.mean((out["rgb"] - target) ** 2)
-            loss = mse + torch.mean((out["rgb_coarse"] - target) ** 2)
-            if has_alpha and cfg.opacity_weight > 0:
-                alpha = rgba[:, 3]
-                loss = loss + cfg.opacity_weight * (
-                    opacity_loss(out["opacity"], alpha) + opacity_loss(out["opacity_coarse"], alpha))
-            if cfg.distortion_weight > 0:
-                loss = loss + cfg.distortion_weight * distortion_loss(out["weights"], out["edges"], ray_scale)
-            if cfg.field == "grid" and cfg.tv_weight > 0:
-                loss = loss + cfg.tv_weight * (model.fine.tv_loss(32, gen) + model.coarse.tv_loss(32, gen))
-            if not distributed.all_ranks_true(bool(torch.isfinite(loss)), device):
-                if main:
-                    _discard_checkpoint_of(run, step)
-                raise TrainingDiverged(f"step {step}: loss is {float(loss)}; last good checkpoint kept in {run / 'checkpoints'}")
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            distributed.average_gradients(model.parameters())  # under torchrun; else no-op
-            opt.step()
+            out, mse, loss = train_step(loop, step)
             step += 1
-            if model.occupancy is not None and step >= cfg.occ_warmup and step % cfg.occ_every == 0:
-                update_occupancy(model, gen, reduce=distributed.max_over_ranks)
-            wall += time.perf_counter() - t0
-            bar.update(1)
-            if step % cfg.log_every == 0 or step == cfg.iters or (cfg.val_every > 0 and step % cfg.val_every == 0):
-                # a host sync, only when shown; under torchrun the mean over the ranks' shares
+            dt = time.perf_counter() - t0
+            loop.wall += dt
+            shown = step % cfg.log_every == 0 or step == cfg.iters
+            validating = loop.main and cfg.val_every > 0 and val_frames is not None and step % cfg.val_every == 0
+            if shown or validating:  # a host sync, only when shown; under torchrun the ranks' mean
                 shown_mse, shown_loss = distributed.mean_over_ranks(torch.stack([mse.detach(), loss.detach()])).tolist()
                 last_psnr = psnr_from_mse(shown_mse)
-            if step % cfg.log_every == 0 or step == cfg.iters:
-                bar.set_postfix(loss=f"{shown_loss:.4f}", psnr=f"{last_psnr:.2f}", refresh=False)
-            rec = None
-            if step % cfg.log_every == 0:
-                rec = {"step": step, "time": round(wall, 3), "loss": shown_loss, "psnr": last_psnr,
-                       "samples_per_ray": float(out["n_evals"].float().mean()),
-                       "color_per_ray": float(out["n_color"].float().mean()), "lr": lr_at(cfg, step)}
-                if model.occupancy is not None:
-                    rec["occupied"] = model.occupancy.occupied_fraction()
-            if main and cfg.val_every > 0 and val_frames is not None and step % cfg.val_every == 0:
-                val_psnr = validate(model, val_frames, cfg, device, run / "val", step)
-                rec = rec or {"step": step, "time": round(wall, 3), "loss": shown_loss, "psnr": last_psnr}
+            bar.update(step, dt, **({"loss": f"{shown_loss:.4f}", "psnr": f"{last_psnr:.2f}"} if shown else {}))
+            rec = _log_record(loop, step, out, shown_loss, last_psnr) if step % cfg.log_every == 0 else None
+            if validating:
+                val_psnr = validate(loop.model, val_frames, cfg, loop.device, loop.run / "val", step)
+                rec = rec or {"step": step, "time": round(loop.wall, 3), "loss": shown_loss, "psnr": last_psnr}
                 rec["val_psnr"] = val_psnr
             if rec is not None:
                 mfh.write(json.dumps(rec) + "\n")
                 mfh.flush()
             if step % cfg.ckpt_every == 0:
-                checkpoint(step)
+                _checkpoint(loop, step)
             if callback is not None:
-                callback(step, wall, model)
+                callback(step, loop.wall, loop.model)
         bar.close()
-        if step > start_step:
+        if mse is not None:
             last_psnr = psnr_from_mse(distributed.mean_over_ranks(mse.detach()).item())
-        if main and val_frames is not None and cfg.val_every > 0 and (val_psnr is None or step % cfg.val_every != 0):
-            val_psnr = validate(model, val_frames, cfg, device, run / "val", step)
-            mfh.write(json.dumps({"step": step, "time": round(wall, 3), "val_psnr": val_psnr}) + "\n")
-    checkpoint(step)
-    return TrainResult(run, step, wall, last_psnr, val_psnr)
+        if loop.main and val_frames is not None and cfg.val_every > 0 and (val_psnr is None or step % cfg.val_every != 0):
+            val_psnr = validate(loop.model, val_frames, cfg, loop.device, loop.run / "val", step)
+            mfh.write(json.dumps({"step": step, "time": round(loop.wall, 3), "val_psnr": val_psnr}) + "\n")
+    _checkpoint(loop, step)
+    return TrainResult(loop.run, step, loop.wall, last_psnr, val_psnr)

@@ -3,7 +3,8 @@
 The ``vanilla`` preset is checked against PyTorch3D's NeRF project, ``configs/lego.yaml`` (and the
 defaults of its ``NeuralRadianceField``): 8 x 256 trunk, the embedding appended again before layer 5,
 10 / 4 harmonic functions, a 128-wide colour head, 64 + 64 samples, 1024 rays, ReLU density,
-Adam at lr 5e-4 decayed by 0.1 over 5000 steps, 20000 steps.
+Adam at lr 5e-4 decayed by 0.1 over 5000 epochs (an epoch = one step per training image),
+20000 steps.
 """
 
 from __future__ import annotations
@@ -86,6 +87,38 @@ def test_every_preset_builds(name):
             assert ((rgb >= 0) & (rgb <= 1)).all()
 
 
+def _pytorch3d_lrs(n_images: int, n_steps: int) -> list[float]:
+    """The learning rate of every step of PyTorch3D's NeRF project (``projects/nerf/train_nerf.py``
+    with ``configs/lego.yaml``): ``LambdaLR`` with ``lr_lambda(epoch) = gamma ** (epoch /
+    lr_scheduler_step_size)``, stepped once at the end of each epoch, an epoch being one step per
+    training image (its train loader yields one image per step)."""
+    gamma, step_size, lr = 0.1, 5000, 5e-4  # optimizer: lr, lr_scheduler_gamma, lr_scheduler_step_size
+    p = torch.nn.Parameter(torch.zeros(1))
+    opt = torch.optim.Adam([p], lr=lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda epoch: gamma ** (epoch / step_size))
+    lrs = []
+    for step in range(n_steps):
+        lrs.append(opt.param_groups[0]["lr"])
+        opt.step()  # (the scheduler warns if it steps before the optimiser)
+        if (step + 1) % n_images == 0:
+            sched.step()
+    return lrs
+
+
+@pytest.mark.parametrize("n_images", [100, 7])
+def test_vanilla_lr_schedule_is_pytorch3ds(n_images):
+    """The preset decays per epoch as PyTorch3D does, not per step (100x too fast on lego)."""
+    cfg = preset_config("vanilla")
+    n = 3 * n_images + 5
+    ours = [lr_at(cfg, s, n_images) for s in range(n)]
+    assert ours == pytest.approx(_pytorch3d_lrs(n_images, n), rel=1e-9)
+    # far into the run: after 5000 epochs the rate has fallen by exactly gamma
+    assert lr_at(cfg, 5000 * n_images, n_images) == pytest.approx(5e-5, rel=1e-12)
+    assert lr_at(cfg, 5000 * n_images - 1, n_images) > 5e-5
+    # the default preset counts steps
+    assert lr_at(TrainConfig(), 3000, 100) == pytest.approx(TrainConfig().lr_final, rel=1e-12)
+
+
 def test_vanilla_matches_pytorch3d_lego():
     cfg = preset_config("vanilla")
     assert cfg.field == "mlp"
@@ -98,7 +131,7 @@ def test_vanilla_matches_pytorch3d_lego():
     assert cfg.lr == 5e-4
     # lr_scheduler_gamma 0.1 every lr_scheduler_step_size 5000 (PyTorch3D decays exponentially
     # per epoch as gamma ** (epoch / step_size))
-    assert cfg.lr_final == pytest.approx(5e-5) and cfg.lr_decay_steps == 5000
+    assert cfg.lr_final == pytest.approx(5e-5) and cfg.lr_decay_steps == 5000 and cfg.lr_decay_unit == "epoch"
     assert cfg.iters == 20000
     # no acceleration tricks: the plain NeRF renderer
     assert not cfg.occupancy and cfg.early_stop == 0.0 and cfg.color_min_weight == 0.0

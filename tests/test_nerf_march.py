@@ -250,3 +250,28 @@ def test_step_for_voxel_moves_one_voxel():
     s = step_for_voxel(d, 0.1)
     torch.testing.assert_close(s * d.norm(dim=-1), torch.full((2,), 0.1))
     assert math.isfinite(float(step_for_voxel(torch.zeros(1, 3), 0.1)[0]))
+
+
+def test_channels_last_colour_grid_trains_like_a_contiguous_one():
+    """The colour grid is stored channels-last; a fused Adam step on it equals one on the same grid
+    stored contiguously (gradients keep the parameter's layout)."""
+    from nerf.fields import GridField
+
+    aabb = torch.tensor([[-1.0] * 3, [1.0] * 3])
+    torch.manual_seed(0)
+    a = GridField(aabb, res_density=8, res_color=6, color_channels=5)
+    assert a.color_grid.is_contiguous(memory_format=torch.channels_last_3d)
+    with torch.no_grad():
+        a.color_grid.normal_()
+    b = GridField(aabb, res_density=8, res_color=6, color_channels=5)
+    b.load_state_dict(a.state_dict())
+    b.color_grid = torch.nn.Parameter(b.color_grid.detach().contiguous())
+    assert b.color_grid.is_contiguous() and torch.equal(a.color_grid, b.color_grid)
+    x = torch.rand(5000, 3) * 2 - 1
+    dirs = torch.nn.functional.normalize(torch.randn(5000, 3), dim=-1)
+    for f in (a, b):
+        opt = torch.optim.Adam(f.parameters(), lr=0.1, fused=True)
+        f.color(x, dirs).square().mean().backward()
+        assert f.color_grid.grad.stride() == f.color_grid.stride()
+        opt.step()
+    torch.testing.assert_close(a.color_grid, b.color_grid, atol=1e-6, rtol=0)

@@ -296,3 +296,15 @@ def test_tiny_run_depth_on_the_sphere(run_dir):
         errs.append((out["depth_median"] - gt)[mask].abs())
     mae = float(torch.cat(errs).mean())
     assert mae < 0.025 * diag, f"median depth MAE {mae:.4f} = {100 * mae / diag:.2f}% of the diagonal"
+
+
+def test_progress_bar_follows_the_limit_that_ends_the_run(data_dir, tmp_path, capsys):
+    """Under --minutes the bar counts seconds of the budget (not 0/100000 steps with an ETA of
+    hours); without it, steps."""
+    train(tiny_config(data_dir, tmp_path / "timed", iters=10**6, minutes=0.05), overwrite=True, progress=True)
+    err = capsys.readouterr().err
+    assert "/3 s" in err and "1000000" not in err, err[-500:]
+    assert "step=" in err  # the steps done are still shown
+    train(tiny_config(data_dir, tmp_path / "steps", iters=12), overwrite=True, progress=True)
+    err = capsys.readouterr().err
+    assert "12/12" in err, err[-500:]
