@@ -29,6 +29,7 @@ class TrainConfig:
     lr_final: float = _f(1e-4, "learning rate reached at step lr_decay_steps (exponential decay, pure function of the step)")
     lr_decay_steps: int = _f(3000, "steps (or epochs, see lr_decay_unit) over which lr decays to lr_final (continues decaying after)")
     lr_decay_unit: str = _f("step", "unit of lr_decay_steps: step, or epoch (one step per training image: PyTorch3D's NeRF steps its scheduler once per epoch of its one-image batches)", choices=("step", "epoch"))
+    grow_steps: tuple[int, ...] = _f((100, 250), "grid: steps at which every grid doubles its resolution, from the configured ones halved once per step listed (DVGO's progressive scaling: cheap early steps, sharp late ones; empty = full resolution from the start)")
     grid_lr_scale: float = _f(100.0, "grid parameters' learning rate = lr * grid_lr_scale")
     field: str = _f("grid", "field type: grid (dense voxel grids + small MLP) or mlp (harmonic embedding MLP)", choices=("grid", "mlp"))
     n_layers: int = _f(8, "mlp: layers of the trunk")
@@ -80,7 +81,7 @@ PRESETS: dict[str, dict] = {
     "vanilla": dict(
         field="mlp", n_layers=8, hidden=256, hidden_dir=128, skips=(5,), n_harmonic_xyz=10,
         n_harmonic_dir=4, sampler="dense", n_coarse=64, n_fine=64, rays=1024, lr=5e-4, lr_final=5e-5,
-        lr_decay_steps=5000, lr_decay_unit="epoch", density_act="relu", occupancy=False, early_stop=0.0, tv_weight=0.0,
+        lr_decay_steps=5000, lr_decay_unit="epoch", density_act="relu", grow_steps=(), occupancy=False, early_stop=0.0, tv_weight=0.0,
         occ_every=16,
         color_min_weight=0.0,
         iters=20000,

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import Tensor
 
@@ -54,10 +52,6 @@ def normalize_to_box(xyz: Tensor, aabb: Tensor) -> Tensor:
     return (xyz - centre) / half
 
 
-def trunc_exp_fwd(x: Tensor, max_exp: float = 15.0) -> Tensor:
-    return torch.exp(torch.clamp(x, max=max_exp))
-
-
 class _TruncExp(torch.autograd.Function):
     """exp with input clamped at 15 (instant-ngp's ``trunc_exp``): finite value and gradient."""
 
@@ -83,4 +77,15 @@ def density_activation(raw: Tensor, kind: str) -> Tensor:
     raise ValueError(f"unknown density activation {kind!r} (relu, softplus, trunc_exp)")
 
 
-LN2 = math.log(2.0)
+
+def density_activation_inverse(sigma: Tensor, kind: str) -> Tensor:
+    """A raw value whose activation is ``sigma`` (>= 0; 0 maps to a raw value of density ~1e-12
+    for softplus and trunc_exp, whose outputs are never exactly 0)."""
+    if kind == "relu":
+        return sigma.clamp_min(0)
+    s = sigma.clamp_min(1e-12)
+    if kind == "softplus":
+        return s + torch.log(-torch.expm1(-s))  # log(exp(s) - 1), stable for small and large s
+    if kind == "trunc_exp":
+        return torch.log(s)
+    raise ValueError(f"unknown density activation {kind!r} (relu, softplus, trunc_exp)")

@@ -20,6 +20,7 @@ from torch.nn import functional as F
 
 from nerf.encoding import (
     density_activation,
+    density_activation_inverse,
     harmonic_dim,
     harmonic_embedding,
     harmonic_frequencies,
@@ -192,6 +193,28 @@ class GridField(nn.Module):
             raw = _window_max(raw, axis, resolution)
         raw = raw.permute(2, 1, 0).contiguous()  # -> [ix, iy, iz]
         return density_activation(raw, self.density_act) * (self.res_density / 2.0) / _box_scale(self.aabb)
+
+    @torch.no_grad()
+    def resample(self, res_density: int, res_color: int) -> None:
+        """Resample the grids to ``res_density^3`` and ``res_color^3`` vertices (DVGO's progressive
+        scaling), keeping the field: the density is resampled trilinearly in sigma units (it is
+        stored per voxel, so a finer grid needs other raw values for the same sigma; for relu the
+        raw values are rescaled, keeping their sign), the colour features trilinearly. The
+        parameters are new tensors: rebuild the optimiser after (``nerf.train.grow_grids``)."""
+        if res_density != self.res_density:
+            ratio = self.res_density / res_density
+            size = (res_density,) * 3
+            if self.density_act == "relu":
+                raw = F.interpolate(self.density_grid, size=size, mode="trilinear", align_corners=True) * ratio
+            else:
+                sigma = F.interpolate(density_activation(self.density_grid, self.density_act), size=size,
+                                      mode="trilinear", align_corners=True)
+                raw = density_activation_inverse(sigma * ratio, self.density_act)
+            self.density_grid = nn.Parameter(raw.contiguous())
+            self.res_density = res_density
+        if res_color != self.color_grid.shape[-1]:
+            c = F.interpolate(self.color_grid.detach(), size=(res_color,) * 3, mode="trilinear", align_corners=True)
+            self.color_grid = nn.Parameter(c.contiguous(memory_format=torch.channels_last_3d))
 
     def tv_loss(self, crop: int = 0, generator: torch.Generator | None = None) -> Tensor:
         """Total variation of the density grid: mean squared difference of neighbouring voxels.

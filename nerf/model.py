@@ -24,6 +24,25 @@ class NeRFModel(nn.Module):
         self.fine = make_field(cfg, aabb, coarse=False)
         self.occupancy = OccupancyGrid(aabb, cfg.occ_res, cfg.occ_threshold, cfg.occ_decay) if cfg.occupancy else None
 
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """As ``nn.Module``'s, after resampling each grid field to the resolution the state holds
+        (a run saved after its grids grew, see ``TrainConfig.grow_steps``)."""
+        for name in ("coarse", "fine"):
+            f = getattr(self, name)
+            kd, kc = f"{name}.density_grid", f"{name}.color_grid"
+            if hasattr(f, "resample") and kd in state_dict and kc in state_dict:
+                f.resample(state_dict[kd].shape[-1], state_dict[kc].shape[-1])
+        return super().load_state_dict(state_dict, strict=strict, assign=assign)
+
+
+def grid_resolutions(cfg: TrainConfig, step: int, coarse: bool) -> tuple[int, int]:
+    """Density and colour grid resolutions of a grid field at ``step``: the configured ones halved
+    once for every step of ``cfg.grow_steps`` still ahead (at least 2)."""
+    ahead = sum(1 for s in cfg.grow_steps if s > step)
+    rd = cfg.coarse_res_density if coarse else cfg.res_density
+    rc = cfg.coarse_res_color if coarse else cfg.res_color
+    return max(2, rd >> ahead), max(2, rc >> ahead)
+
 
 def make_field(cfg: TrainConfig, aabb, coarse: bool) -> nn.Module:
     if cfg.field == "mlp":
@@ -33,10 +52,11 @@ def make_field(cfg: TrainConfig, aabb, coarse: bool) -> nn.Module:
             density_act=cfg.density_act, view_dependent=cfg.view_dependent,
         )
     if cfg.field == "grid":
+        res_density, res_color = grid_resolutions(cfg, 0, coarse)
         return GridField(
             aabb,
-            res_density=cfg.coarse_res_density if coarse else cfg.res_density,
-            res_color=cfg.coarse_res_color if coarse else cfg.res_color,
+            res_density=res_density,
+            res_color=res_color,
             color_channels=cfg.color_channels, hidden=cfg.grid_hidden,
             n_harmonic_dir=cfg.n_harmonic_dir, density_act=cfg.density_act,
             view_dependent=cfg.view_dependent,

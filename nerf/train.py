@@ -24,7 +24,7 @@ from nerf.checkpoint import (
     save_checkpoint,
 )
 from nerf.config import TrainConfig, lr_at
-from nerf.model import NeRFModel
+from nerf.model import NeRFModel, grid_resolutions
 from nerf.rays import camera_rays
 from nerf.renderer import render_image, render_options, render_rays
 from nerf.volrend import distortion_loss, opacity_loss
@@ -237,7 +237,8 @@ def _restore(loop: _Loop) -> None:
         return
     path, data = found
     check_compatible(data.get("config", {}), loop.cfg, str(path))
-    loop.model.load_state_dict(data["model"])
+    loop.model.load_state_dict(data["model"])  # resamples grown grids first: a new optimiser
+    loop.opt = make_optimizer(loop.model, loop.cfg)
     fused = [g.get("fused") for g in loop.opt.param_groups]
     loop.opt.load_state_dict(data["optimizer"])
     for g, f in zip(loop.opt.param_groups, fused):  # a checkpoint of another torch keeps our kernel
@@ -361,11 +362,25 @@ def train_step(loop: _Loop, step: int) -> tuple[dict, torch.Tensor, torch.Tensor
     loss.backward()
     distributed.average_gradients(model.parameters())  # under torchrun; else no-op
     loop.opt.step()
+    if step + 1 in cfg.grow_steps:
+        grow_grids(loop, step + 1)
     if model.occupancy is not None:
         model.occupancy.update_every_n_steps(
             step + 1, lambda: update_occupancy(model, gen, reduce=distributed.max_over_ranks),
             n=cfg.occ_every, warmup=cfg.occ_warmup)
     return out, mse, loss
+
+
+def grow_grids(loop: _Loop, step: int) -> None:
+    """Resample both fields' grids to their resolutions at ``step`` and rebuild the optimiser; the
+    Adam state of every parameter that kept its tensor (the MLPs) carries over."""
+    old = loop.opt
+    for coarse, f in ((True, loop.model.coarse), (False, loop.model.fine)):
+        f.resample(*grid_resolutions(loop.cfg, step, coarse))
+    loop.opt = make_optimizer(loop.model, loop.cfg)
+    for p in loop.model.parameters():
+        if p in old.state:
+            loop.opt.state[p] = old.state[p]
 
 
 class _Progress:

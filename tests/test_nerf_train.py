@@ -32,7 +32,7 @@ SCENE_ARGS = [
 # grids and samples small enough for 2 shared CPU cores
 TINY = dict(
     rays=512, n_coarse=24, n_fine=24, res_density=32, res_color=16, coarse_res_density=16,
-    coarse_res_color=8, val_every=0, ckpt_every=10**6, occ_warmup=16, occ_every=8, occ_res=32,
+    coarse_res_color=8, val_every=0, ckpt_every=10**6, occ_warmup=16, occ_every=8, occ_res=32, grow_steps=(50, 120),
     threads=1, device="cpu",
 )
 TRAIN_STEPS = 200
