@@ -144,7 +144,7 @@ def sphere_run(tmp_path_factory):
     gt = trimesh.load(ds.mesh_path, force="mesh")
     centre = gt.bounds.mean(0)
     radius = float(np.linalg.norm(gt.vertices - centre, axis=1).mean())
-    cfg = TrainConfig(data=str(data), out=str(run), field="grid")
+    cfg = TrainConfig(data=str(data), out=str(run), field="grid", grow_steps=())  # a full-size grid
     model = NeRFModel(cfg, torch.as_tensor(ds.aabb), ds.near, ds.far)
     g = model.fine.density_grid
     r = g.shape[-1]
