@@ -112,14 +112,15 @@ class KorniaRun:
                  batch_size: int = 1024, lr: float = 1e-3, num_img_rays: int = 128, seed: int = 0):
         from kornia.nerf.nerf_solver import NerfSolver
 
+        from nerfkit.image import composite
+
         torch.manual_seed(seed)
         self.near, self.far = float(near), float(far)
         self.num_ray_points = num_ray_points
         self.batch_size = batch_size
         self.cameras = to_kornia_cameras(frames.c2w, frames.fx, frames.fy, frames.cx, frames.cy,
                                          frames.width, frames.height)
-        rgba = torch.from_numpy(frames.images)
-        rgb = rgba[..., :3] * rgba[..., 3:4] + bg * (1.0 - rgba[..., 3:4])
+        rgb = composite(torch.from_numpy(frames.images), bg)
         # kornia's RayDataset divides by 255
         self.imgs = [(im.permute(2, 0, 1) * 255.0).contiguous() for im in rgb]
         self.solver = NerfSolver(torch.device("cpu"), torch.float32)

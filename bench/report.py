@@ -9,7 +9,24 @@ import os
 import platform
 from pathlib import Path
 
-from run_bench import REPORT_TIMES, THRESHOLDS, time_to
+#: training seconds at which every configuration is evaluated and reported
+REPORT_TIMES = (15.0, 30.0, 60.0, 120.0, 300.0)
+#: test PSNRs (dB) whose time-to-reach is reported
+THRESHOLDS = (25.0, 28.0, 30.0)
+
+
+def time_to(series: list[dict], thr: float):
+    """Training seconds at which test PSNR first reaches ``thr`` (log-time interpolation)."""
+    prev = None
+    for p in series:
+        if p["psnr"] >= thr:
+            if prev is None:
+                return {"s": p["wall"], "bound": "<="}
+            lw0, lw1 = math.log(max(prev["wall"], 1e-3)), math.log(max(p["wall"], 1e-3))
+            f = (thr - prev["psnr"]) / max(p["psnr"] - prev["psnr"], 1e-9)
+            return {"s": math.exp(lw0 + f * (lw1 - lw0)), "bound": "="}
+        prev = p
+    return None
 
 
 def _cpu_model() -> str:

@@ -18,7 +18,6 @@ import argparse
 import dataclasses
 import hashlib
 import json
-import math
 import os
 import resource
 import subprocess
@@ -34,6 +33,9 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 if str(BENCH) not in sys.path:
     sys.path.insert(0, str(BENCH))
+
+import report  # noqa: E402 - bench/ is put on sys.path just above
+from report import REPORT_TIMES  # noqa: E402
 
 # ----------------------------------------------------------------------------- what is measured
 
@@ -61,10 +63,8 @@ CONFIGS: dict[str, tuple[str, dict]] = {
 ALIASES = {"+color-skip": "default"}
 GRID_CONFIGS = ("default", "grid-dense", "+occupancy", "+early-stop", "+bf16")
 
-REPORT_TIMES = (15.0, 30.0, 60.0, 120.0, 300.0)
 #: extra evaluation times (finer time-to-threshold), skipped for configs whose evaluation is slow
 EXTRA_TIMES = (5.0, 10.0, 20.0, 45.0, 90.0, 180.0, 240.0)
-THRESHOLDS = (25.0, 28.0, 30.0)
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -131,55 +131,6 @@ class RssSampler:
         self._t.join()
 
 
-def fix_mlp_shade():
-    """Work around nerf.renderer.shade treating NeRFField as a split (density/color) field.
-
-    ``shade`` tests ``hasattr(field, "color")``; ``NeRFField.color`` is its colour-head
-    ``nn.Sequential``, so the MLP presets crash with ``Sequential.forward() takes 2 positional
-    arguments but 3 were given``. Only installed when that bug is present; returns whether it was.
-    """
-    import torch
-
-    import nerf.renderer as R
-    from nerf.config import TrainConfig
-    from nerf.fields import NeRFField
-
-    f = NeRFField(torch.tensor([[-1.0] * 3, [1.0] * 3]), n_layers=2, hidden=8, hidden_dir=8, skips=())
-    cfg = TrainConfig()
-    n = 3
-    try:
-        R.shade(f, torch.zeros(1, n, 3), torch.tensor([[0.0, 0.0, 1.0]]), torch.ones(1, n, dtype=torch.bool),
-                torch.linspace(0, 1, n + 1)[None], torch.linspace(0, 1, n)[None], torch.ones(3), cfg, 0.0)
-        return False
-    except TypeError:
-        pass
-    orig = R.shade
-
-    def shade(field, pts, viewdirs, mask, edges, t_mid, background, cfg, early_stop):
-        if isinstance(field, NeRFField):
-            sigma, rgb = R.eval_field_masked(field, pts, viewdirs, mask, cfg)
-            w, _, _ = R.render_weights(sigma, edges[:, 1:] - edges[:, :-1])
-            return w, R.composite(w, rgb, t_mid, background), mask.sum(-1)
-        return orig(field, pts, viewdirs, mask, edges, t_mid, background, cfg, early_stop)
-
-    R.shade = shade
-    return True
-
-
-def time_to(series: list[dict], thr: float):
-    """Training seconds at which test PSNR first reaches ``thr`` (log-time interpolation)."""
-    prev = None
-    for p in series:
-        if p["psnr"] >= thr:
-            if prev is None:
-                return {"s": p["wall"], "bound": "<="}
-            lw0, lw1 = math.log(max(prev["wall"], 1e-3)), math.log(max(p["wall"], 1e-3))
-            f = (thr - prev["psnr"]) / max(p["psnr"] - prev["psnr"], 1e-9)
-            return {"s": math.exp(lw0 + f * (lw1 - lw0)), "bound": "="}
-        prev = p
-    return None
-
-
 # ----------------------------------------------------------------------------- evaluation sets
 
 
@@ -194,6 +145,7 @@ class EvalSet:
         import torch
 
         from nerf.checkpoint import background_color
+        from nerfkit.image import composite
 
         rng = np.random.default_rng(seed)
         h, w = frames.height, frames.width
@@ -208,7 +160,7 @@ class EvalSet:
         gts = []
         for k, vi in enumerate(self.views):
             rgba = torch.from_numpy(frames.images[vi][self.v[k], self.u[k]])
-            gts.append(rgba[:, :3] * rgba[:, 3:4] + bg * (1.0 - rgba[:, 3:4]))
+            gts.append(composite(rgba, bg))
         self.gt = torch.stack(gts)  # (n_views, n, 3)
         self.frames = frames
 
@@ -218,7 +170,7 @@ class EvalSet:
 
     def psnr(self, rgb):
         """rgb (n_views, n, 3) -> mean of per-view PSNR and PSNR of the pooled MSE."""
-        from eval.metrics import psnr_from_mse
+        from nerfkit.image import psnr_from_mse
 
         mse = ((rgb.clamp(0, 1) - self.gt) ** 2).mean(dim=(1, 2))
         per_view = [psnr_from_mse(float(m)) for m in mse]
@@ -354,7 +306,7 @@ def job_train(job: dict) -> dict:
     from nerf.train import train
 
     torch.set_num_threads(job["threads"])
-    res = {"job": job, "mlp_shade_workaround": fix_mlp_shade()}
+    res = {"job": job}
     data = Path(job["data"])
     ds = load_dataset(data, splits=("train", "test"), load_depth=False)
     test = ds.splits["test"]
@@ -653,8 +605,6 @@ def main(argv=None) -> None:
         print(f"[bench] job {k + 1}/{len(jobs)}: {job['kind']} {job['scene']} {job['config']}", file=sys.stderr,
               flush=True)
         results.append(run_job(job, args.resume))
-    import report
-
     cmd = "python bench/run_bench.py " + " ".join(sys.argv[1:] if argv is None else argv)
     report.write_all(results, args, Path(args.out), cmd.strip(), time.perf_counter() - t_all)
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 
-from datagen.errors import UserError
+from nerfkit.errors import UserError
 
 if os.environ.get("DATAGEN_GL", "").lower() == "egl":
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")

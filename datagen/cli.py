@@ -5,23 +5,17 @@ from __future__ import annotations
 import argparse
 import sys
 
-from datagen._cli import add_config_args, config_from_args, run_main
-from datagen.errors import UserError
+from nerfkit.cli import OneLineParser, run_main
+from nerfkit.config import add_config_args, config_from_args
+from nerfkit.errors import UserError
 
-
-class _Parser(argparse.ArgumentParser):
-    """argparse whose usage errors become one-line :class:`UserError` (exit 2, no usage dump)."""
-
-    def error(self, message: str):
-        raise UserError(message)
 
 
 def _build_parser() -> argparse.ArgumentParser:
     from datagen.make_scene import MakeSceneConfig
 
-    parser = _Parser(prog="datagen", description="Posed synthetic datasets from meshes.")
-    parser.add_argument("--debug", action="store_true", help="show tracebacks of errors")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    parser = OneLineParser(prog="datagen", description="Posed synthetic datasets from meshes.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     ms = sub.add_parser(
         "make-scene",
         help="render a NeRF-synthetic-style dataset",

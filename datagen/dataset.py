@@ -35,7 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.errors import DatasetError
+from nerfkit.errors import DatasetError
+from nerfkit.png16 import PngError, png16_colour_type, read_png16
 
 SPLITS = ("train", "val", "test")
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".exr", "")
@@ -179,10 +180,8 @@ def read_image(path: Path, where: str) -> np.ndarray:
 
     path = Path(path)
     try:
-        png16 = _png16_header(path)
-        if png16 is not None:
-            # 16-bit PNGs: PIL (and imageio, which uses PIL) reduce RGB, RGBA and LA to 8 bits
-            return _read_png16(path, where)
+        if png16_colour_type(path) is not None:
+            return read_png16(path)
         with Image.open(path) as im:
             im.load()
             mode = im.mode
@@ -216,6 +215,8 @@ def read_image(path: Path, where: str) -> np.ndarray:
                     rgba = a[..., :4]
     except DatasetError:
         raise
+    except PngError as e:
+        raise DatasetError(f"{where}: cannot read image {path} ({e})")
     except FileNotFoundError:
         raise DatasetError(f"{where}: image file not found: {path}")
     except IsADirectoryError:
@@ -225,115 +226,9 @@ def read_image(path: Path, where: str) -> np.ndarray:
     return np.ascontiguousarray(rgba, dtype=np.float32)
 
 
-_PNG_SIG = b"\x89PNG\r\n\x1a\n"
-_PNG16_CHANNELS = {0: 1, 2: 3, 4: 2, 6: 4}  # colour type -> samples per pixel
-_ADAM7 = ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4), (1, 0, 2, 2),
-          (0, 1, 1, 2))  # (x0, y0, dx, dy) of each interlace pass
-
-
-def _png16_header(path: Path):
-    """The IHDR colour type of a 16-bit RGB, grey+alpha or RGBA PNG, else None (PIL reads the rest,
-    16-bit grey included, without loss)."""
-    with open(path, "rb") as fh:
-        head = fh.read(33)
-    if len(head) >= 26 and head[:8] == _PNG_SIG and head[12:16] == b"IHDR" and head[24] == 16:
-        return head[25] if head[25] in (2, 4, 6) else None
-    return None
-
-
-def _unfilter(rows: np.ndarray, bpp: int) -> np.ndarray:
-    """Undo the PNG row filters: rows (h, 1 + stride) uint8 with the filter byte first."""
-    h, stride = rows.shape[0], rows.shape[1] - 1
-    out = np.zeros((h, stride), np.int32)
-    prev = np.zeros(stride, np.int32)
-    for y in range(h):
-        f = int(rows[y, 0])
-        line = rows[y, 1:].astype(np.int32)
-        if f == 0:
-            cur = line
-        elif f == 1:  # sub: a running sum along the row, per byte of the pixel
-            cur = np.cumsum(line.reshape(-1, bpp), axis=0).reshape(-1) & 255
-        elif f == 2:  # up
-            cur = (line + prev) & 255
-        elif f in (3, 4):  # average, Paeth: sequential along the row
-            cur = line.copy()
-            for x in range(0, stride, bpp):
-                up = prev[x:x + bpp]
-                left = cur[x - bpp:x] if x else np.zeros(bpp, np.int32)
-                if f == 3:
-                    pred = (left + up) >> 1
-                else:
-                    ul = prev[x - bpp:x] if x else np.zeros(bpp, np.int32)
-                    p = left + up - ul
-                    pa, pb, pc = np.abs(p - left), np.abs(p - up), np.abs(p - ul)
-                    pred = np.where((pa <= pb) & (pa <= pc), left, np.where(pb <= pc, up, ul))
-                cur[x:x + bpp] = (cur[x:x + bpp] + pred) & 255
-        else:
-            raise ValueError(f"bad PNG filter type {f} in row {y}")
-        out[y] = cur
-        prev = cur
-    return out.astype(np.uint8)
-
-
-def _read_png16(path: Path, where: str) -> np.ndarray:
-    """A 16-bit PNG (grey, RGB, grey+alpha, RGBA) as float32 RGBA, each sample / 65535."""
-    import struct
-
-    data = path.read_bytes()
-    pos, ihdr, idat = 8, None, []
-    while pos + 8 <= len(data):
-        n, kind = struct.unpack(">I4s", data[pos:pos + 8])
-        body = data[pos + 8:pos + 8 + n]
-        if len(body) < n:
-            raise DatasetError(f"{where}: cannot read image {path} (truncated PNG chunk {kind!r})")
-        if kind == b"IHDR":
-            ihdr = body
-        elif kind == b"IDAT":
-            idat.append(body)
-        elif kind == b"IEND":
-            break
-        pos += 12 + n
-    if ihdr is None or len(ihdr) != 13 or not idat:
-        raise DatasetError(f"{where}: cannot read image {path} (PNG without IHDR or IDAT)")
-    w, h, _, ctype, _, _, interlace = struct.unpack(">IIBBBBB", ihdr)
-    ch = _PNG16_CHANNELS[ctype]
-    bpp = 2 * ch
-    raw = zlib.decompress(b"".join(idat))
-    passes = _ADAM7 if interlace else ((0, 0, 1, 1),)
-    out = np.zeros((h, w, ch), np.uint16)
-    pos = 0
-    for x0, y0, dx, dy in passes:
-        pw, ph = len(range(x0, w, dx)), len(range(y0, h, dy))
-        if pw == 0 or ph == 0:
-            continue
-        n = ph * (1 + pw * bpp)
-        if len(raw) < pos + n:
-            raise DatasetError(f"{where}: cannot read image {path} (truncated PNG image data)")
-        rows = np.frombuffer(raw, np.uint8, n, pos).reshape(ph, 1 + pw * bpp)
-        pos += n
-        px = _unfilter(rows, bpp).reshape(ph, pw, ch, 2).astype(np.uint16)
-        out[y0::dy, x0::dx] = (px[..., 0] << 8) | px[..., 1]
-    a = out.astype(np.float32) / 65535.0
-    one = np.ones_like(a[..., :1])
-    if ch == 1:
-        return np.concatenate([a, a, a, one], -1)
-    if ch == 2:
-        return np.concatenate([a[..., :1]] * 3 + [a[..., 1:]], -1)
-    if ch == 3:
-        return np.concatenate([a, one], -1)
-    return np.ascontiguousarray(a)
-
-
-def _read_image_any(path: Path, where: str) -> np.ndarray:
-    return read_image(path, where)
-
-
 def _resolve_image(root: Path, file_path: str, where: str) -> Path:
-    if "\\" in file_path:
-        raise DatasetError(
-            f"{where}: file_path {file_path!r} uses backslashes; use forward slashes"
-        )
-    p = root / file_path
+    # instant-ngp writes Windows paths on Windows and reads them everywhere ("\\" -> "/")
+    p = root / file_path.replace("\\", "/")
     if p.suffix.lower() in IMAGE_EXTS[:-1] and p.is_file():
         return p
     for ext in (".png", ".jpg", ".jpeg"):
@@ -343,24 +238,110 @@ def _resolve_image(root: Path, file_path: str, where: str) -> Path:
     raise DatasetError(f"{where}: file_path {file_path!r}: image file not found under {root}")
 
 
-def _read_frames(root: Path, json_path: Path, meta: dict, frames: list, load_depth: bool) -> Frames:
-    jname = json_path.name
-    images, c2ws, fxs, fys, cxs, cys, depths, names = [], [], [], [], [], [], [], []
-    angle_x = _num(meta, "camera_angle_x", jname, positive=True)
+_INTRINSIC_KEYS = ("fl_x", "fl_y", "cx", "cy", "camera_angle_x")
+# OpenCV's radial-tangential model, in cv2's order (instant-ngp: "k1 k2 p1 p2" in transforms.json)
+DISTORTION_KEYS = ("k1", "k2", "p1", "p2", "k3")
+
+
+@dataclass
+class Camera:
+    """Pinhole intrinsics of one frame in pixels (pixel centres at integer + 0.5), and its lens
+    distortion ``(k1, k2, p1, p2, k3)`` in OpenCV's model (all 0: none)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    distortion: tuple[float, ...] = (0.0,) * 5
+
+
+def _camera(meta: dict, fr: dict, w: int, h: int, where: str, json_path: Path) -> Camera:
+    """The frame's camera: per-frame keys override the file-level ones."""
+    fm = {**meta, **{k: fr[k] for k in (*_INTRINSIC_KEYS, *DISTORTION_KEYS) if k in fr}}
+    fl_x = _num(fm, "fl_x", where, positive=True)
+    if fl_x is None:
+        ax = _num(fm, "camera_angle_x", where, positive=True)
+        if ax is None:
+            raise DatasetError(f"{json_path}: missing key 'camera_angle_x' (or 'fl_x')")
+        fl_x = 0.5 * w / math.tan(0.5 * ax)
+    fl_y = _num(fm, "fl_y", where, positive=True) or fl_x
+    cx, cy = _num(fm, "cx", where), _num(fm, "cy", where)
+    if fm.get("is_fisheye"):
+        raise DatasetError(f"{where}: is_fisheye: fisheye lenses are not supported")
+    dist = tuple(_num(fm, k, where) or 0.0 for k in DISTORTION_KEYS)
+    return Camera(fl_x, fl_y, w / 2.0 if cx is None else cx, h / 2.0 if cy is None else cy, dist)
+
+
+def undistort(img: np.ndarray, cam: Camera) -> np.ndarray:
+    """The image a distortion-free pinhole camera with the same intrinsics would take.
+
+    Parameters
+    ----------
+    img : (h, w, c) float32
+    cam : Camera, with OpenCV's ``(k1, k2, p1, p2, k3)``
+
+    Returns
+    -------
+    (h, w, c) float32, bilinear; pixels whose source lies outside the image repeat the border.
+    """
+    import cv2
+
+    h, w = img.shape[:2]
+    # OpenCV puts pixel centres at integers, we at integer + 0.5
+    k = np.array([[cam.fx, 0, cam.cx - 0.5], [0, cam.fy, cam.cy - 0.5], [0, 0, 1]], np.float64)
+    dist = np.asarray(cam.distortion, np.float64)
+    mx, my = cv2.initUndistortRectifyMap(k, dist, None, k, (w, h), cv2.CV_32FC1)
+    out = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(img.shape).astype(np.float32, copy=False)
+
+
+def downscale_image(img: np.ndarray, factor: int, nearest: bool = False) -> np.ndarray:
+    """``img`` (h, w, ...) at (h // factor, w // factor): area average, or ``nearest`` (depth)."""
+    import cv2
+
+    if factor == 1:
+        return img
+    h, w = img.shape[:2]
+    size = (max(w // factor, 1), max(h // factor, 1))
+    out = cv2.resize(img, size, interpolation=cv2.INTER_NEAREST if nearest else cv2.INTER_AREA)
+    return out.reshape(size[1], size[0], *img.shape[2:])
+
+
+def _read_depth(root: Path, fr: dict, shape: tuple[int, int], where: str) -> np.ndarray:
+    dp = root / str(fr["depth_path"])
+    try:
+        d = np.load(dp).astype(np.float32)
+    except FileNotFoundError:
+        raise DatasetError(f"{where}.depth_path: file not found: {dp}") from None
+    except (ValueError, OSError) as e:
+        raise DatasetError(f"{where}.depth_path: cannot read {dp} ({e})") from None
+    if d.shape != shape:
+        raise DatasetError(f"{where}.depth_path: shape {d.shape}, expected {shape}")
+    return d
+
+
+def _check_frame(fr, where: str) -> None:
+    if not isinstance(fr, dict):
+        raise DatasetError(f"{where}: expected an object")
+    for key in ("file_path", "transform_matrix"):
+        if key not in fr:
+            raise DatasetError(f"{where}: missing key {key!r}")
+    if not isinstance(fr["file_path"], str):
+        raise DatasetError(f"{where}.file_path: expected a string")
+
+
+def _read_frames(
+    root: Path, json_path: Path, meta: dict, frames: list, load_depth: bool, downscale: int = 1
+) -> Frames:
+    """Read the images, poses and cameras of ``frames``; undistorted, then ``downscale``d."""
+    images, c2ws, cams, depths, names = [], [], [], [], []
     size = None
     for i, fr in enumerate(frames):
         where = f"{json_path}: frames[{i}]"
-        if not isinstance(fr, dict):
-            raise DatasetError(f"{where}: expected an object")
-        if "file_path" not in fr:
-            raise DatasetError(f"{where}: missing key 'file_path'")
-        if "transform_matrix" not in fr:
-            raise DatasetError(f"{where}: missing key 'transform_matrix'")
-        if not isinstance(fr["file_path"], str):
-            raise DatasetError(f"{where}.file_path: expected a string")
+        _check_frame(fr, where)
         c2w = _matrix(fr["transform_matrix"], f"{where}.transform_matrix")
         img_path = _resolve_image(root, fr["file_path"], f"{where}.file_path")
-        img = _read_image_any(img_path, f"{where}.file_path")
+        img = read_image(img_path, f"{where}.file_path")
         h, w = img.shape[:2]
         if size is None:
             size = (h, w)
@@ -368,46 +349,27 @@ def _read_frames(root: Path, json_path: Path, meta: dict, frames: list, load_dep
             raise DatasetError(
                 f"{where}.file_path: image {img_path.name} is {w}x{h}, others are {size[1]}x{size[0]}"
             )
-        # intrinsics: per frame overrides the file-level values
-        fm = {**meta, **{k: fr[k] for k in ("fl_x", "fl_y", "cx", "cy", "camera_angle_x") if k in fr}}
-        fl_x = _num(fm, "fl_x", where, positive=True)
-        ax = _num(fm, "camera_angle_x", where, positive=True) or angle_x
-        if fl_x is None:
-            if ax is None:
-                raise DatasetError(f"{json_path}: missing key 'camera_angle_x' (or 'fl_x')")
-            fl_x = 0.5 * w / math.tan(0.5 * ax)
-        fl_y = _num(fm, "fl_y", where, positive=True) or fl_x
-        cx = _num(fm, "cx", where)
-        cy = _num(fm, "cy", where)
-        images.append(img)
+        cam = _camera(meta, fr, w, h, where, json_path)
+        if any(cam.distortion):
+            img = undistort(img, cam)
+        images.append(downscale_image(img, downscale))
         c2ws.append(c2w)
-        fxs.append(fl_x)
-        fys.append(fl_y)
-        cxs.append(w / 2.0 if cx is None else cx)
-        cys.append(h / 2.0 if cy is None else cy)
+        cams.append(cam)
         names.append(fr["file_path"])
         if load_depth and "depth_path" in fr:
-            dp = root / str(fr["depth_path"])
-            try:
-                d = np.load(dp).astype(np.float32)
-            except FileNotFoundError:
-                raise DatasetError(f"{where}.depth_path: file not found: {dp}")
-            except (ValueError, OSError) as e:
-                raise DatasetError(f"{where}.depth_path: cannot read {dp} ({e})")
-            if d.shape != (h, w):
-                raise DatasetError(f"{where}.depth_path: shape {d.shape}, expected {(h, w)}")
-            depths.append(d)
+            depths.append(downscale_image(_read_depth(root, fr, (h, w), where), downscale, True))
     if not images:
         raise DatasetError(f"{json_path}: frames: empty list")
-    depth = np.stack(depths) if len(depths) == len(images) else None
+    # pixel-edge coordinates scale with the image: x_small = x * (w_small / w)
+    sx, sy = images[0].shape[1] / size[1], images[0].shape[0] / size[0]
     return Frames(
         images=np.stack(images),
         c2w=np.stack(c2ws).astype(np.float32),
-        fx=np.asarray(fxs, np.float32),
-        fy=np.asarray(fys, np.float32),
-        cx=np.asarray(cxs, np.float32),
-        cy=np.asarray(cys, np.float32),
-        depth=depth,
+        fx=np.asarray([c.fx * sx for c in cams], np.float32),
+        fy=np.asarray([c.fy * sy for c in cams], np.float32),
+        cx=np.asarray([c.cx * sx for c in cams], np.float32),
+        cy=np.asarray([c.cy * sy for c in cams], np.float32),
+        depth=np.stack(depths) if len(depths) == len(images) else None,
         names=names,
         json_path=json_path,
     )
@@ -424,27 +386,81 @@ def _frames_list(meta: dict, json_path: Path) -> list:
     return frames
 
 
-def _scene_bounds(meta: dict, where: str):
+def _aabb(meta: dict, where: str) -> np.ndarray:
     aabb = meta.get("aabb")
-    if aabb is not None:
-        try:
-            a = np.asarray(aabb, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise DatasetError(f"{where}: aabb: expected [[xmin, ymin, zmin], [xmax, ymax, zmax]]")
-        if a.shape != (2, 3) or not np.all(np.isfinite(a)) or not np.all(a[1] > a[0]):
-            raise DatasetError(f"{where}: aabb: expected [[xmin, ymin, zmin], [xmax, ymax, zmax]] with max > min")
-    elif "aabb_scale" in meta:  # instant-ngp: a cube of side aabb_scale around the origin
-        s = _num(meta, "aabb_scale", where, positive=True)
-        a = np.array([[-s / 2] * 3, [s / 2] * 3])
-    else:
-        a = np.array(DEFAULT_AABB)
-    near = _num(meta, "near", where)
-    far = _num(meta, "far", where)
-    near = DEFAULT_NEAR if near is None else near
-    far = DEFAULT_FAR if far is None else far
+    if aabb is None:
+        return np.array(DEFAULT_AABB)
+    try:
+        a = np.asarray(aabb, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise DatasetError(f"{where}: aabb: expected [[xmin, ymin, zmin], [xmax, ymax, zmax]]") from None
+    if a.shape != (2, 3) or not np.all(np.isfinite(a)) or not np.all(a[1] > a[0]):
+        raise DatasetError(
+            f"{where}: aabb: expected [[xmin, ymin, zmin], [xmax, ymax, zmax]] with max > min"
+        )
+    return a
+
+
+def _near_far(meta: dict, where: str, near=DEFAULT_NEAR, far=DEFAULT_FAR) -> tuple[float, float]:
+    n, f = _num(meta, "near", where), _num(meta, "far", where)
+    near, far = (near if n is None else n), (far if f is None else f)
     if not (0 <= near < far):
         raise DatasetError(f"{where}: near/far: need 0 <= near < far, got {near}, {far}")
-    return a.astype(np.float32), near, far
+    return near, far
+
+
+def _scene_bounds(meta: dict, where: str):
+    """aabb (2, 3), near, far of ours and the original NeRF-synthetic scenes."""
+    near, far = _near_far(meta, where)
+    return _aabb(meta, where).astype(np.float32), near, far
+
+
+NGP_SCALE = 0.33  # instant-ngp's NERF_SCALE: the default "scale"
+NGP_OFFSET = (0.5, 0.5, 0.5)  # its default "offset"
+NGP_NEAR = 0.1  # its training near_distance, in the units of its unit cube
+
+
+def ngp_scale_offset(meta: dict, where: str) -> tuple[float, np.ndarray]:
+    """instant-ngp's map of the file's world into its unit cube: ``x_ngp = x * scale + offset``
+    (before its cyclic axis permutation, which does not move a cube centred at 0.5).
+
+    ``scale`` (default 0.33) and ``offset`` (a number or 3 numbers, default 0.5) as in the file;
+    an ``aabb`` in the file instead maps that box's centre to 0.5 and its largest side to 1
+    (instant-ngp's ``src/nerf_loader.cu``).
+    """
+    if "aabb" in meta:
+        a = _aabb(meta, where)
+        scale = 1.0 / max(float(np.max(a[1] - a[0])), 1e-6)
+        return scale, 0.5 - 0.5 * (a[0] + a[1]) * scale
+    scale = _num(meta, "scale", where, positive=True) or NGP_SCALE
+    off = meta.get("offset", NGP_OFFSET)
+    try:
+        offset = np.broadcast_to(np.asarray(off, dtype=np.float64), (3,)).copy()
+    except (TypeError, ValueError):
+        raise DatasetError(f"{where}: offset: expected a number or [x, y, z], got {off!r}") from None
+    if not np.all(np.isfinite(offset)):
+        raise DatasetError(f"{where}: offset: expected finite numbers, got {off!r}")
+    return float(scale), offset
+
+
+def ngp_bounds(meta: dict, where: str, c2w: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """aabb, near, far of an instant-ngp capture, in the file's own world units.
+
+    instant-ngp traces rays through a cube of side ``aabb_scale`` (default 1) centred at 0.5 in
+    its unit-cube frame (``docs/nerf_dataset_tips.md``); this is that cube mapped back with
+    :func:`ngp_scale_offset`. ``near`` is its training near distance (0.1 of its units),
+    ``far`` the largest distance from a camera centre (``c2w`` (n, 4, 4)) to a box corner;
+    ``near`` / ``far`` in the file win.
+    """
+    scale, offset = ngp_scale_offset(meta, where)
+    side = _num(meta, "aabb_scale", where, positive=True) or 1.0
+    lo, hi = (0.5 - side / 2 - offset) / scale, (0.5 + side / 2 - offset) / scale
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                        for z in (lo[2], hi[2])])
+    centres = np.asarray(c2w, np.float64)[:, :3, 3]
+    reach = float(np.max(np.linalg.norm(centres[:, None] - corners[None], axis=-1)))
+    near, far = _near_far(meta, where, NGP_NEAR / scale, max(reach, NGP_NEAR / scale * 2))
+    return np.stack([lo, hi]).astype(np.float32), near, far
 
 
 def detect_kind(root: Path) -> str:
@@ -464,60 +480,91 @@ def detect_kind(root: Path) -> str:
 
 
 def load_dataset(
-    root: str | Path, splits: tuple[str, ...] = SPLITS, load_depth: bool = True
+    root: str | Path,
+    splits: tuple[str, ...] = SPLITS,
+    load_depth: bool = True,
+    downscale: int = 1,
 ) -> Dataset:
     """Read a dataset folder (ours, original NeRF-synthetic, or instant-ngp JSON).
 
     Splits that have no JSON are left out (``val`` falls back to ``test`` and vice versa), but
-    ``train`` must exist when asked for. Errors are :class:`DatasetError` naming file and field.
+    ``train`` must exist when asked for. Images with lens distortion are undistorted; with
+    ``downscale`` N every image is N times smaller (area average; intrinsics scaled to match).
+    Errors are :class:`DatasetError` naming file and field.
     """
     root = Path(root)
+    if isinstance(downscale, bool) or not isinstance(downscale, int) or downscale < 1:
+        raise DatasetError(f"{root}: downscale: must be a whole number >= 1, got {downscale!r}")
     kind = detect_kind(root)
+    if kind == "instant-ngp":
+        out, meta, where = _read_ngp_splits(root, splits, load_depth, downscale)
+        c2w = np.concatenate([f.c2w for f in out.values()]) if out else np.eye(4)[None]
+        aabb, near, far = ngp_bounds(meta, where, c2w)
+    else:
+        out, meta, where = _read_split_files(root, splits, load_depth, downscale)
+        aabb, near, far = _scene_bounds(meta, where)
+    mesh_path = None
+    if isinstance(meta.get("mesh_path"), str):
+        mp = root / meta["mesh_path"]
+        mesh_path = mp if mp.is_file() else None
+    return Dataset(root=root, splits=out, aabb=aabb, near=near, far=far,
+                   mesh_path=mesh_path, world_to_source=_world_to_source(root), kind=kind)
+
+
+def _read_ngp_splits(root: Path, splits, load_depth: bool, downscale: int):
+    """instant-ngp's one ``transforms.json``: every 8th frame is held out for val and test."""
+    jp = root / "transforms.json"
+    meta = _read_json(jp)
+    frames = _frames_list(meta, jp)
+    held = [f for i, f in enumerate(frames) if i % 8 == 0 and len(frames) > 1]
+    train = [f for i, f in enumerate(frames) if not (i % 8 == 0 and len(frames) > 1)]
+    parts = {"train": train, "val": held, "test": held}
+    out = {}
+    for s in splits:
+        if parts.get(s):
+            out[s] = (out.get("val") if s == "test" and "val" in out else
+                      _read_frames(root, jp, meta, parts[s], load_depth, downscale))
+    if not out:
+        raise DatasetError(f"{root}: none of the splits {splits} found")
+    return out, meta, str(jp)
+
+
+def _read_split_files(root: Path, splits, load_depth: bool, downscale: int):
+    """Ours and NeRF-synthetic: one ``transforms_<split>.json`` per split."""
     out: dict[str, Frames] = {}
     first_meta, first_where = None, None
-    if kind == "instant-ngp":
-        jp = root / "transforms.json"
+    for s in splits:
+        jp = root / f"transforms_{s}.json"
+        if not jp.is_file():
+            if s == "train":
+                raise DatasetError(f"{jp}: file not found")
+            continue
         meta = _read_json(jp)
-        frames = _frames_list(meta, jp)
-        held = [f for i, f in enumerate(frames) if i % 8 == 0 and len(frames) > 1]
-        train = [f for i, f in enumerate(frames) if not (i % 8 == 0 and len(frames) > 1)]
-        parts = {"train": train, "val": held, "test": held}
-        for s in splits:
-            if parts.get(s):
-                out[s] = _read_frames(root, jp, meta, parts[s], load_depth)
-        first_meta, first_where = meta, str(jp)
-    else:
-        for s in splits:
-            jp = root / f"transforms_{s}.json"
-            if not jp.is_file():
-                if s == "train":
-                    raise DatasetError(f"{jp}: file not found")
-                continue
-            meta = _read_json(jp)
-            out[s] = _read_frames(root, jp, meta, _frames_list(meta, jp), load_depth)
-            if first_meta is None:
-                first_meta, first_where = meta, str(jp)
-        for a, b in (("val", "test"), ("test", "val")):
-            if a in splits and a not in out and b in out:
-                out[a] = out[b]
+        out[s] = _read_frames(root, jp, meta, _frames_list(meta, jp), load_depth, downscale)
+        if first_meta is None:
+            first_meta, first_where = meta, str(jp)
+    for a, b in (("val", "test"), ("test", "val")):
+        if a in splits and a not in out and b in out:
+            out[a] = out[b]
     if first_meta is None:
         raise DatasetError(f"{root}: none of the splits {splits} found")
-    aabb, near, far = _scene_bounds(first_meta, first_where)
-    mesh_path = None
-    if isinstance(first_meta.get("mesh_path"), str):
-        mp = root / first_meta["mesh_path"]
-        mesh_path = mp if mp.is_file() else None
-    w2s = np.eye(4)
+    return out, first_meta, first_where
+
+
+def _world_to_source(root: Path) -> np.ndarray:
+    """``scene.json``'s normalization.world_to_source, identity where there is none."""
     scene_json = root / "scene.json"
-    if scene_json.is_file():
-        sj = _read_json(scene_json)
-        norm = sj.get("normalization", {})
-        if "world_to_source" in norm:
-            w2s = np.asarray(norm["world_to_source"], dtype=np.float64)
-            if w2s.shape != (4, 4) or not np.all(np.isfinite(w2s)):
-                raise DatasetError(f"{scene_json}: normalization.world_to_source: expected a finite 4x4 matrix")
-    return Dataset(root=root, splits=out, aabb=aabb, near=near, far=far,
-                   mesh_path=mesh_path, world_to_source=w2s, kind=kind)
+    if not scene_json.is_file():
+        return np.eye(4)
+    norm = _read_json(scene_json).get("normalization", {})
+    if "world_to_source" not in norm:
+        return np.eye(4)
+    w2s = np.asarray(norm["world_to_source"], dtype=np.float64)
+    if w2s.shape != (4, 4) or not np.all(np.isfinite(w2s)):
+        raise DatasetError(
+            f"{scene_json}: normalization.world_to_source: expected a finite 4x4 matrix"
+        )
+    return w2s
 
 
 # ----------------------------------------------------------------------------- writing

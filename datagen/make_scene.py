@@ -13,7 +13,6 @@ import dataclasses
 import json
 import math
 import os
-import platform
 import shutil
 import signal
 import sys
@@ -26,7 +25,10 @@ from pathlib import Path
 import numpy as np
 
 from datagen import cameras, dataset
-from datagen.errors import UserError
+from nerfkit.atomic import remove_orphans, replace_dir
+from nerfkit.cameras import camera_radius, focal_from_fov
+from nerfkit.errors import UserError
+from nerfkit.meta import versions
 
 OUTPUT_CHOICES = ("rgb", "depth", "normal")
 BACKGROUND_CHOICES = ("white", "black", "transparent")
@@ -125,18 +127,6 @@ class MakeSceneConfig:
             "cores; no gain on a busy machine: bench/results/scaleout.md); 1 = in this process"
         },
     )
-
-
-def _versions() -> dict:
-    import importlib.metadata as md
-
-    out = {"python": platform.python_version()}
-    for name in ("nerfkit", "numpy", "trimesh", "pyrender", "PyOpenGL", "pillow"):
-        try:
-            out[name] = md.version(name)
-        except md.PackageNotFoundError:
-            out[name] = None
-    return out
 
 
 def parse_outputs(text: str) -> tuple[str, ...]:
@@ -276,6 +266,63 @@ def _write_view(root: Path, name: str, view: dict, outputs: tuple[str, ...]) -> 
     return frame
 
 
+@dataclass
+class CameraPlan:
+    """Where the cameras of a scene are and what they see (world units)."""
+
+    radius: float  # camera distance from the origin
+    r_object: float  # bounding-sphere radius of the object about the origin
+    r_box: float  # bounding-sphere radius of the normalised box
+    near: float
+    far: float
+    aabb: np.ndarray  # (2, 3) scene box, the mesh bounds padded by 5% of the largest side
+    intrinsics: object  # datagen.render.Intrinsics
+    poses: dict  # split name -> (n, 4, 4) c2w, splits without views left out
+
+    @property
+    def n_views(self) -> int:
+        return sum(len(c) for c in self.poses.values())
+
+
+def plan_cameras(cfg: MakeSceneConfig, meshes: list) -> CameraPlan:
+    """The cameras: the object's bounding sphere (about the origin) fills ~90% of the view."""
+    from datagen import scene
+    from datagen.render import Intrinsics
+
+    verts = np.concatenate([np.asarray(m.vertices) for m in meshes])
+    r_object = float(np.max(np.linalg.norm(verts, axis=1)))
+    lo, hi = scene.mesh_bounds(meshes)
+    r_box = float(0.5 * np.linalg.norm(hi - lo))
+    if cfg.radius > 0:
+        if cfg.radius <= r_object:
+            raise UserError(
+                f"--radius: {cfg.radius} puts the cameras inside the object (its bounding "
+                f"sphere has radius {r_object:.3f})"
+            )
+        radius = float(cfg.radius)
+    else:
+        radius = camera_radius(r_object, cfg.fov, fill=0.9)
+    pad = 0.05 * float(np.max(hi - lo))
+    f = focal_from_fov(cfg.size, cfg.fov)
+    rng = np.random.default_rng(cfg.seed)
+    poses = cameras.split_cameras(
+        cfg.views, cfg.val_views, cfg.test_views, radius, cfg.hemisphere, cfg.sampling,
+        cfg.jitter, rng,
+    )
+    if cfg.path != "none":
+        poses["path"] = cameras.path_cameras(cfg.path, cfg.path_views, radius, cfg.hemisphere)
+    return CameraPlan(
+        radius=radius,
+        r_object=r_object,
+        r_box=r_box,
+        near=max(radius - 1.05 * r_box, 0.05 * radius),
+        far=radius + 1.05 * r_box,
+        aabb=np.stack([lo - pad, hi + pad]),
+        intrinsics=Intrinsics(cfg.size, cfg.size, f, f, cfg.size / 2.0, cfg.size / 2.0),
+        poses={s: c for s, c in poses.items() if len(c)},
+    )
+
+
 def make_scene(cfg: MakeSceneConfig, progress: bool = True, stats: dict | None = None) -> Path:
     """Generate the dataset described by ``cfg``; returns the output folder.
 
@@ -293,10 +340,7 @@ def make_scene(cfg: MakeSceneConfig, progress: bool = True, stats: dict | None =
         Invalid settings (naming the flag), bad mesh files (:class:`MeshError`, naming the
         file), an existing ``--out`` without ``--overwrite``, or no OpenGL context.
     """
-    from tqdm import tqdm
-
     from datagen import scene
-    from datagen.render import Intrinsics, MeshRenderer
 
     t_start = time.perf_counter()
     validate(cfg)
@@ -304,150 +348,20 @@ def make_scene(cfg: MakeSceneConfig, progress: bool = True, stats: dict | None =
     _check_out(out, cfg.overwrite)
     outputs = parse_outputs(cfg.outputs)
     meshes, s2w, source = _geometry(cfg)
-
-    # cameras: the object's bounding sphere (about the origin) fills ~90% of the field of view
-    verts = np.concatenate([np.asarray(m.vertices) for m in meshes])
-    r_object = float(np.max(np.linalg.norm(verts, axis=1)))
-    lo, hi = scene.mesh_bounds(meshes)
-    r_box = float(0.5 * np.linalg.norm(hi - lo))  # bounding sphere of the normalised box
-    if cfg.radius > 0:
-        if cfg.radius <= r_object:
-            raise UserError(
-                f"--radius: {cfg.radius} puts the cameras inside the object (its bounding "
-                f"sphere has radius {r_object:.3f})"
-            )
-        radius = float(cfg.radius)
-    else:
-        radius = cameras.camera_radius(r_object, cfg.fov, fill=0.9)
-    near = max(radius - 1.05 * r_box, 0.05 * radius)
-    far = radius + 1.05 * r_box
-    pad = 0.05 * float(np.max(hi - lo))
-    aabb = np.stack([lo - pad, hi + pad])
-    f = cameras.focal_from_fov(cfg.size, cfg.fov)
-    k = Intrinsics(cfg.size, cfg.size, f, f, cfg.size / 2.0, cfg.size / 2.0)
-    rng = np.random.default_rng(cfg.seed)
-    poses = cameras.split_cameras(
-        cfg.views,
-        cfg.val_views,
-        cfg.test_views,
-        radius,
-        cfg.hemisphere,
-        cfg.sampling,
-        cfg.jitter,
-        rng,
-    )
-    if cfg.path != "none":
-        poses["path"] = cameras.path_cameras(cfg.path, cfg.path_views, radius, cfg.hemisphere)
-    poses = {s: c for s, c in poses.items() if len(c)}
-    n_total = sum(len(c) for c in poses.values())
-
-    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        _remove_stale(out)
-        if tmp.exists():
-            shutil.rmtree(tmp)
-    except OSError as e:
-        raise UserError(f"--out: cannot create {tmp} ({e.strerror or e.__class__.__name__})")
+    plan = plan_cameras(cfg, meshes)
+    tmp = _fresh_tmp(out)
     try:
         tmp.mkdir()
         scene.export_mesh(meshes, tmp / "mesh.ply")
-        znear = max(0.5 * (radius - r_object), 1e-3)
-        zfar = radius + 2.0 * r_box
         t_render = time.perf_counter()
-        renderer_args = (
-            meshes,
-            k,
-            znear,
-            zfar,
-            cfg.supersample,
-            outputs,
-            cfg.lights,
-            cfg.ambient,
-            cfg.background,
-        )
-        jobs = []  # (name, pose) of every view, in file order
-        for split, c2w in poses.items():
-            (tmp / split).mkdir()
-            digits = max(3, len(str(len(c2w) - 1)))
-            jobs += [(f"{split}/r_{i:0{digits}d}", pose) for i, pose in enumerate(c2w)]
-        workers = min(cfg.workers, len(jobs))
-        # one renderer here, or one per worker process; made before the bar: may fail (no GL)
-        views = (
-            _render_in_processes(workers, renderer_args, tmp, jobs, outputs)
-            if workers > 1
-            else _render_here(MeshRenderer(*renderer_args), tmp, jobs, outputs)
-        )
-        bar = tqdm(
-            total=n_total,
-            desc="rendering",
-            unit="view",
-            file=sys.stderr,
-            disable=not progress,
-            dynamic_ncols=True,
-        )
-        frames = {}
-        with bar, _deferred_interrupt() as check_interrupt:
-            try:
-                for name, frame in views:
-                    frames[name] = frame
-                    bar.update(1)
-                    check_interrupt()
-            finally:
-                views.close()
-        for split, c2w in poses.items():
-            split_frames = []
-            for name, pose in jobs:
-                if name.split("/", 1)[0] == split:
-                    split_frames.append({**frames[name], "transform_matrix": pose})
-            meta = dataset.split_json(
-                split_frames, k.width, k.height, k.fx, k.fy, k.cx, k.cy, aabb, near, far, "mesh.ply"
-            )
-            dataset.write_json(tmp / f"transforms_{split}.json", meta)
+        _render_splits(cfg, meshes, plan, outputs, tmp, progress)
         render_s = time.perf_counter() - t_render
-        settings = {
-            key: val
-            for key, val in dataclasses.asdict(cfg).items()
-            if key not in ("out", "overwrite", "workers")
-        }  # so the same scene elsewhere (or with other --workers) is identical
-        info = {
-            "generator": "datagen make-scene",
-            "settings": settings,
-            "seed": cfg.seed,
-            "source": source,
-            "normalization": {
-                "source_to_world": s2w.tolist(),
-                "world_to_source": np.linalg.inv(s2w).tolist(),
-                "scale": float(np.cbrt(np.linalg.det(s2w[:3, :3]))),
-                "up": cfg.up,
-                "description": "world = source rotated (up axis -> +z), centred on its bounding "
-                "box and scaled so the largest side spans [-1, 1]",
-            },
-            "camera": {
-                "radius": radius,
-                "fov_deg": cfg.fov,
-                "fl_x": k.fx,
-                "fl_y": k.fy,
-                "cx": k.cx,
-                "cy": k.cy,
-                "w": k.width,
-                "h": k.height,
-                "convention": "opengl",
-                "world_up": [0.0, 0.0, 1.0],
-            },
-            "bounding_sphere_radius": r_object,
-            "near": near,
-            "far": far,
-            "aabb": aabb.tolist(),
-            "background": cfg.background,
-            "depth_type": "z",
-            "outputs": list(outputs),
-            "splits": {s: len(c) for s, c in poses.items()},
-            "gl_platform": os.environ.get("PYOPENGL_PLATFORM", ""),
-            "versions": _versions(),
-        }
+        info = _scene_info(cfg, plan, s2w, source, outputs)
         (tmp / "scene.json").write_text(json.dumps(info, indent=2) + "\n")
-        _move_into_place(tmp, out, cfg.overwrite)
+        try:
+            replace_dir(tmp, out, cfg.overwrite)
+        except FileExistsError:  # appeared while we were rendering
+            raise UserError(f"--out: {out} already exists (use --overwrite to replace it)") from None
     except OSError as e:  # disk full, permissions: name the file, keep the one-line contract
         shutil.rmtree(tmp, ignore_errors=True)
         where = e.filename or tmp
@@ -456,8 +370,111 @@ def make_scene(cfg: MakeSceneConfig, progress: bool = True, stats: dict | None =
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     if stats is not None:
-        stats.update(views=n_total, render_s=render_s, total_s=time.perf_counter() - t_start)
+        stats.update(views=plan.n_views, render_s=render_s, total_s=time.perf_counter() - t_start)
     return out
+
+
+def _fresh_tmp(out: Path) -> Path:
+    """``.NAME.tmp-PID`` beside ``out`` (not yet made), after removing killed runs' leftovers:
+    their ``.NAME.tmp-PID`` and, once ``out`` exists, ``.NAME.old-PID`` (killed between the
+    two renames of :func:`~nerfkit.atomic.replace_dir`, the old dataset is all there is)."""
+    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        remove_orphans(out.parent, f".{out.name}.tmp-*", sep="-")
+        if out.exists():
+            remove_orphans(out.parent, f".{out.name}.old-*", sep="-")
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    except OSError as e:
+        raise UserError(f"--out: cannot create {tmp} ({e.strerror or e.__class__.__name__})") from e
+    return tmp
+
+
+def _render_splits(cfg, meshes, plan: CameraPlan, outputs, tmp: Path, progress: bool) -> None:
+    """Render every view into ``tmp`` (here or in worker processes), then write each split's
+    transforms JSON."""
+    from tqdm import tqdm
+
+    from datagen.render import MeshRenderer
+
+    k = plan.intrinsics
+    znear = max(0.5 * (plan.radius - plan.r_object), 1e-3)
+    zfar = plan.radius + 2.0 * plan.r_box
+    renderer_args = (
+        meshes, k, znear, zfar, cfg.supersample, outputs, cfg.lights, cfg.ambient, cfg.background,
+    )
+    jobs = []  # (name, pose) of every view, in file order
+    for split, c2w in plan.poses.items():
+        (tmp / split).mkdir()
+        digits = max(3, len(str(len(c2w) - 1)))
+        jobs += [(f"{split}/r_{i:0{digits}d}", pose) for i, pose in enumerate(c2w)]
+    workers = min(cfg.workers, len(jobs))
+    # one renderer here, or one per worker process; made before the bar: may fail (no GL)
+    views = (
+        _render_in_processes(workers, renderer_args, tmp, jobs, outputs)
+        if workers > 1
+        else _render_here(MeshRenderer(*renderer_args), tmp, jobs, outputs)
+    )
+    bar = tqdm(total=plan.n_views, desc="rendering", unit="view", file=sys.stderr,
+               disable=not progress, dynamic_ncols=True)
+    frames = {}
+    with bar, _deferred_interrupt() as check_interrupt:
+        try:
+            for name, frame in views:
+                frames[name] = frame
+                bar.update(1)
+                check_interrupt()
+        finally:
+            views.close()
+    for split in plan.poses:
+        split_frames = [
+            {**frames[name], "transform_matrix": pose}
+            for name, pose in jobs
+            if name.split("/", 1)[0] == split
+        ]
+        meta = dataset.split_json(split_frames, k.width, k.height, k.fx, k.fy, k.cx, k.cy,
+                                  plan.aabb, plan.near, plan.far, "mesh.ply")
+        dataset.write_json(tmp / f"transforms_{split}.json", meta)
+
+
+def _scene_info(cfg: MakeSceneConfig, plan: CameraPlan, s2w, source: dict, outputs) -> dict:
+    """The contents of ``scene.json``: settings, source, normalisation, cameras, versions."""
+    settings = {
+        key: val
+        for key, val in dataclasses.asdict(cfg).items()
+        if key not in ("out", "overwrite", "workers")
+    }  # so the same scene elsewhere (or with other --workers) is identical
+    k = plan.intrinsics
+    return {
+        "generator": "datagen make-scene",
+        "settings": settings,
+        "seed": cfg.seed,
+        "source": source,
+        "normalization": {
+            "source_to_world": s2w.tolist(),
+            "world_to_source": np.linalg.inv(s2w).tolist(),
+            "scale": float(np.cbrt(np.linalg.det(s2w[:3, :3]))),
+            "up": cfg.up,
+            "description": "world = source rotated (up axis -> +z), centred on its bounding "
+            "box and scaled so the largest side spans [-1, 1]",
+        },
+        "camera": {
+            "radius": plan.radius, "fov_deg": cfg.fov, "fl_x": k.fx, "fl_y": k.fy,
+            "cx": k.cx, "cy": k.cy, "w": k.width, "h": k.height, "convention": "opengl",
+            "world_up": [0.0, 0.0, 1.0],
+        },
+        "bounding_sphere_radius": plan.r_object,
+        "near": plan.near,
+        "far": plan.far,
+        "aabb": plan.aabb.tolist(),
+        "background": cfg.background,
+        "depth_type": "z",
+        "outputs": list(outputs),
+        "splits": {s: len(c) for s, c in plan.poses.items()},
+        "gl_platform": os.environ.get("PYOPENGL_PLATFORM", ""),
+        "versions": versions("nerfkit", "numpy", "trimesh", "pyrender", "PyOpenGL", "pillow"),
+    }
 
 
 def _render_here(renderer, root: Path, jobs: list, outputs: tuple[str, ...]):
@@ -506,45 +523,6 @@ def _render_in_processes(workers: int, renderer_args: tuple, root: Path, jobs: l
     finally:
         pool.terminate()
         _WORKER.clear()
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, OSError):
-        return True  # someone else's process, or we cannot tell: leave its folder alone
-    return True
-
-
-def _remove_stale(out: Path) -> None:
-    """Remove the temporary folders of earlier runs on ``out`` that were killed (SIGKILL, power
-    loss) before they could clean up: ``.NAME.tmp-PID`` (and ``.NAME.old-PID`` once ``out``
-    exists) whose process is gone. Folders of live processes are left alone."""
-    for kind in ("tmp", "old"):
-        if kind == "old" and not out.exists():
-            continue  # killed between the two renames: the old dataset is all there is
-        for p in out.parent.glob(f".{out.name}.{kind}-*"):
-            pid = p.name.rsplit("-", 1)[-1]
-            if pid.isdigit() and int(pid) != os.getpid() and not _pid_alive(int(pid)):
-                shutil.rmtree(p, ignore_errors=True)
-
-
-def _move_into_place(tmp: Path, out: Path, overwrite: bool) -> None:
-    if out.exists():
-        if not overwrite:  # appeared while we were rendering
-            raise UserError(f"--out: {out} already exists (use --overwrite to replace it)")
-        old = out.parent / f".{out.name}.old-{os.getpid()}"
-        os.replace(out, old)
-        try:
-            os.replace(tmp, out)
-        except BaseException:
-            os.replace(old, out)
-            raise
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, out)
 
 
 def describe_throughput(stats: dict) -> str:

@@ -27,7 +27,7 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from datagen.errors import UserError
+from nerfkit.errors import UserError
 
 RAY_HINT = 'datagen make-scenes needs Ray: pip install -e ".[cluster]" (or pip install "ray>=2.10")'
 _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.+-]*$")
@@ -104,7 +104,7 @@ def parse_manifest(path: Path, out: Path, overwrite: bool) -> list[SceneJob]:
     -------
     One :class:`SceneJob` per non-blank line, in order.
     """
-    from datagen._cli import config_from_dict
+    from nerfkit.config import config_from_dict
     from datagen.make_scene import MakeSceneConfig, validate
 
     try:

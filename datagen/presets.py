@@ -10,7 +10,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from datagen.errors import UserError
+from nerfkit.errors import UserError
 
 DEFAULT_PRESET = "primitives"
 

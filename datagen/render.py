@@ -15,16 +15,16 @@ Lights are fixed in the world (not attached to the camera), so shading is consis
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from datagen import _gl
 from datagen.scene import NEUTRAL_GREY
+from nerfkit.image import background_rgb
 
 LIGHTS = ("default", "flat", "single")
-BACKGROUNDS = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0), "transparent": (0.0, 0.0, 0.0)}
+BACKGROUNDS = ("white", "black", "transparent")
 OUTPUTS = ("rgb", "depth", "normal")
 
 # world-frame light directions (pointing from the light towards the scene) and intensities
@@ -55,7 +55,7 @@ def srgb_to_linear(c: np.ndarray) -> np.ndarray:
 
 def _light_pose(direction) -> np.ndarray:
     """A pose whose -z axis points along ``direction`` (pyrender lights shine down their -z)."""
-    from datagen.cameras import look_at_c2w
+    from nerfkit.cameras import look_at_c2w
 
     d = np.asarray(direction, dtype=np.float64)
     d = d / np.linalg.norm(d)
@@ -258,7 +258,7 @@ class MeshRenderer:
         self.intrinsics = intrinsics
         self.supersample = int(supersample)
         self.outputs = tuple(outputs)
-        self.background = np.asarray(BACKGROUNDS[background], np.float64)
+        self.background = np.asarray(background_rgb(background), np.float64)
         s = self.supersample
         k = intrinsics
         self._gl = _gl.offscreen_renderer(k.width * s, k.height * s)  # fails fast without GL
@@ -352,7 +352,3 @@ class MeshRenderer:
 def to_uint8(a: np.ndarray) -> np.ndarray:
     """[0, 1] floats to uint8 with rounding."""
     return np.clip(np.round(np.asarray(a) * 255.0), 0, 255).astype(np.uint8)
-
-
-def fov_to_focal(size: int, fov_deg: float) -> float:
-    return 0.5 * size / math.tan(0.5 * math.radians(fov_deg))

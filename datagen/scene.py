@@ -12,7 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from datagen.errors import MeshError
+import nerfkit.mesh
+from nerfkit.errors import MeshError
 
 SUPPORTED_EXTS = (".obj", ".ply", ".stl", ".glb", ".gltf", ".off")
 NEUTRAL_GREY = (180, 180, 180, 255)
@@ -200,7 +201,8 @@ def vertex_colors(m) -> np.ndarray:
 
 
 def export_mesh(meshes: list, path: str | Path) -> None:
-    """Write all meshes as one binary PLY with vertex colours (the ground truth ``mesh.ply``)."""
+    """Write all meshes as one binary PLY with vertex colours and normals (the ground truth
+    ``mesh.ply``)."""
     import trimesh
 
     parts = [
@@ -213,5 +215,4 @@ def export_mesh(meshes: list, path: str | Path) -> None:
         for m in meshes
     ]
     merged = trimesh.util.concatenate(parts) if len(parts) > 1 else parts[0]
-    data = merged.export(file_type="ply", encoding="binary")
-    Path(path).write_bytes(data)
+    nerfkit.mesh.export_mesh(merged, path)

@@ -5,15 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from datagen._cli import add_config_args, config_from_args, run_main
-from datagen.errors import UserError
+from nerfkit.cli import OneLineParser, run_main
+from nerfkit.config import add_config_args, config_from_args
 
-
-class _Parser(argparse.ArgumentParser):
-    """argparse whose usage errors become one-line :class:`UserError` (exit 2, no usage dump)."""
-
-    def error(self, message: str):
-        raise UserError(f"{self.prog}: {message}")
 
 # command: (module, config dataclass, function, help)
 COMMANDS = {
@@ -31,8 +25,8 @@ COMMANDS = {
 def _parser() -> argparse.ArgumentParser:
     import importlib
 
-    p = _Parser(prog="eval", description="Evaluate NeRF runs: views and geometry.")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    p = OneLineParser(prog="eval", description="Evaluate NeRF runs: views and geometry.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     for name, (mod, cfg_name, _, help_text) in COMMANDS.items():
         cls = getattr(importlib.import_module(mod), cfg_name)
         sp = sub.add_parser(name, help=help_text, description=cls.__doc__)

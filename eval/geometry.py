@@ -22,30 +22,17 @@ surface.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from datagen.errors import MeshError, UserError
+from nerfkit.config import config_field
+from nerfkit.mesh import load_mesh
+from nerfkit.meta import jsonable
+from nerfkit.errors import MeshError, UserError
 
 DEFAULT_TAU_FRACTIONS = (0.005, 0.01, 0.02, 0.05)
-
-
-def load_mesh(path: str | Path):
-    """Load a triangle mesh file as one ``trimesh.Trimesh``; MeshError naming the file otherwise."""
-    import trimesh
-
-    path = Path(path)
-    if not path.is_file():
-        raise MeshError(f"{path}: mesh file not found")
-    try:
-        m = trimesh.load(path, force="mesh", process=False)
-    except Exception as e:  # noqa: BLE001 - any loader failure is a bad file
-        raise MeshError(f"{path}: cannot load mesh ({e.__class__.__name__}: {e})")
-    if not isinstance(m, trimesh.Trimesh) or len(m.faces) == 0 or not m.area > 0:
-        raise MeshError(f"{path}: mesh has no faces (or zero area)")
-    return m
 
 
 def sample_surface(mesh, n_points: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -242,7 +229,7 @@ def render_comparison(pred, gt, pred_dist: np.ndarray, path: str | Path, vmax: f
     import trimesh
     from matplotlib import colormaps
 
-    from datagen.cameras import camera_radius, focal_from_fov, look_at_c2w
+    from nerfkit.cameras import camera_radius, focal_from_fov, look_at_c2w
     from datagen.render import Intrinsics, MeshRenderer
 
     centre = 0.5 * (gt.bounds[0] + gt.bounds[1])
@@ -293,29 +280,24 @@ def vertex_distances(mesh, points: np.ndarray) -> np.ndarray:
 # ----------------------------------------------------------------------------- command
 
 
-def _f(default, help: str, **kw):
-    """A config field with a default and its one-line ``--help`` text (and ``choices``)."""
-    return field(default=default, metadata={"help": help, **kw})
-
-
 @dataclass
 class GeometryConfig:
     """``eval geometry``: compare a predicted mesh with the ground truth."""
 
-    mesh: str = _f("", "predicted mesh file (or use --run)")
-    gt: str = _f("", "ground-truth mesh; default: the dataset's mesh_path")
-    run: str = _f("", "run directory: uses RUN/mesh.ply, extracting it if absent")
-    data: str = _f("", "dataset directory; default: the run's dataset")
-    out: str = _f("", "output folder; default: the run dir or the mesh's folder")
-    n_points: int = _f(200_000, "surface samples per mesh")
-    seed: int = _f(0, "sampling seed")
-    tau_fraction: float = _f(0.01, "headline F-score tau as a fraction of the GT bbox diagonal")
-    tau_fractions: tuple[float, ...] = _f(
+    mesh: str = config_field("", "predicted mesh file (or use --run)")
+    gt: str = config_field("", "ground-truth mesh; default: the dataset's mesh_path")
+    run: str = config_field("", "run directory: uses RUN/mesh.ply, extracting it if absent")
+    data: str = config_field("", "dataset directory; default: the run's dataset")
+    out: str = config_field("", "output folder; default: the run dir or the mesh's folder")
+    n_points: int = config_field(200_000, "surface samples per mesh")
+    seed: int = config_field(0, "sampling seed")
+    tau_fraction: float = config_field(0.01, "headline F-score tau as a fraction of the GT bbox diagonal")
+    tau_fractions: tuple[float, ...] = config_field(
         DEFAULT_TAU_FRACTIONS, "F-score table taus (fractions of the diagonal)"
     )
-    visible_only: bool = _f(False, "count only GT surface seen in the training depth maps")
-    depth_stride: int = _f(4, "pixel stride when back-projecting depth for --visible-only")
-    res: int = _f(256, "grid resolution if the run's mesh must be extracted")
+    visible_only: bool = config_field(False, "count only GT surface seen in the training depth maps")
+    depth_stride: int = config_field(4, "pixel stride when back-projecting depth for --visible-only")
+    res: int = config_field(256, "grid resolution if the run's mesh must be extracted")
 
 
 def eval_geometry(cfg: GeometryConfig) -> dict:
@@ -329,12 +311,13 @@ def eval_geometry(cfg: GeometryConfig) -> dict:
         run_dir = Path(cfg.run)
         mesh_path = run_dir / "mesh.ply"
         if data_dir is None or not mesh_path.is_file():
-            from eval.mesh import load_run_checked
+            from nerf.checkpoint import load_run_checked
 
             run = load_run_checked(run_dir)
             data_dir = data_dir or Path(run.data_dir)
             if not mesh_path.is_file():
-                from eval.mesh import MeshConfig, export_mesh, mesh_from_run
+                from eval.mesh import MeshConfig, mesh_from_run
+                from nerfkit.mesh import export_mesh
 
                 export_mesh(mesh_from_run(run, MeshConfig(run=str(run_dir), res=cfg.res)), mesh_path)
         out_dir = Path(cfg.out) if cfg.out else run_dir
@@ -364,7 +347,7 @@ def eval_geometry(cfg: GeometryConfig) -> dict:
     res.pop("samples")
     res.update(pred_mesh=str(mesh_path), gt_mesh=str(gt_path))
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "geometry.json").write_text(json.dumps(_jsonable(res), indent=2))
+    (out_dir / "geometry.json").write_text(json.dumps(jsonable(res), indent=2))
     gt_pts, _ = sample_surface(gt, cfg.n_points, cfg.seed)
     render_comparison(pred, gt, vertex_distances(pred, gt_pts), out_dir / "geometry.png",
                       vmax=2 * res["tau"])
@@ -375,15 +358,3 @@ def eval_geometry(cfg: GeometryConfig) -> dict:
     )
     print(f"wrote {out_dir / 'geometry.json'} and {out_dir / 'geometry.png'}")
     return res
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, float) and not np.isfinite(x):
-        return None
-    if isinstance(x, np.generic):
-        return _jsonable(x.item())
-    return x

@@ -33,7 +33,7 @@ NaN / Inf densities
     count; the extraction goes on.
 No surface
     An empty or constant grid, or a level outside the open interval (min, max) of the grid,
-    raises :class:`~datagen.errors.UserError` ``"no surface at level L: density range [a, b] ..."``.
+    raises :class:`~nerfkit.errors.UserError` ``"no surface at level L: density range [a, b] ..."``.
 Orientation
     Faces are wound so that normals point from high density to low (outward for an object).
 """
@@ -42,13 +42,15 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from datagen.errors import UserError
+from nerfkit.config import config_field
+from nerfkit.mesh import export_mesh
+from nerfkit.errors import UserError
 
 
 def default_level(aabb, res: int) -> float:
@@ -514,80 +516,39 @@ def color_vertices(mesh, field_fn: Callable, eps: float, chunk: int = 2**16, dev
     return mesh
 
 
-def export_mesh(mesh, path: str | Path) -> Path:
-    """Write ``mesh`` with vertex normals (and colors where set): PLY (binary), OBJ or GLB.
-
-    The format follows the extension; anything but ``.ply``, ``.obj``, ``.glb`` is a UserError.
-    """
-    path = Path(path)
-    ext = path.suffix.lower()
-    if ext not in (".ply", ".obj", ".glb"):
-        raise UserError(f"{path}: unsupported mesh extension {ext!r} (use .ply, .obj or .glb)")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    _ = mesh.vertex_normals  # computed now so the exporters write them
-    if ext == ".ply":
-        from trimesh.exchange.ply import export_ply
-
-        path.write_bytes(export_ply(mesh, encoding="binary", vertex_normal=True))
-    elif ext == ".obj":
-        from trimesh.exchange.obj import export_obj
-
-        path.write_text(export_obj(mesh, include_normals=True, include_color=True))
-    else:
-        mesh.export(path, file_type="glb")
-    return path
-
-
 # ----------------------------------------------------------------------------- command
-
-
-def _f(default, help: str, **kw):
-    """A config field with a default and its one-line ``--help`` text (and ``choices``)."""
-    return field(default=default, metadata={"help": help, **kw})
 
 
 @dataclass
 class MeshConfig:
     """``eval mesh``: extract a colored mesh from a trained run."""
 
-    run: str = _f("", "run directory (newest checkpoint is used)")
-    out: str = _f("", "output mesh (.ply/.obj/.glb); empty: RUN/mesh.ply")
-    method: str = _f("tsdf", "tsdf: fuse the rendered median depth of the training views (Open3D; wins in bench/results/geometry); mc: marching cubes on the density", choices=["tsdf", "mc"])
-    res: int = _f(256, "grid points per axis over the model's aabb (tsdf: voxel = box / res)")
-    level: float | None = _f(None, "density iso-level; default: calibrated on the training views (the density where rays become opaque), else ln2/voxel")
-    network: str = _f("fine", "which field to extract", choices=["fine", "coarse"])
-    chunk: int = _f(2**18, "points per density query")
-    pad: bool = _f(True, "zero-density border so surfaces close")
-    use_occupancy: bool = _f(True, "query only occupied cells (dilated) when the run has a grid")
-    smooth: float = _f(0.5, "mc: Gaussian smoothing (sigma) of the density before extraction, in voxels of the field's density grid (of the extraction grid for MLP fields); 0 = none")
-    level_transmittance: float = _f(0.95, "mc: calibrate the level where the training rays' transmittance first falls below this")
-    fill: bool = _f(True, "mc: outer surface only (flood-fill the empty space from outside; no shells inside solids)")
-    keep_largest: bool = _f(False, "keep only the largest component")
-    min_component_faces: int = _f(0, "drop components with fewer faces")
-    min_component_fraction: float = _f(
+    run: str = config_field("", "run directory (newest checkpoint is used)")
+    out: str = config_field("", "output mesh (.ply/.obj/.glb); empty: RUN/mesh.ply")
+    method: str = config_field("tsdf", "tsdf: fuse the rendered median depth of the training views (Open3D; wins in bench/results/geometry); mc: marching cubes on the density", choices=["tsdf", "mc"])
+    res: int = config_field(256, "grid points per axis over the model's aabb (tsdf: voxel = box / res)")
+    level: float | None = config_field(None, "density iso-level; default: calibrated on the training views (the density where rays become opaque), else ln2/voxel")
+    network: str = config_field("fine", "which field to extract", choices=["fine", "coarse"])
+    chunk: int = config_field(2**18, "points per density query")
+    pad: bool = config_field(True, "zero-density border so surfaces close")
+    use_occupancy: bool = config_field(True, "query only occupied cells (dilated) when the run has a grid")
+    smooth: float = config_field(0.5, "mc: Gaussian smoothing (sigma) of the density before extraction, in voxels of the field's density grid (of the extraction grid for MLP fields); 0 = none")
+    level_transmittance: float = config_field(0.95, "mc: calibrate the level where the training rays' transmittance first falls below this")
+    fill: bool = config_field(True, "mc: outer surface only (flood-fill the empty space from outside; no shells inside solids)")
+    keep_largest: bool = config_field(False, "keep only the largest component")
+    min_component_faces: int = config_field(0, "drop components with fewer faces")
+    min_component_fraction: float = config_field(
         0.01, "drop components with fewer than this fraction of faces (floaters)"
     )
-    faces: int = _f(-1, "quadric decimation (Open3D) to this many faces; -1: 2 * res^2, 0: none")
-    min_opacity: float = _f(0.5, "tsdf: fuse only pixels whose rendered opacity is at least this")
-    colors: bool = _f(True, "vertex colors from the radiance field")
-    units: str = _f(
+    faces: int = config_field(-1, "quadric decimation (Open3D) to this many faces; -1: 2 * res^2, 0: none")
+    min_opacity: float = config_field(0.5, "tsdf: fuse only pixels whose rendered opacity is at least this")
+    colors: bool = config_field(True, "vertex colors from the radiance field")
+    units: str = config_field(
         "world",
         "vertex units: world, or source (dataset.world_to_source)",
         choices=["world", "source"],
     )
-    progress: bool = _f(True, "show a progress bar")
-
-
-def load_run_checked(run_dir: str | Path):
-    """``nerf.checkpoint.load_run`` with a UserError for a missing folder or a missing nerf API."""
-    p = Path(run_dir)
-    if not p.is_dir():
-        raise UserError(f"{p}: run directory not found")
-    try:
-        from nerf.checkpoint import load_run
-    except ImportError as e:
-        raise UserError(f"{p}: cannot load runs: nerf.checkpoint is not available ({e})")
-    return load_run(p)
+    progress: bool = config_field(True, "show a progress bar")
 
 
 def _pick_field(model, network: str):
@@ -626,10 +587,8 @@ def mesh_from_run(run, cfg: MeshConfig):
 
 
 def _train_frames(run):
-    from datagen.dataset import load_dataset
-
     try:
-        return load_dataset(run.data_dir, splits=("train",), load_depth=False).splits["train"]
+        return run.dataset().splits["train"]
     except UserError:
         return None  # the dataset moved
 
@@ -687,13 +646,13 @@ def eval_mesh(cfg: MeshConfig) -> Path:
         raise UserError(f"--level-transmittance: must be in (0, 1), got {cfg.level_transmittance}")
     if cfg.smooth < 0:
         raise UserError(f"--smooth: must be >= 0, got {cfg.smooth}")
+    from nerf.checkpoint import load_run_checked
+
     run = load_run_checked(cfg.run)
     out = Path(cfg.out) if cfg.out else Path(cfg.run) / "mesh.ply"
     m = mesh_from_run(run, cfg)
     if cfg.units == "source":
-        from datagen.dataset import load_dataset
-
-        ds = load_dataset(run.data_dir, splits=("train",), load_depth=False)
+        ds = run.dataset()
         m.apply_transform(np.asarray(ds.world_to_source, dtype=np.float64))
     export_mesh(m, out)
     print(f"wrote {out}: {len(m.vertices)} vertices, {len(m.faces)} faces")
@@ -702,6 +661,6 @@ def eval_mesh(cfg: MeshConfig) -> Path:
 
 __all__ = [
     "MeshConfig", "clean_mesh", "color_vertices", "decimate", "default_level", "density_grid",
-    "eval_mesh", "export_mesh", "extract_mesh", "fill_interior", "marching_cubes_grid",
+    "eval_mesh", "extract_mesh", "fill_interior", "marching_cubes_grid",
     "mesh_from_run", "occupancy_mask", "target_faces",
 ]

@@ -5,7 +5,7 @@ All functions take numpy arrays or torch tensors, compute in float64 and return 
 PSNR of identical images
 ------------------------
 ``psnr`` is ``10 log10(1 / MSE)`` for images in [0, 1] (data range 1). Identical images have
-MSE 0 and an infinite PSNR; we return the finite cap :data:`PSNR_CAP_DB` = 100 dB instead
+MSE 0 and an infinite PSNR; we return the finite cap ``nerfkit.image.PSNR_CAP_DB`` = 100 dB instead
 (the PSNR of an MSE of 1e-10), so means over views and ``metrics.json`` stay finite. Below that
 cap the value equals ``skimage.metrics.peak_signal_noise_ratio(gt, pred, data_range=1)``.
 
@@ -17,12 +17,9 @@ Empty masks
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
-PSNR_CAP_DB = 100.0
-"""PSNR returned for identical images (MSE 0), in dB."""
+from nerfkit.image import psnr_from_mse
 
 _RANGE_TOL = 1e-6  # values within this of [0, 1] are clipped rather than rejected
 
@@ -65,15 +62,6 @@ def mse(pred, gt) -> float:
     """
     p, g = _check_images(pred, gt)
     return float(np.mean((p - g) ** 2))
-
-
-def psnr_from_mse(m: float) -> float:
-    """``10 log10(1 / m)`` capped at :data:`PSNR_CAP_DB` (also for ``m == 0``); nan stays nan."""
-    if math.isnan(m):
-        return float("nan")
-    if m <= 10 ** (-PSNR_CAP_DB / 10):
-        return PSNR_CAP_DB
-    return float(10.0 * math.log10(1.0 / m))
 
 
 def psnr(pred, gt) -> float:

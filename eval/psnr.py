@@ -23,61 +23,39 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from datagen.errors import UserError
+from nerfkit.config import config_field
+from nerfkit.image import PSNR_CAP_DB, background_rgb, composite, psnr_from_mse
+from nerfkit.meta import jsonable, versions
+from nerfkit.errors import UserError
 from eval import metrics
 
-BACKGROUNDS = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0)}
 ERROR_VMAX = 0.25
 """Per-pixel RGB error (L2 / sqrt 3) shown at the top of the error heat-map scale."""
-
-
-def _f(default, help: str, **kw):
-    """A config field with a default and its one-line ``--help`` text (and ``choices``)."""
-    return field(default=default, metadata={"help": help, **kw})
 
 
 @dataclass
 class PsnrConfig:
     """``eval psnr``: image metrics of a run's renders (or of two image folders)."""
 
-    run: str = _f("", "run directory (newest checkpoint is used)")
-    data: str = _f("", "dataset directory; default: the run's dataset")
-    split: str = _f("test", "split to score", choices=["train", "val", "test"])
-    out: str = _f("", "output folder; default RUN/eval_<split>/")
-    pred: str = _f("", "folder of predicted images (folder mode)")
-    gt: str = _f("", "folder of ground-truth images (folder mode)")
-    background: str = _f(
+    run: str = config_field("", "run directory (newest checkpoint is used)")
+    data: str = config_field("", "dataset directory; default: the run's dataset")
+    split: str = config_field("test", "split to score", choices=["train", "val", "test"])
+    out: str = config_field("", "output folder; default RUN/eval_<split>/")
+    pred: str = config_field("", "folder of predicted images (folder mode)")
+    gt: str = config_field("", "folder of ground-truth images (folder mode)")
+    background: str = config_field(
         "",
         "folder mode: composite RGBA on white|black (default white)",
         choices=["", "white", "black"],
     )
-    chunk: int = _f(8192, "rays per render chunk")
-    max_views: int = _f(0, "score only the first N views (0: all)")
-    save_images: bool = _f(True, "write a comparison PNG per view")
-
-
-def composite(rgba: np.ndarray, background) -> np.ndarray:
-    """``rgb * a + bg * (1 - a)``.
-
-    Parameters
-    ----------
-    rgba : (h, w, 4) or (h, w, 3) float in [0, 1], straight alpha (RGB is returned as is)
-    background : (3,) float
-
-    Returns
-    -------
-    (h, w, 3) float32
-    """
-    if rgba.shape[-1] == 3:
-        return rgba.astype(np.float32)
-    bg = np.asarray(background, np.float32).reshape(1, 1, 3)
-    a = rgba[..., 3:4]
-    return (rgba[..., :3] * a + bg * (1.0 - a)).astype(np.float32)
+    chunk: int = config_field(8192, "rays per render chunk")
+    max_views: int = config_field(0, "score only the first N views (0: all)")
+    save_images: bool = config_field(True, "write a comparison PNG per view")
 
 
 def view_metrics(pred_rgb, gt_rgba, background, pred_depth=None, gt_depth=None,
@@ -100,7 +78,7 @@ def view_metrics(pred_rgb, gt_rgba, background, pred_depth=None, gt_depth=None,
     if pred_rgb.shape != gt_rgb.shape:
         raise ValueError(f"pred shape {pred_rgb.shape} and gt shape {gt_rgb.shape} differ")
     m = metrics.mse(pred_rgb, gt_rgb)
-    out = {"mse": m, "psnr": metrics.psnr_from_mse(m), "ssim": metrics.ssim(pred_rgb, gt_rgb)}
+    out = {"mse": m, "psnr": psnr_from_mse(m), "ssim": metrics.ssim(pred_rgb, gt_rgb)}
     mask = gt_rgba[..., 3] > 0.5 if gt_rgba.shape[-1] == 4 else None
     out["psnr_masked"] = (
         metrics.masked_psnr(pred_rgb, gt_rgb, mask) if mask is not None else float("nan")
@@ -123,31 +101,7 @@ def _mean(views: list[dict]) -> dict:
         vals = [v[k] for v in views if isinstance(v.get(k), float) and not math.isnan(v[k])]
         out[k] = float(np.mean(vals)) if vals else float("nan")
     if "mse" in out:  # PSNR of the mean MSE, the other common convention
-        out["psnr_of_mean_mse"] = metrics.psnr_from_mse(out["mse"])
-    return out
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.generic):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
-def _versions() -> dict:
-    from importlib import metadata
-
-    out = {}
-    for name in ("torch", "numpy", "scikit-image", "nerfkit"):
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = None
+        out["psnr_of_mean_mse"] = psnr_from_mse(out["mse"])
     return out
 
 
@@ -207,7 +161,7 @@ def compare_folders(pred_dir: Path, gt_dir: Path, background: str = "white") -> 
             f"--pred {pred_dir} and --gt {gt_dir}: file names differ "
             f"(only in pred: {only_p[:5]}, only in gt: {only_g[:5]})"
         )
-    bg = BACKGROUNDS[background or "white"]
+    bg = background_rgb(background or "white")
     rows = []
     for name in sorted(gt):
         g = read_image(gt[name], str(gt[name]))
@@ -229,7 +183,7 @@ def scene_diagonal(ds) -> float:
     """Diagonal of the GT mesh's bbox (world units) when the dataset has one, else of the aabb."""
     if ds.mesh_path is not None:
         try:
-            from eval.geometry import load_mesh
+            from nerfkit.mesh import load_mesh
 
             m = load_mesh(ds.mesh_path)
             return float(np.linalg.norm(m.bounds[1] - m.bounds[0]))
@@ -243,14 +197,13 @@ def eval_run(cfg: PsnrConfig) -> dict:
     """Render and score every view of ``cfg.split``; write metrics.json and the PNGs."""
     import torch
 
-    from datagen.dataset import load_dataset
-    from eval.mesh import load_run_checked
-
-    run = load_run_checked(cfg.run)
+    from nerf.checkpoint import load_run_checked
     from nerf.renderer import render_image
 
+    run = load_run_checked(cfg.run)
+
     data_dir = Path(cfg.data) if cfg.data else Path(run.data_dir)
-    ds = load_dataset(data_dir, splits=(cfg.split,), load_depth=True)
+    ds = run.dataset(splits=(cfg.split,), load_depth=True, data_dir=data_dir)
     if cfg.split not in ds.splits:
         raise UserError(f"{data_dir}: split {cfg.split!r} not found")
     frames = ds.splits[cfg.split]
@@ -296,10 +249,10 @@ def eval_run(cfg: PsnrConfig) -> dict:
         "wall_time": float(run.wall_time),
         "background": bg.tolist(),
         "scene_diagonal": diag,
-        "psnr_cap_db": metrics.PSNR_CAP_DB,
-        "versions": _versions(),
+        "psnr_cap_db": PSNR_CAP_DB,
+        "versions": versions("torch", "numpy", "scikit-image", "nerfkit"),
     }
-    (out_dir / "metrics.json").write_text(json.dumps(_jsonable(result), indent=2))
+    (out_dir / "metrics.json").write_text(json.dumps(jsonable(result), indent=2))
     _print_table(rows, mean)
     print(f"wrote {out_dir / 'metrics.json'}")
     return result
@@ -317,11 +270,11 @@ def eval_psnr(cfg: PsnrConfig) -> dict:
         mean = _mean([r for _, r in rows])
         result = {"mean": mean, "views": [dict(r, name=n) for n, r in rows],
                   "pred": cfg.pred, "gt": cfg.gt, "background": cfg.background or "white",
-                  "psnr_cap_db": metrics.PSNR_CAP_DB, "versions": _versions()}
+                  "psnr_cap_db": PSNR_CAP_DB, "versions": versions("torch", "numpy", "scikit-image", "nerfkit")}
         _print_table(rows, mean)
         if cfg.out:
             Path(cfg.out).mkdir(parents=True, exist_ok=True)
-            (Path(cfg.out) / "metrics.json").write_text(json.dumps(_jsonable(result), indent=2))
+            (Path(cfg.out) / "metrics.json").write_text(json.dumps(jsonable(result), indent=2))
             print(f"wrote {Path(cfg.out) / 'metrics.json'}")
         return result
     if not cfg.run:

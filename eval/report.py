@@ -31,36 +31,33 @@ import html
 import io
 import json
 import math
-import os
 import re
 import shlex
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from datagen.errors import UserError
+from nerfkit.atomic import write_text_atomic
+from nerfkit.config import config_field
+from nerfkit.meta import versions
+from nerfkit.errors import UserError
 
 ASSETS = Path(__file__).resolve().parent / "assets"
 THREE_VERSION = "0.170.0"
-
-
-def _f(default, help: str, **kw):
-    """A config field with a default and its one-line ``--help`` text (and ``choices``)."""
-    return field(default=default, metadata={"help": help, **kw})
 
 
 @dataclass
 class ReportConfig:
     """``eval report``: write one self-contained HTML page of a run (opens from disk, no network)."""
 
-    run: str = _f("", "run directory")
-    out: str = _f("", "output HTML file; default RUN/report.html")
-    spiral: str = _f("", "folder of a spiral render (video.gif); default RUN/spiral, else RUN/*spiral*/")
-    max_faces: int = _f(50_000, "mesh faces shown in the 3D view at most (decimated above)")
-    max_cameras: int = _f(500, "training cameras drawn as frustums at most (evenly subsampled)")
-    progress: bool = _f(True, "show a progress bar")
+    run: str = config_field("", "run directory")
+    out: str = config_field("", "output HTML file; default RUN/report.html")
+    spiral: str = config_field("", "folder of a spiral render (video.gif); default RUN/spiral, else RUN/*spiral*/")
+    max_faces: int = config_field(50_000, "mesh faces shown in the 3D view at most (decimated above)")
+    max_cameras: int = config_field(500, "training cameras drawn as frustums at most (evenly subsampled)")
+    progress: bool = config_field(True, "show a progress bar")
 
 
 # ----------------------------------------------------------------------------- reading the run
@@ -238,7 +235,7 @@ def scene_payload(mesh_path: Path | None, cams: dict | None, max_faces: int) -> 
     out: dict = {"mesh": None, "cameras": None}
     pts = []
     if mesh_path is not None:
-        from eval.geometry import load_mesh
+        from nerfkit.mesh import load_mesh
 
         m = load_mesh(mesh_path)
         colors = None
@@ -394,17 +391,8 @@ def _cmd(*parts) -> str:
 
 
 def _versions_now() -> dict:
-    import platform
-    from importlib import metadata
-
-    out = {"python": platform.python_version()}
-    for name in ("nerfkit", "torch", "numpy", "trimesh", "scikit-image", "matplotlib"):
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = None
-    out["three.js (3D view)"] = THREE_VERSION
-    return out
+    names = ("nerfkit", "torch", "numpy", "trimesh", "scikit-image", "matplotlib")
+    return {**versions(*names), "three.js (3D view)": THREE_VERSION}
 
 
 def _section_config(run: Path, cfg: dict, scene_versions: dict | None, eval_versions: dict) -> str:
@@ -796,12 +784,7 @@ def eval_report(cfg: ReportConfig) -> Path:
     if not out.parent.is_dir():
         raise UserError(f"--out {out}: folder {out.parent} does not exist")
     page = build_html(run, run_cfg, cfg)
-    tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
-    try:
-        tmp.write_text(page, encoding="utf-8")
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
+    write_text_atomic(out, page)
     mb = out.stat().st_size / 2**20
     print(f"wrote {out} ({mb:.2f} MB in {time.perf_counter() - t0:.1f} s)")
     return out

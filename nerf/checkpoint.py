@@ -21,7 +21,9 @@ from pathlib import Path
 
 import torch
 
-from datagen.errors import UserError
+from nerfkit.atomic import fsync_dir, remove_orphans
+from nerfkit.errors import UserError
+from nerfkit.image import background_rgb
 from nerf.config import TrainConfig
 
 FORMAT = "nerfkit-checkpoint-1"
@@ -57,14 +59,7 @@ def save_checkpoint(run: Path, step: int, state: dict, keep: int = 3) -> Path:
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, final)
-    try:
-        dfd = os.open(d, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:
-        pass
+    fsync_dir(d)
     # the checkpoint just written is the newest: a higher step is a stray or a leftover of the run
     # that --overwrite replaced (load_latest would pick it); then keep the newest ``keep``
     names = list_checkpoints(run)
@@ -72,22 +67,8 @@ def save_checkpoint(run: Path, step: int, state: dict, keep: int = 3) -> Path:
     older = [q for q in names if q not in newer]
     for old in newer + older[max(1, keep):]:
         old.unlink(missing_ok=True)
-    _remove_stale_temps(d)
+    remove_orphans(d, ".ckpt_*.pt.tmp*", sep=".tmp")  # of writers killed mid-save
     return final
-
-
-def _remove_stale_temps(d: Path) -> None:
-    """Temporary files of writers that were killed mid-save (their process is gone)."""
-    for q in d.glob(".ckpt_*.pt.tmp*"):
-        pid = q.name.rsplit(".tmp", 1)[-1]
-        if not pid.isdigit() or int(pid) == os.getpid():
-            continue
-        try:
-            os.kill(int(pid), 0)
-        except ProcessLookupError:
-            q.unlink(missing_ok=True)
-        except OSError:
-            pass
 
 
 def read_checkpoint(path: Path, device="cpu") -> dict:
@@ -122,7 +103,7 @@ RUN_FACTS = ("world_size", "backend")
 
 def config_from_dict(d: dict, source: str) -> TrainConfig:
     """A run's ``config.json`` (or a checkpoint's config) as a TrainConfig; RUN_FACTS are dropped."""
-    from datagen._cli import config_from_dict as build
+    from nerfkit.config import config_from_dict as build
 
     return build(TrainConfig, {k: v for k, v in d.items() if k not in RUN_FACTS}, source)
 
@@ -158,30 +139,51 @@ class Run:
     def eval_background(self) -> torch.Tensor:
         return background_color(self.config.background, device=self.model.aabb.device)
 
+    def dataset(self, splits=("train",), load_depth: bool = False, data_dir=None):
+        """The run's dataset (or ``data_dir``) as it was trained on: at its ``downscale``."""
+        from datagen.dataset import load_dataset
+
+        root = self.data_dir if data_dir is None else data_dir
+        return load_dataset(root, splits, load_depth, downscale=self.config.downscale)
+
 
 def background_color(name: str, device="cpu") -> torch.Tensor:
     """(3,) colour of a fixed background; ``random`` trains on random colours, evaluates on white."""
-    return torch.zeros(3, device=device) if name == "black" else torch.ones(3, device=device)
+    return torch.tensor(background_rgb(name), device=device)
 
 
-def load_run(run_dir: str | Path, device="cpu") -> Run:
-    """Load a run's config and newest good checkpoint into a model in eval mode."""
-    from nerf.model import NeRFModel
+def read_run_config(run_dir: str | Path) -> TrainConfig:
+    """A run's ``config.json`` as a TrainConfig.
 
+    Raises ``FileNotFoundError`` (no such folder, or no config.json: not a run) and
+    ``ValueError`` (not valid JSON, or fields that do not fit), each naming the file.
+    """
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
-        raise UserError(f"{run_dir}: run directory does not exist")
+        raise FileNotFoundError(f"{run_dir}: run directory does not exist")
     cfg_path = run_dir / "config.json"
     if not cfg_path.is_file():
-        raise UserError(f"{cfg_path}: missing (not a run directory)")
+        raise FileNotFoundError(f"{cfg_path}: missing (not a run directory)")
     try:
         saved_cfg = json.loads(cfg_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise UserError(f"{cfg_path}: not valid JSON ({e})")
-    cfg = config_from_dict(saved_cfg, str(cfg_path))
+        raise ValueError(f"{cfg_path}: not valid JSON ({e})") from None
+    return config_from_dict(saved_cfg, str(cfg_path))
+
+
+def load_run(run_dir: str | Path, device="cpu") -> Run:
+    """Load a run's config and newest good checkpoint into a model in eval mode.
+
+    Raises ``FileNotFoundError`` / ``ValueError`` naming the file (see :func:`read_run_config`;
+    also: no loadable checkpoint, a checkpoint that does not match config.json).
+    """
+    from nerf.model import NeRFModel
+
+    run_dir = Path(run_dir)
+    cfg = read_run_config(run_dir)
     found = load_latest(run_dir, device)
     if found is None:
-        raise UserError(f"{run_dir}: no loadable checkpoint in {ckpt_dir(run_dir)}")
+        raise FileNotFoundError(f"{run_dir}: no loadable checkpoint in {ckpt_dir(run_dir)}")
     path, data = found
     check_compatible(data.get("config", {}), cfg, str(path))
     scene = data["scene"]
@@ -189,9 +191,19 @@ def load_run(run_dir: str | Path, device="cpu") -> Run:
     try:
         model.load_state_dict(data["model"])
     except RuntimeError as e:
-        raise UserError(f"{path}: model: does not match config.json ({str(e).splitlines()[0]})")
+        msg = str(e).splitlines()[0]
+        raise ValueError(f"{path}: model: does not match config.json ({msg})") from None
     model.eval()
     data_dir = Path(cfg.data)
     if not data_dir.is_absolute():
         data_dir = (run_dir / data_dir) if (run_dir / data_dir).exists() else data_dir
-    return Run(run_dir, cfg, model, int(data["step"]), float(data.get("wall_time", 0.0)), data_dir, path)
+    step, wall = int(data["step"]), float(data.get("wall_time", 0.0))
+    return Run(run_dir, cfg, model, step, wall, data_dir, path)
+
+
+def load_run_checked(run_dir: str | Path, flag: str = "--run", device="cpu") -> Run:
+    """:func:`load_run` for a command: its errors become the one-line error of ``flag``."""
+    from nerfkit.cli import flag_errors
+
+    with flag_errors(flag):
+        return load_run(run_dir, device)

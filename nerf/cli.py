@@ -1,29 +1,25 @@
 """``nerf``: train a coarse/fine NeRF (``nerf train``), render a run (``nerf render``), view a run
 live in the browser (``nerf view``).
 
-``nerf eval ...`` is the same as ``python -m eval ...`` (``eval`` is also a bash builtin).
+``nerf eval ...`` (the same as ``python -m eval ...``; ``eval`` is also a bash builtin) is
+dispatched above this package, by the ``nerf`` console script's module :mod:`entrypoints`, so
+that ``nerf`` never imports ``eval``.
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
-from datagen._cli import add_config_args, config_from_args, run_main
-from datagen.errors import UserError
+from nerfkit.cli import OneLineParser, run_main
+from nerfkit.config import add_config_args, config_from_args
+from nerfkit.errors import UserError
 from nerf.config import TrainConfig, preset_config
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse whose usage errors become one-line :class:`UserError` (exit 2, no usage dump)."""
-
-    def error(self, message: str):
-        raise UserError(f"{self.prog}: {message}")
-
 
 def _train(argv: list[str]) -> int:
-    p = _Parser(
+    p = OneLineParser(
         prog="nerf train",
         description="Train a coarse/fine NeRF on a posed dataset. Precedence: defaults <- --preset <- --config <- flags. "
         "Data-parallel on several processes or machines: torchrun --nproc_per_node N -m nerf train ... "
@@ -37,7 +33,7 @@ def _train(argv: list[str]) -> int:
     args = p.parse_args(argv)
     base = preset_config(args.preset or "default")
     if args.config is not None:
-        from datagen._cli import load_config_file
+        from nerfkit.config import load_config_file
 
         file_preset = load_config_file(args.config).get("preset")
         if file_preset and not args.preset:
@@ -67,7 +63,7 @@ def _train(argv: list[str]) -> int:
 
 
 def _render(argv: list[str]) -> int:
-    p = _Parser(prog="nerf render", description="Render a trained run's views (PNG colour and depth) and a video.")
+    p = OneLineParser(prog="nerf render", description="Render a trained run's views (PNG colour and depth) and a video.")
     p.add_argument("--run", type=Path, required=True, help="run directory")
     p.add_argument("--path", default="test", help="test, val, train, or spiral (a smooth orbit around the scene)")
     p.add_argument("--out", type=Path, required=True, help="output directory")
@@ -86,7 +82,7 @@ def _render(argv: list[str]) -> int:
 def _view(argv: list[str]) -> int:
     from nerf.view import ViewConfig
 
-    p = _Parser(prog="nerf view", description=ViewConfig.__doc__)
+    p = OneLineParser(prog="nerf view", description=ViewConfig.__doc__)
     p.add_argument("--config", type=Path, default=None, help="JSON file of config fields")
     add_config_args(p, ViewConfig)
     args = p.parse_args(argv)
@@ -108,7 +104,7 @@ def _view(argv: list[str]) -> int:
 
 def _main(argv: list[str]) -> int:
     if not argv or argv[0] in ("-h", "--help"):
-        print("usage: nerf {train,render,eval} ...\n\n"
+        print("usage: nerf {train,render,view,eval} ...\n\n"
               "  train   train a coarse/fine NeRF on a dataset (nerf train --help)\n"
               "  render  render a trained run's views and a video (nerf render --help)\n"
               "  view    a live browser viewer of a run or a dataset (nerf view --help)\n"
@@ -122,9 +118,7 @@ def _main(argv: list[str]) -> int:
     if cmd == "view":
         return _view(rest)
     if cmd == "eval":
-        from eval.cli import main as eval_main
-
-        return eval_main(rest)
+        raise UserError("nerf eval: python -m nerf does not run eval; use python -m eval (or the nerf console script)")
     raise UserError(f"unknown command {cmd!r}; use train, render, view or eval")
 
 

@@ -29,7 +29,7 @@ import os
 import torch
 import torch.distributed as dist
 
-from datagen.errors import UserError
+from nerfkit.errors import UserError
 
 
 def launched_by_torchrun() -> bool:

@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from datagen.errors import UserError
+from nerfkit.cameras import look_at_c2w
+from nerfkit.errors import UserError
 
 
 def colorize_depth(depth: np.ndarray, opacity: np.ndarray | None = None, lo=None, hi=None) -> np.ndarray:
@@ -37,39 +38,29 @@ def orbit_c2w(n: int, radius: float, elevation_deg: float = 25.0, centre=(0.0, 0
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(up, e1)
     el = math.radians(elevation_deg)
-    out = []
-    for i in range(n):
-        az = 2 * math.pi * i / n
-        eye = c + radius * (math.cos(el) * (math.cos(az) * e1 + math.sin(az) * e2) + math.sin(el) * up)
-        fwd = c - eye
-        fwd /= np.linalg.norm(fwd)
-        right = np.cross(fwd, up)
-        right /= np.linalg.norm(right)
-        cam_up = np.cross(right, fwd)
-        m = np.eye(4)
-        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, cam_up, -fwd, eye
-        out.append(m)
-    return np.stack(out).astype(np.float32)
+    az = 2 * math.pi * np.arange(n) / n
+    ring = np.cos(az)[:, None] * e1 + np.sin(az)[:, None] * e2
+    eyes = c + radius * (math.cos(el) * ring + math.sin(el) * up)
+    return look_at_c2w(eyes, c, up).astype(np.float32)
 
 
 def render_run(run_dir: Path, path: str, out: Path, n_frames: int = 40, size: int = 0, fps: int = 15, device: str = "auto"):
     import imageio.v3 as iio
 
-    from datagen.dataset import load_dataset
-    from nerf.checkpoint import load_run
+    from nerf.checkpoint import load_run_checked
     from nerf.renderer import render_image
     from nerf.train import resolve_device
 
-    run = load_run(run_dir, resolve_device(device))
+    run = load_run_checked(run_dir, "--run", resolve_device(device))
     dev = run.model.aabb.device
     if path in ("test", "val", "train"):
-        ds = load_dataset(run.data_dir, splits=(path,), load_depth=False)
+        ds = run.dataset(splits=(path,))
         if path not in ds.splits:
             raise UserError(f"{run.data_dir}: no {path} split")
         fr = ds.splits[path]
         cams = [(fr.c2w[i], fr.intrinsics(i), fr.width, fr.height) for i in range(fr.n)]
     elif path == "spiral":
-        ds = load_dataset(run.data_dir, splits=("train",), load_depth=False)
+        ds = run.dataset(splits=("train",))
         fr = ds.splits["train"]
         radius = float(np.median(np.linalg.norm(fr.c2w[:, :3, 3] - ds.aabb.mean(0), axis=-1)))
         w = h = size or fr.width

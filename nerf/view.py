@@ -25,12 +25,14 @@ import logging
 import math
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from datagen.errors import UserError
+from nerfkit.config import config_field
+from nerfkit.mesh import load_mesh
+from nerfkit.errors import UserError
 
 log = logging.getLogger("nerf.view")
 
@@ -38,26 +40,21 @@ GL_TO_CV = np.diag([1.0, -1.0, -1.0])
 """Right-multiplying a camera rotation by this switches OpenGL and OpenCV camera axes."""
 
 
-def _f(default, help: str, **kw):
-    """A config field with a default and its one-line ``--help`` text (and ``choices``)."""
-    return field(default=default, metadata={"help": help, **kw})
-
-
 @dataclass
 class ViewConfig:
     """``nerf view``: a live browser viewer of a run (or of a dataset with --data alone)."""
 
-    run: str = _f("", "run directory (its dataset is shown too)")
-    data: str = _f("", "dataset directory; default: the run's dataset")
-    host: str = _f("127.0.0.1", "address to listen on (loopback only by default)")
-    port: int = _f(8080, "port to listen on (0: any free port; a busy port takes the next one)")
-    device: str = _f("auto", "device for the renders", choices=["auto", "cpu", "cuda"])
-    render_res: int = _f(256, "longest side (pixels) of the render once the camera is still")
-    preview_res: int = _f(64, "longest side (pixels) of the render while the camera moves")
-    still_after: float = _f(0.3, "seconds without camera motion before the full render")
-    max_cameras: int = _f(200, "training cameras shown at most (evenly subsampled)")
-    thumb: int = _f(96, "longest side (pixels) of the images on the frustums")
-    occ_points: int = _f(100_000, "occupied cells shown at most (evenly subsampled)")
+    run: str = config_field("", "run directory (its dataset is shown too)")
+    data: str = config_field("", "dataset directory; default: the run's dataset")
+    host: str = config_field("127.0.0.1", "address to listen on (loopback only by default)")
+    port: int = config_field(8080, "port to listen on (0: any free port; a busy port takes the next one)")
+    device: str = config_field("auto", "device for the renders", choices=["auto", "cpu", "cuda"])
+    render_res: int = config_field(256, "longest side (pixels) of the render once the camera is still")
+    preview_res: int = config_field(64, "longest side (pixels) of the render while the camera moves")
+    still_after: float = config_field(0.3, "seconds without camera motion before the full render")
+    max_cameras: int = config_field(200, "training cameras shown at most (evenly subsampled)")
+    thumb: int = config_field(96, "longest side (pixels) of the images on the frustums")
+    occ_points: int = config_field(100_000, "occupied cells shown at most (evenly subsampled)")
 
 
 def c2w_gl_to_wxyz_position(c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -99,18 +96,6 @@ def _thumb(rgba: np.ndarray, longest: int) -> np.ndarray:
     if s < 1:
         im = im.resize((max(1, round(im.size[0] * s)), max(1, round(im.size[1] * s))), Image.BILINEAR)
     return np.asarray(im)
-
-
-def _load_mesh(path: Path):
-    import trimesh
-
-    try:
-        m = trimesh.load(path, force="mesh", process=False)
-    except Exception as e:  # noqa: BLE001 - any loader failure is a bad file
-        raise UserError(f"{path}: cannot load mesh ({e.__class__.__name__}: {e})")
-    if not isinstance(m, trimesh.Trimesh) or len(m.faces) == 0:
-        raise UserError(f"{path}: mesh has no faces")
-    return m
 
 
 class _Renderer:
@@ -194,16 +179,16 @@ def view(cfg: ViewConfig, stop: threading.Event | None = None, ready=None) -> in
 
     run = None
     if cfg.run:
-        from nerf.checkpoint import load_run
+        from nerf.checkpoint import load_run_checked
         from nerf.train import resolve_device
 
-        run = load_run(cfg.run, resolve_device(cfg.device))
+        run = load_run_checked(cfg.run, "--run", resolve_device(cfg.device))
     data_dir = Path(cfg.data) if cfg.data else Path(run.data_dir)
-    ds = load_dataset(data_dir, splits=("train",), load_depth=False)
+    ds = run.dataset(data_dir=data_dir) if run else load_dataset(data_dir, ("train",), False)
     fr = ds.splits["train"]
     mesh_path = Path(cfg.run) / "mesh.ply" if cfg.run else None
-    pred_mesh = _load_mesh(mesh_path) if mesh_path is not None and mesh_path.is_file() else None
-    gt_mesh = _load_mesh(ds.mesh_path) if ds.mesh_path is not None else None
+    pred_mesh = load_mesh(mesh_path) if mesh_path is not None and mesh_path.is_file() else None
+    gt_mesh = load_mesh(ds.mesh_path) if ds.mesh_path is not None else None
 
     server = viser.ViserServer(host=cfg.host, port=cfg.port, verbose=False)
     renderer = None

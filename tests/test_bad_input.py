@@ -159,11 +159,6 @@ def case_frame_file_missing(tmp):
     return "nerf", _train(tmp), [TRAIN_JSON, "frames[6].file_path", "train/r_999", "not found"]
 
 
-def case_backslash_path(tmp):
-    edit_json(tmp / "ds" / TRAIN_JSON, lambda m: m["frames"][0].update(file_path="train\\r_000"))
-    return "nerf", _train(tmp), [TRAIN_JSON, "frames[0].file_path", "backslash"]
-
-
 def case_mixed_sizes(tmp):
     Image.new("RGBA", (16, 16), (255, 0, 0, 255)).save(tmp / "ds" / "train" / "r_003.png")
     return "nerf", _train(tmp), [TRAIN_JSON, "frames[3].file_path", "r_003.png", "16x16", "32x32"]
@@ -414,7 +409,6 @@ CASES = {
     "matrix_reflection": case_matrix_reflection,
     "empty_frames": case_empty_frames,
     "frame_file_missing": case_frame_file_missing,
-    "backslash_path": case_backslash_path,
     "mixed_sizes": case_mixed_sizes,
     "truncated_png": case_truncated_png,
     "not_a_png": case_not_a_png,

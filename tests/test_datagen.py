@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from _datagen_util import MESH_DIR, project, rasterise_silhouette
 
-from datagen import cameras, scene
+from datagen import scene
+from nerfkit.cameras import focal_from_fov, look_at_c2w
 from datagen.dataset import load_dataset
 from datagen.make_scene import MakeSceneConfig, make_scene
 from datagen.presets import build_preset
@@ -42,10 +43,10 @@ def test_sphere_silhouette_area_and_centre_depth(direction):
     meshes = scene.transformed(meshes, scene.normalization(meshes))
     r = float(np.linalg.norm(meshes[0].vertices, axis=1).mean())
     size, fov, d = 64, 40.0, 3.0
-    f = cameras.focal_from_fov(size, fov)
+    f = focal_from_fov(size, fov)
     k = Intrinsics(size, size, f, f, size / 2, size / 2)
     eye = d * np.asarray(direction) / np.linalg.norm(direction)
-    c2w = cameras.look_at_c2w(eye[None])[0]
+    c2w = look_at_c2w(eye[None])[0]
     with MeshRenderer(meshes, k, 0.5, 10.0, supersample=3, outputs=("rgb", "depth")) as rd:
         view = rd.render(c2w)
     alpha = view["rgba"][..., 3]
@@ -66,9 +67,9 @@ def test_straight_alpha_edges_keep_object_colour(tmp_path):
     """Partly covered pixels keep the object's colour, not a mix with the background."""
     meshes = build_preset("sphere")
     size = 48
-    f = cameras.focal_from_fov(size, 40.0)
+    f = focal_from_fov(size, 40.0)
     k = Intrinsics(size, size, f, f, size / 2, size / 2)
-    c2w = cameras.look_at_c2w(np.array([[0.0, 0.0, 3.5]]))[0]
+    c2w = look_at_c2w(np.array([[0.0, 0.0, 3.5]]))[0]
     views = {}
     for bg in ("white", "black"):
         with MeshRenderer(

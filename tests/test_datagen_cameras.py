@@ -14,6 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from datagen import cameras
+from nerfkit.cameras import camera_radius, look_at_c2w
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -34,7 +35,7 @@ def test_fibonacci_directions_are_unit_and_distinct(n, hemisphere, jitter, seed)
 @settings(max_examples=60, deadline=None)
 @given(st.lists(st.floats(-5, 5), min_size=3, max_size=3).filter(lambda v: np.linalg.norm(v) > 0.1))
 def test_look_at_is_rigid_and_looks_at_target(eye):
-    c2w = cameras.look_at_c2w(np.array([eye]))[0]
+    c2w = look_at_c2w(np.array([eye]))[0]
     r = c2w[:3, :3]
     assert np.allclose(r.T @ r, np.eye(3), atol=1e-9) and np.isclose(np.linalg.det(r), 1.0)
     forward = -r[:, 2]
@@ -55,7 +56,7 @@ def test_split_indices_disjoint_and_complete(n_train, n_val, n_test):
 
 
 def test_camera_radius_fills_the_frame():
-    r = cameras.camera_radius(1.0, 40.0, fill=0.9)
+    r = camera_radius(1.0, 40.0, fill=0.9)
     assert math.isclose(math.asin(1.0 / r), math.radians(18.0))
 
 

@@ -78,4 +78,5 @@ def test_instant_ngp_transforms_json(tmp_path):
     assert np.allclose(te.c2w, np.array([_pose(0), _pose(8)]), atol=1e-6)
     assert np.allclose(tr.fx, 7.5) and np.allclose(tr.fy, 7.0) and np.allclose(tr.cx, 4.2)
     assert np.all(tr.images[..., 3] == 1.0)  # RGB images get alpha 1
-    assert np.allclose(ds.aabb, [[-2] * 3, [2] * 3])
+    # instant-ngp: a cube of side aabb_scale in its unit cube, x_ngp = 0.33 x + 0.5
+    assert np.allclose(ds.aabb, [[-2 / 0.33] * 3, [2 / 0.33] * 3])

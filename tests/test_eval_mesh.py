@@ -10,7 +10,7 @@ import pytest
 import torch
 from torch import nn
 
-from datagen.errors import UserError
+from nerfkit.errors import UserError
 from eval.mesh import (
     clean_mesh,
     color_vertices,

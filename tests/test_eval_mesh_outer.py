@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from datagen.cameras import fibonacci_directions, look_at_c2w
+from datagen.cameras import fibonacci_directions
+from nerfkit.cameras import look_at_c2w
 from eval.mesh import clean_mesh, decimate, extract_mesh, fill_interior
 from eval.tsdf import fuse_depth_maps
 

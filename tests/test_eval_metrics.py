@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from eval import metrics
+from nerfkit.image import PSNR_CAP_DB
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -36,7 +37,7 @@ def test_psnr_closed_form():
 
 def test_identical_images_give_cap():
     img = np.random.default_rng(0).random((10, 10, 3))
-    assert metrics.psnr(img, img) == metrics.PSNR_CAP_DB == 100.0
+    assert metrics.psnr(img, img) == PSNR_CAP_DB == 100.0
     assert math.isfinite(metrics.psnr(img, img))
     assert metrics.ssim(img, img) == pytest.approx(1.0)
 
@@ -76,7 +77,7 @@ def test_masked_psnr_only_counts_mask():
     mask = np.zeros((6, 6), bool)
     mask[:3] = True
     assert metrics.masked_psnr(pred, gt, mask) == pytest.approx(20.0)
-    assert metrics.masked_psnr(pred, gt, ~mask) == metrics.PSNR_CAP_DB
+    assert metrics.masked_psnr(pred, gt, ~mask) == PSNR_CAP_DB
     assert metrics.psnr(pred, gt) == pytest.approx(10 * math.log10(1 / 0.005))
     assert math.isnan(metrics.masked_psnr(pred, gt, np.zeros((6, 6), bool)))
     with pytest.raises(ValueError, match="mask shape"):
@@ -139,7 +140,7 @@ def test_psnr_cli_folders(folders):
     assert p.returncode == 0, p.stderr
     res = json.loads((folders / "o" / "metrics.json").read_text())
     views = {v["name"]: v for v in res["views"]}
-    assert views["a.png"]["psnr"] == metrics.PSNR_CAP_DB
+    assert views["a.png"]["psnr"] == PSNR_CAP_DB
     expected = 20 * math.log10(255 / 25)
     assert views["b.png"]["psnr"] == pytest.approx(expected, abs=1e-6)
     assert views["b.png"]["psnr_masked"] == pytest.approx(expected, abs=1e-6)

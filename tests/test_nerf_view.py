@@ -18,7 +18,7 @@ from _badinput_util import popen_cli
 from _browser_util import chrome, needs_browser, png_stats, wait_for
 from test_eval_report import full_run
 
-from datagen.errors import UserError
+from nerfkit.errors import UserError
 
 
 @pytest.fixture(scope="session")

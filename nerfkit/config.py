@@ -1,9 +1,9 @@
-"""Config dataclasses to argparse, config files, and the one-line error wrapper shared by the CLIs.
+"""Config dataclasses: their fields, their ``--flags``, and JSON config files.
 
-Every command has one dataclass config. Each field has a default and a docstring-like ``help``
-in its metadata; :func:`add_config_args` turns the fields into ``--flags`` (``--rays``,
-``--lr-decay``) whose help shows the default, and :func:`config_from_args` builds the config from
-defaults, then an optional JSON config file (``--config FILE``), then the flags given.
+Every command has one dataclass config. Each field is made with :func:`config_field`: a default
+and a one-line ``help`` in its metadata; :func:`add_config_args` turns the fields into ``--flags``
+(``--rays``, ``--lr-decay``) whose help shows the default, and :func:`config_from_args` builds the
+config from defaults, then an optional JSON config file (``--config FILE``), then the flags given.
 """
 
 from __future__ import annotations
@@ -11,13 +11,16 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import sys
-import traceback
 import typing
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
-from datagen.errors import UserError
+from nerfkit.errors import UserError
+
+
+def config_field(default: Any, help: str, **metadata: Any) -> Any:
+    """A config field with a default and its one-line ``--help`` text (and e.g. ``choices``)."""
+    return dataclasses.field(default=default, metadata={"help": help, **metadata})
 
 
 def _flag(name: str) -> str:
@@ -145,23 +148,3 @@ def config_from_args(cls, args: argparse.Namespace, base=None, config_file: Path
         if getattr(args, f.name, None) is not None
     }
     return config_from_dict(cls, given, "command line", base=cfg)
-
-
-def run_main(fn: Callable[[list[str] | None], int | None], argv: list[str] | None = None) -> int:
-    """Run a CLI entry point: a :class:`UserError` becomes one line on stderr and exit status 2."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    debug = "--debug" in argv
-    if debug:
-        argv.remove("--debug")
-    try:
-        rc = fn(argv)
-        return int(rc or 0)
-    except UserError as e:
-        if debug:
-            traceback.print_exc()
-        msg = " ".join(str(e).split("\n"))
-        print(f"error: {msg}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("error: interrupted", file=sys.stderr)
-        return 130
