@@ -63,9 +63,28 @@ def make_scene(name: str, args) -> Path:
     if (out / "scene.json").is_file():
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, "-m", "datagen", "make-scene", *SCENES[name], "--out", str(out),
-           "--size", str(args.size), "--views", str(args.views), "--test-views", str(args.test_views),
-           "--val-views", "1", "--seed", str(args.seed), "--quiet", "--overwrite", "true"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "datagen",
+        "make-scene",
+        *SCENES[name],
+        "--out",
+        str(out),
+        "--size",
+        str(args.size),
+        "--views",
+        str(args.views),
+        "--test-views",
+        str(args.test_views),
+        "--val-views",
+        "1",
+        "--seed",
+        str(args.seed),
+        "--quiet",
+        "--overwrite",
+        "true",
+    ]
     subprocess.run(cmd, cwd=ROOT, check=True)
     return out
 
@@ -87,9 +106,18 @@ def run_job(scene: str, data: Path, name: str, overrides: dict, minutes: float, 
     torch.set_num_threads(args.threads)
     slug = name.split(" ")[0]
     run_dir = BENCH / ".cache" / "geometry" / "runs" / f"{scene}-{slug}-{minutes:g}min"
-    cfg = dataclasses.replace(TrainConfig(), data=str(data), out=str(run_dir), minutes=minutes,
-                              iters=10**6, seed=args.seed, threads=args.threads, val_every=0,
-                              ckpt_every=10**6, **overrides)
+    cfg = dataclasses.replace(
+        TrainConfig(),
+        data=str(data),
+        out=str(run_dir),
+        minutes=minutes,
+        iters=10**6,
+        seed=args.seed,
+        threads=args.threads,
+        val_every=0,
+        ckpt_every=10**6,
+        **overrides,
+    )
     test = load_dataset(data, splits=("test",), load_depth=False).splits["test"]
     at = {"psnr": None, "step": None}
     cpu0 = os.times()
@@ -98,16 +126,26 @@ def run_job(scene: str, data: Path, name: str, overrides: dict, minutes: float, 
 
     def callback(step, wall, model):
         if at["psnr"] is None and wall >= args.psnr_at:  # mean PSNR over every test view
-            at["psnr"], at["step"], at["wall"] = validate(model, test, every_view, model.aabb.device,
-                                                          None, step), step, wall
+            at["psnr"], at["step"], at["wall"] = (
+                validate(model, test, every_view, model.aabb.device, None, step),
+                step,
+                wall,
+            )
 
     t0 = time.perf_counter()
     result = train(cfg, progress=False, overwrite=True, callback=callback)
     cpu1 = os.times()
-    rec = {"scene": scene, "config": name, "minutes": minutes, "steps": result.step,
-           "train_s": result.wall_time, "steps_per_s": result.step / max(result.wall_time, 1e-9),
-           "cpu_cores_used": ((cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)) / max(time.perf_counter() - t0, 1e-9),
-           f"psnr@{args.psnr_at:g}s": at["psnr"], "overrides": overrides}
+    rec = {
+        "scene": scene,
+        "config": name,
+        "minutes": minutes,
+        "steps": result.step,
+        "train_s": result.wall_time,
+        "steps_per_s": result.step / max(result.wall_time, 1e-9),
+        "cpu_cores_used": ((cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)) / max(time.perf_counter() - t0, 1e-9),
+        f"psnr@{args.psnr_at:g}s": at["psnr"],
+        "overrides": overrides,
+    }
     metrics = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
     spr = [m["samples_per_ray"] for m in metrics if "samples_per_ray" in m]
     rec["samples_per_ray"] = sum(spr[-20:]) / max(1, len(spr[-20:]))
@@ -123,14 +161,26 @@ def run_job(scene: str, data: Path, name: str, overrides: dict, minutes: float, 
         t_mesh = time.perf_counter() - t1
         g = compare_meshes(mesh, gt, n_points=args.n_points)
         f = {round(t["tau_fraction_of_diagonal"], 4): t["fscore"] for t in g["thresholds"]}
-        rec[method] = {"F@0.5%": f.get(0.005), "F@1%": g["fscore"], "F@2%": f.get(0.02),
-                       "precision": g["precision"], "recall": g["recall"], "chamfer_l1": g["chamfer_l1"],
-                       "vertices": len(mesh.vertices), "faces": len(mesh.faces), "extract_s": t_mesh,
-                       "thresholds": g["thresholds"]}
-    print(f"[geometry] {scene}/{name}: {rec['steps']} steps, PSNR {rec['psnr']:.2f} "
-          f"(@{args.psnr_at:g}s {rec[f'psnr@{args.psnr_at:g}s'] or float('nan'):.2f}), depth median "
-          f"{100 * rec['depth_median_mae_rel']:.2f}% / expected {100 * rec['depth_mae_rel']:.2f}%, "
-          f"F@1% mc {rec['mc']['F@1%']:.3f} tsdf {rec['tsdf']['F@1%']:.3f}", file=sys.stderr, flush=True)
+        rec[method] = {
+            "F@0.5%": f.get(0.005),
+            "F@1%": g["fscore"],
+            "F@2%": f.get(0.02),
+            "precision": g["precision"],
+            "recall": g["recall"],
+            "chamfer_l1": g["chamfer_l1"],
+            "vertices": len(mesh.vertices),
+            "faces": len(mesh.faces),
+            "extract_s": t_mesh,
+            "thresholds": g["thresholds"],
+        }
+    print(
+        f"[geometry] {scene}/{name}: {rec['steps']} steps, PSNR {rec['psnr']:.2f} "
+        f"(@{args.psnr_at:g}s {rec[f'psnr@{args.psnr_at:g}s'] or float('nan'):.2f}), depth median "
+        f"{100 * rec['depth_median_mae_rel']:.2f}% / expected {100 * rec['depth_mae_rel']:.2f}%, "
+        f"F@1% mc {rec['mc']['F@1%']:.3f} tsdf {rec['tsdf']['F@1%']:.3f}",
+        file=sys.stderr,
+        flush=True,
+    )
     return rec
 
 
@@ -139,22 +189,37 @@ def _fmt(x, spec=".3f", scale=1.0):
 
 
 def table(rows: list[dict], psnr_key: str) -> str:
-    head = ("| scene | config | train | steps | PSNR@120s | PSNR end | depth MAE median | depth MAE expected "
-            "| extractor | F@0.5% | F@1% | Chamfer-L1 | vertices | extract s |")
+    head = (
+        "| scene | config | train | steps | PSNR@120s | PSNR end | depth MAE median | depth MAE expected "
+        "| extractor | F@0.5% | F@1% | Chamfer-L1 | vertices | extract s |"
+    )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         for j, m in enumerate(("mc", "tsdf")):
             g = r[m]
             first = j == 0
-            lines.append("| " + " | ".join([
-                r["scene"] if first else "", r["config"] if first else "",
-                f"{r['minutes']:g} min" if first else "", str(r["steps"]) if first else "",
-                _fmt(r.get(psnr_key), ".2f") if first else "", _fmt(r["psnr"], ".2f") if first else "",
-                (_fmt(r["depth_median_mae_rel"], ".2f", 100) + "%") if first else "",
-                (_fmt(r["depth_mae_rel"], ".2f", 100) + "%") if first else "",
-                m, _fmt(g["F@0.5%"]), _fmt(g["F@1%"]), _fmt(g["chamfer_l1"], ".4f"), str(g["vertices"]),
-                _fmt(g["extract_s"], ".0f"),
-            ]) + " |")
+            lines.append(
+                "| "
+                + " | ".join(
+                    [
+                        r["scene"] if first else "",
+                        r["config"] if first else "",
+                        f"{r['minutes']:g} min" if first else "",
+                        str(r["steps"]) if first else "",
+                        _fmt(r.get(psnr_key), ".2f") if first else "",
+                        _fmt(r["psnr"], ".2f") if first else "",
+                        (_fmt(r["depth_median_mae_rel"], ".2f", 100) + "%") if first else "",
+                        (_fmt(r["depth_mae_rel"], ".2f", 100) + "%") if first else "",
+                        m,
+                        _fmt(g["F@0.5%"]),
+                        _fmt(g["F@1%"]),
+                        _fmt(g["chamfer_l1"], ".4f"),
+                        str(g["vertices"]),
+                        _fmt(g["extract_s"], ".0f"),
+                    ]
+                )
+                + " |"
+            )
     return "\n".join(lines)
 
 
@@ -168,8 +233,13 @@ def plot(rows: list[dict], ablations: list[dict], path: Path) -> None:
     for r in rows:
         for m, ls in (("mc", "-"), ("tsdf", "--")):
             th = r[m]["thresholds"]
-            axs[0].plot([100 * t["tau_fraction_of_diagonal"] for t in th], [t["fscore"] for t in th], ls,
-                        marker="o", label=f"{r['scene']} {m}")
+            axs[0].plot(
+                [100 * t["tau_fraction_of_diagonal"] for t in th],
+                [t["fscore"] for t in th],
+                ls,
+                marker="o",
+                label=f"{r['scene']} {m}",
+            )
     axs[0].set_xscale("log")
     axs[0].set_xlabel("threshold (% of the GT diagonal)")
     axs[0].set_ylabel("F-score")
@@ -219,28 +289,43 @@ def main(argv=None) -> None:
         if a not in ABLATIONS:
             sys.exit(f"--ablations: unknown {a!r}; choose from {', '.join(ABLATIONS)}")
     rows = [run_job(s, make_scene(s, args), "default", {}, args.minutes, args) for s in scenes]
-    ablations = [run_job(s, make_scene(s, args), a, ABLATIONS[a], args.ablation_minutes, args)
-                 for s in args.ablation_scenes.split(",") if s and abl for a in abl]
+    ablations = [
+        run_job(s, make_scene(s, args), a, ABLATIONS[a], args.ablation_minutes, args)
+        for s in args.ablation_scenes.split(",")
+        if s and abl
+        for a in abl
+    ]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     import torch
 
-    meta = {"command": "python bench/bench_geometry.py " + " ".join(sys.argv[1:] if argv is None else argv),
-            "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()), "machine": platform.processor() or platform.machine(),
-            "cpus": os.cpu_count(), "torch": torch.__version__, "threads": args.threads,
-            "elapsed_min": (time.perf_counter() - t_all) / 60.0}
+    meta = {
+        "command": "python bench/bench_geometry.py " + " ".join(sys.argv[1:] if argv is None else argv),
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "machine": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "torch": torch.__version__,
+        "threads": args.threads,
+        "elapsed_min": (time.perf_counter() - t_all) / 60.0,
+    }
     (out / "results.json").write_text(json.dumps({"meta": meta, "default": rows, "ablations": ablations}, indent=1))
     key = f"psnr@{args.psnr_at:g}s"
-    md = [f"# Geometry benchmark\n\n`{meta['command']}`, {meta['date']}, {meta['cpus']} cores, torch "
-          f"{meta['torch']}, {meta['elapsed_min']:.0f} min in all. {args.size}x{args.size}, {args.views} "
-          f"training / {args.test_views} test views. Depth MAE: inside the mask (alpha > 0.5), % of the GT "
-          "diagonal; F-score at % of the GT diagonal; both extractors with `eval mesh` defaults.\n",
-          "## Default, every scene\n", table(rows, key)]
+    md = [
+        f"# Geometry benchmark\n\n`{meta['command']}`, {meta['date']}, {meta['cpus']} cores, torch "
+        f"{meta['torch']}, {meta['elapsed_min']:.0f} min in all. {args.size}x{args.size}, {args.views} "
+        f"training / {args.test_views} test views. Depth MAE: inside the mask (alpha > 0.5), % of the GT "
+        "diagonal; F-score at % of the GT diagonal; both extractors with `eval mesh` defaults.\n",
+        "## Default, every scene\n",
+        table(rows, key),
+    ]
     if ablations:
         md += ["\n## Ablations\n", table(ablations, key)]
     md += ["\n## Training\n", "| scene | config | steps/s | samples/ray | CPU cores used |", "|---|---|---|---|---|"]
-    md += [f"| {r['scene']} | {r['config']} | {r['steps_per_s']:.2f} | {r['samples_per_ray']:.1f} | "
-           f"{r['cpu_cores_used']:.2f} |" for r in rows + ablations]
+    md += [
+        f"| {r['scene']} | {r['config']} | {r['steps_per_s']:.2f} | {r['samples_per_ray']:.1f} | "
+        f"{r['cpu_cores_used']:.2f} |"
+        for r in rows + ablations
+    ]
     (out / "results.md").write_text("\n".join(md) + "\n")
     plot(rows, ablations, out / "geometry.png")
     print("\n".join(md))

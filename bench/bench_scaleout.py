@@ -32,8 +32,12 @@ ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
 MESHES = Path("/work/shared/data/meshes") if Path("/work/shared/data/meshes").is_dir() else ROOT / "tests/data/meshes"
 SIX = [  # (name, mesh relative to MESHES, up axis)
-    ("spot", "spot/spot.obj", "y"), ("bob", "bob/bob_tri.obj", "y"), ("bunny", "bunny.ply", "y"),
-    ("fandisk", "fandisk.obj", "z"), ("fuze", "fuze.ply", "z"), ("teapot", "teapot.stl", "z"),
+    ("spot", "spot/spot.obj", "y"),
+    ("bob", "bob/bob_tri.obj", "y"),
+    ("bunny", "bunny.ply", "y"),
+    ("fandisk", "fandisk.obj", "z"),
+    ("fuze", "fuze.ply", "z"),
+    ("teapot", "teapot.stl", "z"),
 ]
 
 
@@ -92,12 +96,45 @@ TRAIN = {}  # --train-steps, --train-rays
 
 def train_runs(tmp: Path, quick: bool) -> dict:
     data = tmp / "prim64"
-    sh(PY, "-m", "datagen", "make-scene", "--preset", "primitives", "--size", "64", "--views", "60",
-       "--val-views", "2", "--test-views", "10", "--quiet", "--out", data)
+    sh(
+        PY,
+        "-m",
+        "datagen",
+        "make-scene",
+        "--preset",
+        "primitives",
+        "--size",
+        "64",
+        "--views",
+        "60",
+        "--val-views",
+        "2",
+        "--test-views",
+        "10",
+        "--quiet",
+        "--out",
+        data,
+    )
     steps, rays = (100, 2048) if quick else (300, 4096)
     steps, rays = TRAIN.get("steps") or steps, TRAIN.get("rays") or rays
-    common = ["--data", data, "--iters", steps, "--rays", rays, "--val-every", 0, "--ckpt-every", 10**6,
-              "--log-every", 25, "--device", "cpu", "--no-progress", "--overwrite"]
+    common = [
+        "--data",
+        data,
+        "--iters",
+        steps,
+        "--rays",
+        rays,
+        "--val-every",
+        0,
+        "--ckpt-every",
+        10**6,
+        "--log-every",
+        25,
+        "--device",
+        "cpu",
+        "--no-progress",
+        "--overwrite",
+    ]
     res = {"steps": steps, "rays": rays, "scene": "primitives 64 px, 60 train / 10 test views"}
     for n in (1, 2):
         run = tmp / f"train{n}"
@@ -105,15 +142,36 @@ def train_runs(tmp: Path, quick: bool) -> dict:
         if n == 1:
             sh(PY, "-m", "nerf", "train", "--out", run, *common, "--threads", 2)
         else:
-            sh(PY, "-m", "torch.distributed.run", "--nproc_per_node", 2, "--master_addr", "127.0.0.1",
-               "--master_port", free_port(), "-m", "nerf", "train", "--out", run, *common, "--threads", 1)
+            sh(
+                PY,
+                "-m",
+                "torch.distributed.run",
+                "--nproc_per_node",
+                2,
+                "--master_addr",
+                "127.0.0.1",
+                "--master_port",
+                free_port(),
+                "-m",
+                "nerf",
+                "train",
+                "--out",
+                run,
+                *common,
+                "--threads",
+                1,
+            )
         launch = time.perf_counter() - t0
         rows = [json.loads(ln) for ln in (run / "metrics.jsonl").read_text().splitlines()]
         last = [r for r in rows if "loss" in r][-1]
         sh(PY, "-m", "eval", "psnr", "--run", run, "--split", "test", "--save-images", "false")
         psnr = json.loads((run / "eval_test" / "metrics.json").read_text())["mean"]["psnr"]
-        res[n] = {"train_s": last["time"], "steps_s": last["step"] / last["time"], "test_psnr": psnr,
-                  "command_s": launch}
+        res[n] = {
+            "train_s": last["time"],
+            "steps_s": last["step"] / last["time"],
+            "test_psnr": psnr,
+            "command_s": launch,
+        }
     # the matched draw: 2 ranks against 1, parameters and losses
     sys.path.insert(0, str(ROOT / "tests"))
     import torch
@@ -122,35 +180,68 @@ def train_runs(tmp: Path, quick: bool) -> dict:
 
     k, mrays = (10, 1024) if quick else (50, 2048)
     # a fixed background: random background colours are drawn per rank from the local batch
-    kw = dict(data=str(data), iters=k, rays=mrays, val_every=0, ckpt_every=10**6, log_every=1, random_background=False,
-              threads=1, device="cpu", occ_warmup=4, occ_every=4)
+    kw = dict(
+        data=str(data),
+        iters=k,
+        rays=mrays,
+        val_every=0,
+        ckpt_every=10**6,
+        log_every=1,
+        random_background=False,
+        threads=1,
+        device="cpu",
+        occ_warmup=4,
+        occ_every=4,
+    )
     outs = {}
     for n in (1, 2):
         d = tmp / f"matched{n}"
         d.mkdir()
         mp.spawn(_rank_main, args=(n, free_port(), dict(kw, out=str(tmp / f"mrun{n}")), str(d)), nprocs=n)
         outs[n] = torch.load(d / "rank0.pt")
-    diff = max(float((outs[1]["state"][key].float() - outs[2]["state"][key].float()).abs().max())
-               for key in outs[1]["state"] if outs[1]["state"][key].is_floating_point())
+    diff = max(
+        float((outs[1]["state"][key].float() - outs[2]["state"][key].float()).abs().max())
+        for key in outs[1]["state"]
+        if outs[1]["state"][key].is_floating_point()
+    )
     l1 = [json.loads(x)["loss"] for x in (tmp / "mrun1" / "metrics.jsonl").read_text().splitlines()]
     l2 = [json.loads(x)["loss"] for x in (tmp / "mrun2" / "metrics.jsonl").read_text().splitlines()]
     rel = max(abs(a - b) / abs(a) for a, b in zip(l1, l2))
-    res["matched"] = {"steps": k, "rays": mrays, "max_param_diff": diff, "max_rel_loss_diff": rel,
-                      "final_loss_1": l1[-1], "final_loss_2": l2[-1]}
+    res["matched"] = {
+        "steps": k,
+        "rays": mrays,
+        "max_param_diff": diff,
+        "max_rel_loss_diff": rel,
+        "final_loss_1": l1[-1],
+        "final_loss_2": l2[-1],
+    }
     return res
 
 
 # ----------------------------------------------------------------------------- 2. datagen workers
 
+
 def datagen_workers(tmp: Path, quick: bool) -> dict:
     views = 50 if quick else 100
     res = {"views": views + 10 + 20, "scene": f"primitives 128 px, supersample 3, {views}/10/20 views"}
-    for rep in range(2):
+    for _rep in range(2):
         for w in (1, 2):
             out = tmp / f"dg{w}"
             shutil.rmtree(out, ignore_errors=True)
-            p = sh(PY, "-m", "datagen", "make-scene", "--preset", "primitives", "--views", views,
-                   "--workers", w, "--out", out)
+            p = sh(
+                PY,
+                "-m",
+                "datagen",
+                "make-scene",
+                "--preset",
+                "primitives",
+                "--views",
+                views,
+                "--workers",
+                w,
+                "--out",
+                out,
+            )
             line = p.stderr.strip().splitlines()[-1]  # rendered N views in S s (R views/s); total T s
             rate = float(line.split("(")[1].split(" views/s")[0])
             res.setdefault(w, []).append(rate)
@@ -160,9 +251,21 @@ def datagen_workers(tmp: Path, quick: bool) -> dict:
 
 # ----------------------------------------------------------------------------- 3. make-scenes on Ray
 
+
 def _manifest(path: Path, views: int) -> Path:
-    lines = [{"name": n, "mesh": str(MESHES / m), "up": up, "views": views, "val_views": 10,
-              "test_views": 10, "size": 128, "seed": 0} for n, m, up in SIX]
+    lines = [
+        {
+            "name": n,
+            "mesh": str(MESHES / m),
+            "up": up,
+            "views": views,
+            "val_views": 10,
+            "test_views": 10,
+            "size": 128,
+            "seed": 0,
+        }
+        for n, m, up in SIX
+    ]
     path.write_text("".join(json.dumps(x) + "\n" for x in lines))
     return path
 
@@ -174,8 +277,27 @@ def ray_scenes(tmp: Path, quick: bool) -> dict:
     t0 = time.perf_counter()
     for line in man.read_text().splitlines():
         c = json.loads(line)
-        sh(PY, "-m", "datagen", "make-scene", "--mesh", c["mesh"], "--up", c["up"], "--views", views,
-           "--val-views", 10, "--test-views", 10, "--size", 128, "--quiet", "--out", tmp / "seq" / c["name"])
+        sh(
+            PY,
+            "-m",
+            "datagen",
+            "make-scene",
+            "--mesh",
+            c["mesh"],
+            "--up",
+            c["up"],
+            "--views",
+            views,
+            "--val-views",
+            10,
+            "--test-views",
+            10,
+            "--size",
+            128,
+            "--quiet",
+            "--out",
+            tmp / "seq" / c["name"],
+        )
     res["sequential_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     sh(PY, "-m", "datagen", "make-scenes", "--manifest", man, "--out", tmp / "ray", "--workers", 2, "--quiet")
@@ -184,9 +306,14 @@ def ray_scenes(tmp: Path, quick: bool) -> dict:
     # the same manifest, the first scene's worker SIGKILLed mid-render
     out = tmp / "ray_kill"
     t0 = time.perf_counter()
-    proc = subprocess.Popen([PY, "-m", "datagen", "make-scenes", "--manifest", str(man), "--out", str(out),
-                             "--workers", "2", "--quiet"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, env=env(), cwd=ROOT)
+    proc = subprocess.Popen(
+        [PY, "-m", "datagen", "make-scenes", "--manifest", str(man), "--out", str(out), "--workers", "2", "--quiet"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env(),
+        cwd=ROOT,
+    )
     killed = None
     while killed is None and proc.poll() is None and time.perf_counter() - t0 < 300:
         for d in out.glob(".spot.tmp-*") if out.is_dir() else []:
@@ -197,7 +324,9 @@ def ray_scenes(tmp: Path, quick: bool) -> dict:
         time.sleep(0.05)
     _, err = proc.communicate(timeout=600)
     res["kill"] = {
-        "killed_pid": killed, "rc": proc.returncode, "wall_s": time.perf_counter() - t0,
+        "killed_pid": killed,
+        "rc": proc.returncode,
+        "wall_s": time.perf_counter() - t0,
         "complete": sorted(p.name for p in out.iterdir()) == sorted(n for n, _, _ in SIX),
         "same_bytes": tree_diff(out / "spot", tmp / "seq" / "spot"),
         "summary": [ln for ln in err.splitlines() if ln.startswith(("ok", "error"))][:8],
@@ -206,6 +335,7 @@ def ray_scenes(tmp: Path, quick: bool) -> dict:
 
 
 # ----------------------------------------------------------------------------- report
+
 
 def report(r: dict) -> str:
     t, dg, ry = r["train"], r["datagen"], r["ray"]
@@ -221,7 +351,8 @@ def report(r: dict) -> str:
         "| what | 1 process | 2 processes | ratio (2 / 1) | notes |",
         "|---|---|---|---|---|",
         f"| nerf train, steps/s ({t['steps']} steps x {t['rays']} rays, {t['scene']}) | {t[1]['steps_s']:.2f} | "
-        f"{t[2]['steps_s']:.2f} | {t[2]['steps_s'] / t[1]['steps_s']:.2f} | 1 process 2 threads; torchrun 2 x 1 thread, gloo |",
+        f"{t[2]['steps_s']:.2f} | {t[2]['steps_s'] / t[1]['steps_s']:.2f} | "
+        "1 process 2 threads; torchrun 2 x 1 thread, gloo |",
         f"| nerf train, test PSNR after the same steps (dB) | {t[1]['test_psnr']:.2f} | {t[2]['test_psnr']:.2f} | "
         f"diff {t[2]['test_psnr'] - t[1]['test_psnr']:+.2f} dB | target: within 0.5 dB |",
         f"| nerf train, matched draw: {m['steps']} steps x {m['rays']} rays | loss {m['final_loss_1']:.6f} | "
@@ -231,8 +362,10 @@ def report(r: dict) -> str:
         f"--workers 1 vs 2, best of 2; files: {dg['same_bytes']} |",
         f"| datagen, {ry['scenes']} meshes x {ry['views_each']} views: wall s | {ry['sequential_s']:.1f} "
         f"(6 x make-scene) | {ry['ray_s']:.1f} (make-scenes, local Ray, 2 CPUs) | "
-        f"{ry['sequential_s'] / ry['ray_s']:.2f}x faster | includes Ray's start; files vs make-scene: {ry['same_bytes']} |",
-        f"| make-scenes, spot's worker SIGKILLed mid-render | | {ry['kill']['wall_s']:.1f} s, exit {ry['kill']['rc']} | | "
+        f"{ry['sequential_s'] / ry['ray_s']:.2f}x faster | includes Ray's start; "
+        f"files vs make-scene: {ry['same_bytes']} |",
+        f"| make-scenes, spot's worker SIGKILLed mid-render | | {ry['kill']['wall_s']:.1f} s, "
+        f"exit {ry['kill']['rc']} | | "
         f"all 6 complete: {ry['kill']['complete']}; retried spot vs make-scene: {ry['kill']['same_bytes']} |",
         "",
         "Summary of the killed run: " + "; ".join(ry["kill"]["summary"]),
@@ -251,8 +384,11 @@ def main() -> None:
     TRAIN.update(steps=args.train_steps, rays=args.train_rays)
     import torch
 
-    res = {"torch": torch.__version__, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-           "load": "load average %.2f %.2f %.2f at the start" % os.getloadavg()}
+    res = {
+        "torch": torch.__version__,
+        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+        "load": "load average {:.2f} {:.2f} {:.2f} at the start".format(*os.getloadavg()),
+    }
     with tempfile.TemporaryDirectory(prefix="bench_scaleout_") as d:
         tmp = Path(d)
         parts = args.only.split(",")

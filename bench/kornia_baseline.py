@@ -108,8 +108,19 @@ def check_rays(frames, near: float, far: float, view: int = 0, atol: float = 1e-
 class KorniaRun:
     """kornia's NerfSolver set up on our training frames (RGB composited on ``bg``)."""
 
-    def __init__(self, frames, near: float, far: float, bg: torch.Tensor, *, num_ray_points: int = 64,
-                 batch_size: int = 1024, lr: float = 1e-3, num_img_rays: int = 128, seed: int = 0):
+    def __init__(
+        self,
+        frames,
+        near: float,
+        far: float,
+        bg: torch.Tensor,
+        *,
+        num_ray_points: int = 64,
+        batch_size: int = 1024,
+        lr: float = 1e-3,
+        num_img_rays: int = 128,
+        seed: int = 0,
+    ):
         from kornia.nerf.nerf_solver import NerfSolver
 
         from nerfkit.image import composite
@@ -118,14 +129,26 @@ class KorniaRun:
         self.near, self.far = float(near), float(far)
         self.num_ray_points = num_ray_points
         self.batch_size = batch_size
-        self.cameras = to_kornia_cameras(frames.c2w, frames.fx, frames.fy, frames.cx, frames.cy,
-                                         frames.width, frames.height)
+        self.cameras = to_kornia_cameras(
+            frames.c2w, frames.fx, frames.fy, frames.cx, frames.cy, frames.width, frames.height
+        )
         rgb = composite(torch.from_numpy(frames.images), bg)
         # kornia's RayDataset divides by 255
         self.imgs = [(im.permute(2, 0, 1) * 255.0).contiguous() for im in rgb]
         self.solver = NerfSolver(torch.device("cpu"), torch.float32)
-        self.solver.setup_solver(self.cameras, self.near, self.far, False, self.imgs, num_img_rays, batch_size,
-                                 num_ray_points, irregular_ray_sampling=True, log_space_encoding=True, lr=lr)
+        self.solver.setup_solver(
+            self.cameras,
+            self.near,
+            self.far,
+            False,
+            self.imgs,
+            num_img_rays,
+            batch_size,
+            num_ray_points,
+            irregular_ray_sampling=True,
+            log_space_encoding=True,
+            lr=lr,
+        )
         self.model = self.solver.nerf_model
 
     def train(self, budget_s: float, callback=None, max_steps: int = 10**9) -> tuple[int, float]:

@@ -75,8 +75,14 @@ def _hash(obj) -> str:
 
 
 def scene_dir(name: str, args) -> Path:
-    spec = {"scene": SCENES[name], "size": args.size, "views": args.views, "test": args.test_views,
-            "val": 1, "seed": args.seed}
+    spec = {
+        "scene": SCENES[name],
+        "size": args.size,
+        "views": args.views,
+        "test": args.test_views,
+        "val": 1,
+        "seed": args.seed,
+    }
     return CACHE / "scenes" / f"{name}-{args.size}px-{args.views}v-{args.test_views}t-{_hash(spec)}"
 
 
@@ -85,9 +91,28 @@ def make_scene(name: str, args) -> Path:
     if (out / "transforms_test.json").is_file() and (out / "mesh.ply").is_file():
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, "-m", "datagen", "make-scene", *SCENES[name], "--out", str(out),
-           "--size", str(args.size), "--views", str(args.views), "--test-views", str(args.test_views),
-           "--val-views", "1", "--seed", str(args.seed), "--quiet", "--overwrite", "true"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "datagen",
+        "make-scene",
+        *SCENES[name],
+        "--out",
+        str(out),
+        "--size",
+        str(args.size),
+        "--views",
+        str(args.views),
+        "--test-views",
+        str(args.test_views),
+        "--val-views",
+        "1",
+        "--seed",
+        str(args.seed),
+        "--quiet",
+        "--overwrite",
+        "true",
+    ]
     t0 = time.perf_counter()
     subprocess.run(cmd, cwd=ROOT, check=True)
     print(f"[bench] scene {name}: {out.name} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
@@ -207,8 +232,12 @@ def render_ours(model, cfg, es: EvalSet, chunk: int):
     with torch.no_grad():
         if es.full:  # whole images: exactly what render_image does
             f = es.frames
-            outs = [render_image(model, torch.from_numpy(f.c2w[vi]), f.intrinsics(vi), f.width, f.height, cfg, bg,
-                                 chunk=chunk) for vi in es.views]
+            outs = [
+                render_image(
+                    model, torch.from_numpy(f.c2w[vi]), f.intrinsics(vi), f.width, f.height, cfg, bg, chunk=chunk
+                )
+                for vi in es.views
+            ]
             rgb = torch.stack([o["rgb"].reshape(-1, 3) for o in outs])
             nev = torch.stack([o["n_evals"].reshape(-1) for o in outs])
         else:
@@ -241,9 +270,18 @@ def _train_cfg(name: str, data: Path, out: Path, job: dict):
     preset, over = CONFIGS[name]
     cfg = preset_config(preset)
     return dataclasses.replace(
-        cfg, **over, data=str(data), out=str(out), seed=job["seed"], threads=job["threads"],
-        minutes=job.get("budget", 0.0) / 60.0, iters=job.get("iters", 10**9), val_every=0,
-        ckpt_every=10**9, log_every=1, keep_ckpts=1,
+        cfg,
+        **over,
+        data=str(data),
+        out=str(out),
+        seed=job["seed"],
+        threads=job["threads"],
+        minutes=job.get("budget", 0.0) / 60.0,
+        iters=job.get("iters", 10**9),
+        val_every=0,
+        ckpt_every=10**9,
+        log_every=1,
+        keep_ckpts=1,
     )
 
 
@@ -293,8 +331,15 @@ def _eval_point(render, es, job: dict, state: dict, tp: float, wall: float, step
     dt = time.perf_counter() - t0
     if dt > job["max_extra_eval_s"]:
         state["extra"] = False
-    return {"t": tp, "wall": wall, "step": step, "psnr": p_view, "psnr_pooled": p_pool,
-            "evals_per_ray": float(nev.mean()), "eval_s": dt}
+    return {
+        "t": tp,
+        "wall": wall,
+        "step": step,
+        "psnr": p_view,
+        "psnr_pooled": p_pool,
+        "evals_per_ray": float(nev.mean()),
+        "eval_s": dt,
+    }
 
 
 def job_train(job: dict) -> dict:
@@ -343,11 +388,23 @@ def job_train(job: dict) -> dict:
                 n = int(round(spr * cfg.rays))
                 t_bare = bare_field_rate(model, cfg, n)
                 t_step = float(np.mean(step_walls[-32:]))  # two occupancy-update periods
-                probes.append({"t": tp, "step": step, "samples_per_step": n, "step_s": t_step, "bare_s": t_bare,
-                               "ratio": t_bare / t_step})
+                probes.append(
+                    {
+                        "t": tp,
+                        "step": step,
+                        "samples_per_step": n,
+                        "step_s": t_step,
+                        "bare_s": t_bare,
+                        "ratio": t_bare / t_step,
+                    }
+                )
             series.append(rec)
-            print(f"[{job['scene']}/{name}] t={tp:g}s wall={wall:.1f} step={step} psnr={p_view:.2f} "
-                  f"evals/ray={rec['evals_per_ray']:.1f} (eval {dt:.1f}s)", file=sys.stderr, flush=True)
+            print(
+                f"[{job['scene']}/{name}] t={tp:g}s wall={wall:.1f} step={step} psnr={p_view:.2f} "
+                f"evals/ray={rec['evals_per_ray']:.1f} (eval {dt:.1f}s)",
+                file=sys.stderr,
+                flush=True,
+            )
             rss.paused = False
 
     with RssSampler() as rss:
@@ -386,25 +443,47 @@ def _final_eval(job, test, es, series, render) -> dict:
     t0 = time.perf_counter()
     rgb, nev = render(fs)
     p_view, p_pool = fs.psnr(rgb)
-    return {"final": {"psnr": p_view, "psnr_pooled": p_pool, "evals_per_ray": float(nev.mean()),
-                      "views": test.n, "full_images": fs.full, "pixels": fs.n_rays,
-                      "eval_s": time.perf_counter() - t0}}
+    return {
+        "final": {
+            "psnr": p_view,
+            "psnr_pooled": p_pool,
+            "evals_per_ray": float(nev.mean()),
+            "views": test.n,
+            "full_images": fs.full,
+            "pixels": fs.n_rays,
+            "eval_s": time.perf_counter() - t0,
+        }
+    }
 
 
 def _job_kornia(job, ds, es, res) -> dict:
-    import torch
-
     import kornia_baseline as kb
+    import torch
 
     train_f, test = ds.splits["train"], ds.splits["test"]
     res["ray_check_max_error"] = kb.check_rays(train_f, ds.near, ds.far, view=0)
     bg = torch.ones(3)
-    kr = kb.KorniaRun(train_f, ds.near, ds.far, bg, num_ray_points=job["kornia_points"],
-                      batch_size=job["kornia_batch"], lr=job["kornia_lr"], num_img_rays=job["kornia_img_rays"],
-                      seed=job["seed"])
-    res["config"] = {"num_ray_points": job["kornia_points"], "batch_size": job["kornia_batch"],
-                     "lr": job["kornia_lr"], "num_img_rays": job["kornia_img_rays"], "ndc": False,
-                     "irregular_ray_sampling": True, "near": ds.near, "far": ds.far}
+    kr = kb.KorniaRun(
+        train_f,
+        ds.near,
+        ds.far,
+        bg,
+        num_ray_points=job["kornia_points"],
+        batch_size=job["kornia_batch"],
+        lr=job["kornia_lr"],
+        num_img_rays=job["kornia_img_rays"],
+        seed=job["seed"],
+    )
+    res["config"] = {
+        "num_ray_points": job["kornia_points"],
+        "batch_size": job["kornia_batch"],
+        "lr": job["kornia_lr"],
+        "num_img_rays": job["kornia_img_rays"],
+        "ndc": False,
+        "irregular_ray_sampling": True,
+        "near": ds.near,
+        "far": ds.far,
+    }
     test_cams = kb.to_kornia_cameras(test.c2w, test.fx, test.fy, test.cx, test.cy, test.width, test.height)
     budget = job["budget"]
     points = _time_points(budget, extra=True)
@@ -419,8 +498,12 @@ def _job_kornia(job, ds, es, res) -> dict:
             rss.paused = True
             rec = _eval_point(render, es, job, state, tp, wall, step)
             series.append(rec)
-            print(f"[{job['scene']}/kornia] t={tp:g}s wall={wall:.1f} step={step} psnr={rec['psnr']:.2f} "
-                  f"(eval {rec['eval_s']:.1f}s)", file=sys.stderr, flush=True)
+            print(
+                f"[{job['scene']}/kornia] t={tp:g}s wall={wall:.1f} step={step} psnr={rec['psnr']:.2f} "
+                f"(eval {rec['eval_s']:.1f}s)",
+                file=sys.stderr,
+                flush=True,
+            )
             rss.paused = False
 
     with RssSampler() as rss:
@@ -457,10 +540,18 @@ def job_dense(job: dict) -> dict:
     rgb, nev = render_ours(model, cfg, fs, job["chunk"])
     p_view, p_pool = fs.psnr(rgb)
     hit = nev > 0
-    return {"job": job, "steps": result.step, "wall": result.wall_time, "psnr": p_view, "psnr_pooled": p_pool,
-            "evals_per_ray": float(nev.mean()), "evals_per_hit_ray": float(nev[hit].mean()) if hit.any() else 0.0,
-            "hit_fraction": float(hit.float().mean()), "nominal_dense": cfg.n_coarse + cfg.n_coarse + cfg.n_fine,
-            "eval_s": time.perf_counter() - t0}
+    return {
+        "job": job,
+        "steps": result.step,
+        "wall": result.wall_time,
+        "psnr": p_view,
+        "psnr_pooled": p_pool,
+        "evals_per_ray": float(nev.mean()),
+        "evals_per_hit_ray": float(nev[hit].mean()) if hit.any() else 0.0,
+        "hit_fraction": float(hit.float().mean()),
+        "nominal_dense": cfg.n_coarse + cfg.n_coarse + cfg.n_fine,
+        "eval_s": time.perf_counter() - t0,
+    }
 
 
 def mesh_metrics(run, ds, resolutions: list[int]) -> dict:
@@ -482,11 +573,20 @@ def mesh_metrics(run, ds, resolutions: list[int]) -> dict:
         rec = {"total_s": t1 - t0, "vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces))}
         if gt is not None:
             g = compare_meshes(mesh, gt, n_points=100_000)
-            rec.update(fscore=g["fscore"], precision=g["precision"], recall=g["recall"],
-                       chamfer_l1=g["chamfer_l1"], tau=g["tau"], compare_s=time.perf_counter() - t1)
+            rec.update(
+                fscore=g["fscore"],
+                precision=g["precision"],
+                recall=g["recall"],
+                chamfer_l1=g["chamfer_l1"],
+                tau=g["tau"],
+                compare_s=time.perf_counter() - t1,
+            )
         out[str(res)] = rec
-        print(f"[mesh] res {res}: {rec['total_s']:.1f}s, F {rec.get('fscore', float('nan')):.3f}",
-              file=sys.stderr, flush=True)
+        print(
+            f"[mesh] res {res}: {rec['total_s']:.1f}s, F {rec.get('fscore', float('nan')):.3f}",
+            file=sys.stderr,
+            flush=True,
+        )
     return out
 
 
@@ -530,21 +630,32 @@ def run_job(job: dict, resume: bool) -> dict:
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenes", default="primitives,spot,fuze", help="comma-separated: " + ",".join(SCENES))
-    ap.add_argument("--configs", default=",".join(CONFIGS), help="configs run on the first scene (and on all with --full)")
-    ap.add_argument("--other-configs", default="default",
-                    help="configs run on the other scenes ('all' = --configs)")
+    ap.add_argument(
+        "--configs", default=",".join(CONFIGS), help="configs run on the first scene (and on all with --full)"
+    )
+    ap.add_argument("--other-configs", default="default", help="configs run on the other scenes ('all' = --configs)")
     ap.add_argument("--size", type=int, default=128, help="image width and height")
     ap.add_argument("--views", type=int, default=100, help="training views")
     ap.add_argument("--test-views", type=int, default=20, help="test views")
     ap.add_argument("--budget", type=float, default=60.0, help="training seconds per configuration")
     ap.add_argument("--eval-views", type=int, default=5, help="test views used at the intermediate time points")
     ap.add_argument("--eval-pixels", type=int, default=4096, help="random pixels (over --eval-views) at time points")
-    ap.add_argument("--max-final-eval-s", type=float, default=30.0,
-                    help="final evaluation renders all test views unless estimated slower than this "
-                         "(then a random pixel subset of all test views)")
-    ap.add_argument("--max-extra-eval-s", type=float, default=4.0,
-                    help="evaluations slower than this drop the extra (non-reported) time points")
-    ap.add_argument("--dense-iters", type=int, default=50, help="iterations of the dense-marching comparison (0 = skip)")
+    ap.add_argument(
+        "--max-final-eval-s",
+        type=float,
+        default=30.0,
+        help="final evaluation renders all test views unless estimated slower than this "
+        "(then a random pixel subset of all test views)",
+    )
+    ap.add_argument(
+        "--max-extra-eval-s",
+        type=float,
+        default=4.0,
+        help="evaluations slower than this drop the extra (non-reported) time points",
+    )
+    ap.add_argument(
+        "--dense-iters", type=int, default=50, help="iterations of the dense-marching comparison (0 = skip)"
+    )
     ap.add_argument("--dense-scenes", default="primitives", help="scenes of the dense-marching comparison")
     ap.add_argument("--mesh-res", default="128,256", help="extract_mesh resolutions for the default config ('' = skip)")
     ap.add_argument("--kornia-points", type=int, default=64, help="kornia: samples per ray")
@@ -554,8 +665,11 @@ def parse_args(argv=None):
     ap.add_argument("--chunk", type=int, default=2048, help="rays per chunk at evaluation")
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="torch threads of every job")
     ap.add_argument("--seed", type=int, default=0, help="seed of scenes, training and evaluation pixels")
-    ap.add_argument("--full", action="store_true",
-                    help="full-size run: budget 300 s, every config on every scene, dense comparison 400 iterations")
+    ap.add_argument(
+        "--full",
+        action="store_true",
+        help="full-size run: budget 300 s, every config on every scene, dense comparison 400 iterations",
+    )
     ap.add_argument("--resume", action="store_true", help="reuse finished jobs from bench/.cache/jobs")
     ap.add_argument("--out", default=str(BENCH / "results"), help="results folder")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
@@ -589,21 +703,37 @@ def main(argv=None) -> None:
     mesh_res = [int(r) for r in args.mesh_res.split(",") if r]
     jobs = []
     for i, s in enumerate(scenes):
-        for c in (first if i == 0 else other):
-            jobs.append(dict(kind="train", scene=s, config=c, data=str(dirs[s]), budget=args.budget,
-                             eval_views=args.eval_views, eval_pixels=args.eval_pixels,
-                             max_final_eval_s=args.max_final_eval_s, max_extra_eval_s=args.max_extra_eval_s,
-                             mesh_res=mesh_res if c == "default" else [],
-                             kornia_points=args.kornia_points, kornia_batch=args.kornia_batch,
-                             kornia_lr=args.kornia_lr, kornia_img_rays=args.kornia_img_rays, **common))
+        for c in first if i == 0 else other:
+            jobs.append(
+                dict(
+                    kind="train",
+                    scene=s,
+                    config=c,
+                    data=str(dirs[s]),
+                    budget=args.budget,
+                    eval_views=args.eval_views,
+                    eval_pixels=args.eval_pixels,
+                    max_final_eval_s=args.max_final_eval_s,
+                    max_extra_eval_s=args.max_extra_eval_s,
+                    mesh_res=mesh_res if c == "default" else [],
+                    kornia_points=args.kornia_points,
+                    kornia_batch=args.kornia_batch,
+                    kornia_lr=args.kornia_lr,
+                    kornia_img_rays=args.kornia_img_rays,
+                    **common,
+                )
+            )
     if args.dense_iters > 0:
         for s in [x for x in args.dense_scenes.split(",") if x in dirs]:
             for c in ("grid-dense", "default"):
                 jobs.append(dict(kind="dense", scene=s, config=c, data=str(dirs[s]), iters=args.dense_iters, **common))
     results = []
     for k, job in enumerate(jobs):
-        print(f"[bench] job {k + 1}/{len(jobs)}: {job['kind']} {job['scene']} {job['config']}", file=sys.stderr,
-              flush=True)
+        print(
+            f"[bench] job {k + 1}/{len(jobs)}: {job['kind']} {job['scene']} {job['config']}",
+            file=sys.stderr,
+            flush=True,
+        )
         results.append(run_job(job, args.resume))
     cmd = "python bench/run_bench.py " + " ".join(sys.argv[1:] if argv is None else argv)
     report.write_all(results, args, Path(args.out), cmd.strip(), time.perf_counter() - t_all)

@@ -31,9 +31,7 @@ def _gl_error(e: BaseException) -> UserError:
             f"cannot start OSMesa: {e.__class__.__name__}: {msg}; install libosmesa6 "
             "(apt-get install libosmesa6) or set PYOPENGL_PLATFORM=egl"
         )
-    return UserError(
-        f"cannot start OpenGL (PYOPENGL_PLATFORM={platform}): {e.__class__.__name__}: {msg}"
-    )
+    return UserError(f"cannot start OpenGL (PYOPENGL_PLATFORM={platform}): {e.__class__.__name__}: {msg}")
 
 
 def import_pyrender():

@@ -130,7 +130,5 @@ def path_cameras(kind: str, n: int, radius: float, hemisphere: bool) -> np.ndarr
         elev = mid + amp * np.sin(2 * math.pi * t)
     else:
         raise ValueError(f"path: expected 'orbit' or 'spiral', got {kind!r}")
-    dirs = np.stack(
-        [np.cos(elev) * np.cos(azimuth), np.cos(elev) * np.sin(azimuth), np.sin(elev)], -1
-    )
+    dirs = np.stack([np.cos(elev) * np.cos(azimuth), np.cos(elev) * np.sin(azimuth), np.sin(elev)], -1)
     return look_at_c2w(radius * dirs)

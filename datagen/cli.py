@@ -10,7 +10,6 @@ from nerfkit.config import add_config_args, config_from_args
 from nerfkit.errors import UserError
 
 
-
 def _build_parser() -> argparse.ArgumentParser:
     from datagen.make_scene import MakeSceneConfig
 

@@ -130,13 +130,13 @@ def _read_json(path: Path) -> dict:
     try:
         text = path.read_text()
     except FileNotFoundError:
-        raise DatasetError(f"{path}: file not found")
+        raise DatasetError(f"{path}: file not found") from None
     except (OSError, UnicodeDecodeError) as e:
-        raise DatasetError(f"{path}: cannot read ({e.__class__.__name__})")
+        raise DatasetError(f"{path}: cannot read ({e.__class__.__name__})") from None
     try:
         data = json.loads(text)
     except json.JSONDecodeError as e:
-        raise DatasetError(f"{path}: not valid JSON (line {e.lineno}: {e.msg})")
+        raise DatasetError(f"{path}: not valid JSON (line {e.lineno}: {e.msg})") from None
     if not isinstance(data, dict):
         raise DatasetError(f"{path}: top level: expected a JSON object")
     return data
@@ -157,7 +157,7 @@ def _matrix(m, where: str) -> np.ndarray:
     try:
         a = np.asarray(m, dtype=np.float64)
     except (TypeError, ValueError):
-        raise DatasetError(f"{where}: not a 4x4 matrix of numbers")
+        raise DatasetError(f"{where}: not a 4x4 matrix of numbers") from None
     if a.shape == (3, 4):
         raise DatasetError(f"{where}: 3x4 matrix; expected 4x4 with last row [0, 0, 0, 1]")
     if a.shape != (4, 4):
@@ -184,46 +184,44 @@ def read_image(path: Path, where: str) -> np.ndarray:
             return read_png16(path)
         with Image.open(path) as im:
             im.load()
-            mode = im.mode
-            if mode in ("I;16", "I;16B", "I;16L", "I"):
-                a = np.asarray(im, dtype=np.float64)
-                peak = 65535.0 if mode.startswith("I;16") or a.max() > 255 else 255.0
-                g = (a / peak).astype(np.float32)
-                rgba = np.stack([g, g, g, np.ones_like(g)], -1)
-            elif mode == "F":
+            if im.mode == "F":
                 raise DatasetError(f"{where}: {path.name}: float images are not supported")
-            else:
-                if mode == "P":
-                    im = im.convert("RGBA")
-                elif mode not in ("RGBA", "RGB", "L", "LA"):
-                    im = im.convert("RGBA")
-                a = np.asarray(im)
-                if a.dtype == np.uint16:
-                    a = a.astype(np.float32) / 65535.0
-                else:
-                    a = a.astype(np.float32) / 255.0
-                if a.ndim == 2:
-                    a = a[..., None]
-                c = a.shape[-1]
-                if c == 1:
-                    rgba = np.concatenate([a, a, a, np.ones_like(a)], -1)
-                elif c == 2:
-                    rgba = np.concatenate([a[..., :1]] * 3 + [a[..., 1:]], -1)
-                elif c == 3:
-                    rgba = np.concatenate([a, np.ones_like(a[..., :1])], -1)
-                else:
-                    rgba = a[..., :4]
+            rgba = _pil_rgba(im)
     except DatasetError:
         raise
     except PngError as e:
-        raise DatasetError(f"{where}: cannot read image {path} ({e})")
+        raise DatasetError(f"{where}: cannot read image {path} ({e})") from None
     except FileNotFoundError:
-        raise DatasetError(f"{where}: image file not found: {path}")
+        raise DatasetError(f"{where}: image file not found: {path}") from None
     except IsADirectoryError:
-        raise DatasetError(f"{where}: {path} is a directory, not an image")
+        raise DatasetError(f"{where}: {path} is a directory, not an image") from None
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError, EOFError, zlib.error) as e:
-        raise DatasetError(f"{where}: cannot read image {path} ({e.__class__.__name__}: {e})")
+        raise DatasetError(f"{where}: cannot read image {path} ({e.__class__.__name__}: {e})") from None
     return np.ascontiguousarray(rgba, dtype=np.float32)
+
+
+def _pil_rgba(im) -> np.ndarray:
+    """A loaded PIL image (any mode but F) as float32 RGBA (h, w, 4) in [0, 1]."""
+    if im.mode in ("I;16", "I;16B", "I;16L", "I"):
+        a = np.asarray(im, dtype=np.float64)
+        peak = 65535.0 if im.mode.startswith("I;16") or a.max() > 255 else 255.0
+        g = (a / peak).astype(np.float32)
+        return np.stack([g, g, g, np.ones_like(g)], -1)
+    if im.mode not in ("RGBA", "RGB", "L", "LA"):  # palette and the rest
+        im = im.convert("RGBA")
+    a = np.asarray(im)
+    a = a.astype(np.float32) / (65535.0 if a.dtype == np.uint16 else 255.0)
+    if a.ndim == 2:
+        a = a[..., None]
+    one = np.ones_like(a[..., :1])
+    c = a.shape[-1]
+    if c == 1:
+        return np.concatenate([a, a, a, one], -1)
+    if c == 2:
+        return np.concatenate([a[..., :1]] * 3 + [a[..., 1:]], -1)
+    if c == 3:
+        return np.concatenate([a, one], -1)
+    return a[..., :4]
 
 
 def _resolve_image(root: Path, file_path: str, where: str) -> Path:
@@ -330,9 +328,7 @@ def _check_frame(fr, where: str) -> None:
         raise DatasetError(f"{where}.file_path: expected a string")
 
 
-def _read_frames(
-    root: Path, json_path: Path, meta: dict, frames: list, load_depth: bool, downscale: int = 1
-) -> Frames:
+def _read_frames(root: Path, json_path: Path, meta: dict, frames: list, load_depth: bool, downscale: int = 1) -> Frames:
     """Read the images, poses and cameras of ``frames``; undistorted, then ``downscale``d."""
     images, c2ws, cams, depths, names = [], [], [], [], []
     size = None
@@ -346,9 +342,7 @@ def _read_frames(
         if size is None:
             size = (h, w)
         elif size != (h, w):
-            raise DatasetError(
-                f"{where}.file_path: image {img_path.name} is {w}x{h}, others are {size[1]}x{size[0]}"
-            )
+            raise DatasetError(f"{where}.file_path: image {img_path.name} is {w}x{h}, others are {size[1]}x{size[0]}")
         cam = _camera(meta, fr, w, h, where, json_path)
         if any(cam.distortion):
             img = undistort(img, cam)
@@ -395,9 +389,7 @@ def _aabb(meta: dict, where: str) -> np.ndarray:
     except (TypeError, ValueError):
         raise DatasetError(f"{where}: aabb: expected [[xmin, ymin, zmin], [xmax, ymax, zmax]]") from None
     if a.shape != (2, 3) or not np.all(np.isfinite(a)) or not np.all(a[1] > a[0]):
-        raise DatasetError(
-            f"{where}: aabb: expected [[xmin, ymin, zmin], [xmax, ymax, zmax]] with max > min"
-        )
+        raise DatasetError(f"{where}: aabb: expected [[xmin, ymin, zmin], [xmax, ymax, zmax]] with max > min")
     return a
 
 
@@ -455,8 +447,7 @@ def ngp_bounds(meta: dict, where: str, c2w: np.ndarray) -> tuple[np.ndarray, flo
     scale, offset = ngp_scale_offset(meta, where)
     side = _num(meta, "aabb_scale", where, positive=True) or 1.0
     lo, hi = (0.5 - side / 2 - offset) / scale, (0.5 + side / 2 - offset) / scale
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
-                        for z in (lo[2], hi[2])])
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
     centres = np.asarray(c2w, np.float64)[:, :3, 3]
     reach = float(np.max(np.linalg.norm(centres[:, None] - corners[None], axis=-1)))
     near, far = _near_far(meta, where, NGP_NEAR / scale, max(reach, NGP_NEAR / scale * 2))
@@ -474,9 +465,7 @@ def detect_kind(root: Path) -> str:
         return "nerfkit" if (root / "scene.json").is_file() else "blender"
     if (root / "transforms.json").is_file():
         return "instant-ngp"
-    raise DatasetError(
-        f"{root}: not a known dataset format (no transforms_train.json or transforms.json)"
-    )
+    raise DatasetError(f"{root}: not a known dataset format (no transforms_train.json or transforms.json)")
 
 
 def load_dataset(
@@ -507,8 +496,16 @@ def load_dataset(
     if isinstance(meta.get("mesh_path"), str):
         mp = root / meta["mesh_path"]
         mesh_path = mp if mp.is_file() else None
-    return Dataset(root=root, splits=out, aabb=aabb, near=near, far=far,
-                   mesh_path=mesh_path, world_to_source=_world_to_source(root), kind=kind)
+    return Dataset(
+        root=root,
+        splits=out,
+        aabb=aabb,
+        near=near,
+        far=far,
+        mesh_path=mesh_path,
+        world_to_source=_world_to_source(root),
+        kind=kind,
+    )
 
 
 def _read_ngp_splits(root: Path, splits, load_depth: bool, downscale: int):
@@ -522,8 +519,11 @@ def _read_ngp_splits(root: Path, splits, load_depth: bool, downscale: int):
     out = {}
     for s in splits:
         if parts.get(s):
-            out[s] = (out.get("val") if s == "test" and "val" in out else
-                      _read_frames(root, jp, meta, parts[s], load_depth, downscale))
+            out[s] = (
+                out.get("val")
+                if s == "test" and "val" in out
+                else _read_frames(root, jp, meta, parts[s], load_depth, downscale)
+            )
     if not out:
         raise DatasetError(f"{root}: none of the splits {splits} found")
     return out, meta, str(jp)
@@ -561,9 +561,7 @@ def _world_to_source(root: Path) -> np.ndarray:
         return np.eye(4)
     w2s = np.asarray(norm["world_to_source"], dtype=np.float64)
     if w2s.shape != (4, 4) or not np.all(np.isfinite(w2s)):
-        raise DatasetError(
-            f"{scene_json}: normalization.world_to_source: expected a finite 4x4 matrix"
-        )
+        raise DatasetError(f"{scene_json}: normalization.world_to_source: expected a finite 4x4 matrix")
     return w2s
 
 

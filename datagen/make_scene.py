@@ -44,15 +44,11 @@ class MakeSceneConfig:
 
     mesh: str | None = field(
         default=None,
-        metadata={
-            "help": "mesh file (OBJ+MTL, PLY, STL, OFF, GLB/GLTF); leave out to use --preset"
-        },
+        metadata={"help": "mesh file (OBJ+MTL, PLY, STL, OFF, GLB/GLTF); leave out to use --preset"},
     )
     preset: str | None = field(
         default=None,
-        metadata={
-            "help": "built-in scene (see `datagen list-presets`); 'primitives' when no --mesh"
-        },
+        metadata={"help": "built-in scene (see `datagen list-presets`); 'primitives' when no --mesh"},
     )
     out: str = field(default="out/scene", metadata={"help": "output dataset folder"})
     views: int = field(default=100, metadata={"help": "number of training views"})
@@ -72,24 +68,19 @@ class MakeSceneConfig:
             "RGBA with straight alpha in every case"
         },
     )
-    hemisphere: bool = field(
-        default=False, metadata={"help": "cameras on the upper (z > 0) hemisphere only"}
-    )
+    hemisphere: bool = field(default=False, metadata={"help": "cameras on the upper (z > 0) hemisphere only"})
     sampling: str = field(
         default="fibonacci",
         metadata={"help": "view directions: fibonacci (spread evenly) or random (uniform)"},
     )
     jitter: float = field(
         default=0.25,
-        metadata={
-            "help": "random displacement of Fibonacci directions, as a fraction of their spacing"
-        },
+        metadata={"help": "random displacement of Fibonacci directions, as a fraction of their spacing"},
     )
     radius: float = field(
         default=0.0,
         metadata={
-            "help": "camera distance from the origin; 0 = chosen from --fov so the object fills "
-            "about 90%% of the frame"
+            "help": "camera distance from the origin; 0 = chosen from --fov so the object fills about 90%% of the frame"
         },
     )
     up: str = field(default="z", metadata={"help": "mesh axis that points up: z or y"})
@@ -105,14 +96,10 @@ class MakeSceneConfig:
             "flat (unlit colours and textures)"
         },
     )
-    ambient: float = field(
-        default=0.35, metadata={"help": "ambient light intensity (default and single lights)"}
-    )
+    ambient: float = field(default=0.35, metadata={"help": "ambient light intensity (default and single lights)"})
     path: str = field(
         default="none",
-        metadata={
-            "help": "also render a smooth camera path to transforms_path.json: none|orbit|spiral"
-        },
+        metadata={"help": "also render a smooth camera path to transforms_path.json: none|orbit|spiral"},
     )
     path_views: int = field(default=60, metadata={"help": "number of views on --path"})
     overwrite: bool = field(
@@ -134,9 +121,7 @@ def parse_outputs(text: str) -> tuple[str, ...]:
     items = [s.strip().lower() for s in str(text).split(",") if s.strip()]
     bad = [s for s in items if s not in OUTPUT_CHOICES]
     if bad:
-        raise UserError(
-            f"--outputs: unknown output {bad[0]!r} (valid: {', '.join(OUTPUT_CHOICES)})"
-        )
+        raise UserError(f"--outputs: unknown output {bad[0]!r} (valid: {', '.join(OUTPUT_CHOICES)})")
     if "rgb" not in items:
         raise UserError("--outputs: must include rgb (the dataset's images)")
     return tuple(s for s in OUTPUT_CHOICES if s in items)
@@ -156,9 +141,7 @@ def validate(cfg: MakeSceneConfig) -> None:
 
     def choice(name, value, choices):
         if value not in choices:
-            raise UserError(
-                f"--{name.replace('_', '-')}: unknown value {value!r} (valid: {', '.join(choices)})"
-            )
+            raise UserError(f"--{name.replace('_', '-')}: unknown value {value!r} (valid: {', '.join(choices)})")
 
     if cfg.mesh is not None and cfg.preset is not None:
         raise UserError("--mesh and --preset: give one of them, not both")
@@ -306,8 +289,14 @@ def plan_cameras(cfg: MakeSceneConfig, meshes: list) -> CameraPlan:
     f = focal_from_fov(cfg.size, cfg.fov)
     rng = np.random.default_rng(cfg.seed)
     poses = cameras.split_cameras(
-        cfg.views, cfg.val_views, cfg.test_views, radius, cfg.hemisphere, cfg.sampling,
-        cfg.jitter, rng,
+        cfg.views,
+        cfg.val_views,
+        cfg.test_views,
+        radius,
+        cfg.hemisphere,
+        cfg.sampling,
+        cfg.jitter,
+        rng,
     )
     if cfg.path != "none":
         poses["path"] = cameras.path_cameras(cfg.path, cfg.path_views, radius, cfg.hemisphere)
@@ -402,7 +391,15 @@ def _render_splits(cfg, meshes, plan: CameraPlan, outputs, tmp: Path, progress: 
     znear = max(0.5 * (plan.radius - plan.r_object), 1e-3)
     zfar = plan.radius + 2.0 * plan.r_box
     renderer_args = (
-        meshes, k, znear, zfar, cfg.supersample, outputs, cfg.lights, cfg.ambient, cfg.background,
+        meshes,
+        k,
+        znear,
+        zfar,
+        cfg.supersample,
+        outputs,
+        cfg.lights,
+        cfg.ambient,
+        cfg.background,
     )
     jobs = []  # (name, pose) of every view, in file order
     for split, c2w in plan.poses.items():
@@ -416,8 +413,9 @@ def _render_splits(cfg, meshes, plan: CameraPlan, outputs, tmp: Path, progress: 
         if workers > 1
         else _render_here(MeshRenderer(*renderer_args), tmp, jobs, outputs)
     )
-    bar = tqdm(total=plan.n_views, desc="rendering", unit="view", file=sys.stderr,
-               disable=not progress, dynamic_ncols=True)
+    bar = tqdm(
+        total=plan.n_views, desc="rendering", unit="view", file=sys.stderr, disable=not progress, dynamic_ncols=True
+    )
     frames = {}
     with bar, _deferred_interrupt() as check_interrupt:
         try:
@@ -429,21 +427,18 @@ def _render_splits(cfg, meshes, plan: CameraPlan, outputs, tmp: Path, progress: 
             views.close()
     for split in plan.poses:
         split_frames = [
-            {**frames[name], "transform_matrix": pose}
-            for name, pose in jobs
-            if name.split("/", 1)[0] == split
+            {**frames[name], "transform_matrix": pose} for name, pose in jobs if name.split("/", 1)[0] == split
         ]
-        meta = dataset.split_json(split_frames, k.width, k.height, k.fx, k.fy, k.cx, k.cy,
-                                  plan.aabb, plan.near, plan.far, "mesh.ply")
+        meta = dataset.split_json(
+            split_frames, k.width, k.height, k.fx, k.fy, k.cx, k.cy, plan.aabb, plan.near, plan.far, "mesh.ply"
+        )
         dataset.write_json(tmp / f"transforms_{split}.json", meta)
 
 
 def _scene_info(cfg: MakeSceneConfig, plan: CameraPlan, s2w, source: dict, outputs) -> dict:
     """The contents of ``scene.json``: settings, source, normalisation, cameras, versions."""
     settings = {
-        key: val
-        for key, val in dataclasses.asdict(cfg).items()
-        if key not in ("out", "overwrite", "workers")
+        key: val for key, val in dataclasses.asdict(cfg).items() if key not in ("out", "overwrite", "workers")
     }  # so the same scene elsewhere (or with other --workers) is identical
     k = plan.intrinsics
     return {
@@ -460,8 +455,15 @@ def _scene_info(cfg: MakeSceneConfig, plan: CameraPlan, s2w, source: dict, outpu
             "box and scaled so the largest side spans [-1, 1]",
         },
         "camera": {
-            "radius": plan.radius, "fov_deg": cfg.fov, "fl_x": k.fx, "fl_y": k.fy,
-            "cx": k.cx, "cy": k.cy, "w": k.width, "h": k.height, "convention": "opengl",
+            "radius": plan.radius,
+            "fov_deg": cfg.fov,
+            "fl_x": k.fx,
+            "fl_y": k.fy,
+            "cx": k.cx,
+            "cy": k.cy,
+            "w": k.width,
+            "h": k.height,
+            "convention": "opengl",
             "world_up": [0.0, 0.0, 1.0],
         },
         "bounding_sphere_radius": plan.r_object,

@@ -53,16 +53,12 @@ class MakeScenesConfig:
             "this process with --workers CPUs"
         },
     )
-    workers: int = field(
-        default=0, metadata={"help": "CPUs of the local Ray, one scene each (0 = all cores)"}
-    )
+    workers: int = field(default=0, metadata={"help": "CPUs of the local Ray, one scene each (0 = all cores)"})
     max_retries: int = field(
         default=3,
         metadata={"help": "times Ray re-runs a scene whose worker process died (SIGKILL, lost node)"},
     )
-    overwrite: bool = field(
-        default=False, metadata={"help": "redo scenes that are already complete"}
-    )
+    overwrite: bool = field(default=False, metadata={"help": "redo scenes that are already complete"})
 
 
 @dataclass
@@ -104,15 +100,15 @@ def parse_manifest(path: Path, out: Path, overwrite: bool) -> list[SceneJob]:
     -------
     One :class:`SceneJob` per non-blank line, in order.
     """
-    from nerfkit.config import config_from_dict
     from datagen.make_scene import MakeSceneConfig, validate
+    from nerfkit.config import config_from_dict
 
     try:
         text = Path(path).read_text()
     except FileNotFoundError:
-        raise UserError(f"{path}: manifest not found")
+        raise UserError(f"{path}: manifest not found") from None
     except (OSError, UnicodeDecodeError) as e:
-        raise UserError(f"{path}: cannot read the manifest ({e.__class__.__name__})")
+        raise UserError(f"{path}: cannot read the manifest ({e.__class__.__name__})") from None
     jobs: list[SceneJob] = []
     seen: set[str] = set()
     for lineno, line in enumerate(text.splitlines(), 1):
@@ -215,7 +211,8 @@ def _task_error(ray, job: SceneJob, e: Exception) -> str:
         return f"{job.source}: {' '.join(str(cause).split())}"
     if isinstance(e, ray.exceptions.RayTaskError) and cause is not None:
         return f"{job.source}: {cause.__class__.__name__}: {' '.join(str(cause).split())[:300]}"
-    return f"{job.source}: {e.__class__.__name__}: {' '.join(str(e).split()).splitlines()[0][:300] if str(e) else 'task failed'}"
+    detail = " ".join(str(e).split())[:300] if str(e) else "task failed"
+    return f"{job.source}: {e.__class__.__name__}: {detail}"
 
 
 def make_scenes(cfg: MakeScenesConfig, progress: bool = True) -> list[SceneJob]:
@@ -259,8 +256,15 @@ def make_scenes(cfg: MakeScenesConfig, progress: bool = True) -> list[SceneJob]:
     try:
         task = ray.remote(num_cpus=1, max_retries=cfg.max_retries)(_make_one)
         pending = {task.remote(job.config): job for job in todo}
-        bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="scenes", unit="scene",
-                   file=sys.stderr, disable=not progress, dynamic_ncols=True)
+        bar = tqdm(
+            total=len(jobs),
+            initial=len(jobs) - len(todo),
+            desc="scenes",
+            unit="scene",
+            file=sys.stderr,
+            disable=not progress,
+            dynamic_ncols=True,
+        )
         with bar:
             while pending:
                 done, _ = ray.wait(list(pending), num_returns=1)
@@ -270,7 +274,8 @@ def make_scenes(cfg: MakeScenesConfig, progress: bool = True) -> list[SceneJob]:
                         stats = ray.get(ref)
                         job.status = "ok"
                         job.detail = (
-                            "complete (finished by an earlier attempt)" if stats.get("already")
+                            "complete (finished by an earlier attempt)"
+                            if stats.get("already")
                             else f"{stats['views']} views in {stats['total_s']:.1f} s"
                         )
                     except Exception as e:  # noqa: BLE001 - a scene fails alone

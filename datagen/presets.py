@@ -34,17 +34,13 @@ def primitives() -> list:
             _colored(trimesh.creation.icosphere(subdivisions=4, radius=0.5), (220, 50, 40)),
             (-0.6, -0.5, 0.5),
         ),
-        _translate(
-            _colored(trimesh.creation.box(extents=(0.8, 0.8, 0.8)), (40, 170, 70)), (0.6, -0.5, 0.4)
-        ),
+        _translate(_colored(trimesh.creation.box(extents=(0.8, 0.8, 0.8)), (40, 170, 70)), (0.6, -0.5, 0.4)),
         _translate(
             _colored(trimesh.creation.cone(radius=0.45, height=1.1, sections=64), (40, 90, 210)),
             (-0.5, 0.6, 0.0),
         ),
         _translate(
-            _colored(
-                trimesh.creation.cylinder(radius=0.3, height=0.7, sections=64), (235, 200, 40)
-            ),
+            _colored(trimesh.creation.cylinder(radius=0.3, height=0.7, sections=64), (235, 200, 40)),
             (0.6, 0.6, 0.35),
         ),
     ]
@@ -71,9 +67,9 @@ def _uv_sphere(radius: float, n_lat: int = 48, n_lon: int = 96):
     i, j = np.meshgrid(np.arange(n_lat + 1), np.arange(n_lon + 1), indexing="ij")
     theta = np.pi * i / n_lat  # polar angle from +z
     phi = 2 * np.pi * j / n_lon
-    xyz = radius * np.stack(
-        [np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], -1
-    ).reshape(-1, 3)
+    xyz = radius * np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], -1).reshape(
+        -1, 3
+    )
     uv = np.stack([j / n_lon, 1.0 - i / n_lat], -1).reshape(-1, 2)
     idx = np.arange((n_lat + 1) * (n_lon + 1)).reshape(n_lat + 1, n_lon + 1)
     a, b = idx[:-1, :-1], idx[:-1, 1:]
@@ -109,17 +105,13 @@ def textured() -> list:
     image = Image.fromarray(checker_texture())
     xyz, faces, uv = _uv_sphere(0.55)
     ball = trimesh.Trimesh(xyz, faces, process=False)
-    ball.visual = trimesh.visual.TextureVisuals(
-        uv=uv, material=trimesh.visual.material.SimpleMaterial(image=image)
-    )
+    ball.visual = trimesh.visual.TextureVisuals(uv=uv, material=trimesh.visual.material.SimpleMaterial(image=image))
     ball.apply_translation((-0.6, 0.0, 0.55))
     bv, bf, buv = _uv_box(0.9)
     cube = trimesh.Trimesh(bv, bf, process=False)
     cube.visual = trimesh.visual.TextureVisuals(
         uv=buv,
-        material=trimesh.visual.material.SimpleMaterial(
-            image=Image.fromarray(checker_texture(squares=4))
-        ),
+        material=trimesh.visual.material.SimpleMaterial(image=Image.fromarray(checker_texture(squares=4))),
     )
     cube.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 6, (0, 0, 1)))
     cube.apply_translation((0.7, 0.0, 0.45))
@@ -145,9 +137,7 @@ def thin() -> list:
     bowl = _bowl(0.5, 0.04)
     bowl.apply_translation((-0.6, -0.6, 0.5))
     parts.append(_colored(bowl, (200, 200, 210)))
-    torus = trimesh.creation.torus(
-        major_radius=0.4, minor_radius=0.04, major_sections=64, minor_sections=16
-    )
+    torus = trimesh.creation.torus(major_radius=0.4, minor_radius=0.04, major_sections=64, minor_sections=16)
     torus.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, (1, 0, 0)))
     torus.apply_translation((0.6, -0.6, 0.45))
     parts.append(_colored(torus, (230, 150, 30)))
@@ -161,9 +151,7 @@ def thin() -> list:
         for dy in (-0.2, 0.2):
             parts.append(
                 _colored(
-                    _translate(
-                        trimesh.creation.box((0.04, 0.04, leg)), (cx + dx, cy + dy, leg / 2)
-                    ),
+                    _translate(trimesh.creation.box((0.04, 0.04, leg)), (cx + dx, cy + dy, leg / 2)),
                     (120, 80, 40),
                 )
             )
@@ -176,9 +164,7 @@ def thin() -> list:
     for dx in (-0.2, 0.0, 0.2):
         parts.append(
             _colored(
-                _translate(
-                    trimesh.creation.box((0.03, 0.03, 0.5)), (cx + dx, cy + 0.22, leg + 0.28)
-                ),
+                _translate(trimesh.creation.box((0.03, 0.03, 0.5)), (cx + dx, cy + 0.22, leg + 0.28)),
                 (120, 80, 40),
             )
         )

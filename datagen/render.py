@@ -88,9 +88,7 @@ def _primitive(mesh, for_normals: bool, smooth: bool = True):
         kw["color_0"] = np.concatenate([(normals + 1) / 2, np.ones((len(normals), 1))], 1)
         return pyrender.Primitive(
             **kw,
-            material=pyrender.MetallicRoughnessMaterial(
-                baseColorFactor=[1.0, 1.0, 1.0, 1.0], **mat
-            ),
+            material=pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], **mat),
         )
     vis = m.visual
     image = getattr(getattr(vis, "material", None), "image", None)
@@ -129,8 +127,7 @@ def _primitive(mesh, for_normals: bool, smooth: bool = True):
     return pyrender.Primitive(**kw, material=material)
 
 
-def build_scene(meshes: list, lights: str, ambient: float, for_normals: bool = False,
-                smooth: bool = True):
+def build_scene(meshes: list, lights: str, ambient: float, for_normals: bool = False, smooth: bool = True):
     """A pyrender Scene of world-frame ``meshes`` with world-fixed lights (see ``LIGHTS``).
 
     ``flat`` lighting is ambient 1 with no directional light, i.e. the unlit colours.
@@ -266,12 +263,8 @@ class MeshRenderer:
         try:
             pyrender = _gl.import_pyrender()
             self._scene = build_scene(meshes, lights, ambient, smooth=smooth)
-            self._normal_scene = (
-                build_scene(meshes, lights, 0.0, True, smooth) if "normal" in outputs else None
-            )
-            self._camera = pyrender.IntrinsicsCamera(
-                k.fx * s, k.fy * s, k.cx * s, k.cy * s, znear=znear, zfar=zfar
-            )
+            self._normal_scene = build_scene(meshes, lights, 0.0, True, smooth) if "normal" in outputs else None
+            self._camera = pyrender.IntrinsicsCamera(k.fx * s, k.fy * s, k.cx * s, k.cy * s, znear=znear, zfar=zfar)
             self._cam_node = self._scene.add(self._camera, pose=np.eye(4))
             if self._normal_scene is not None:
                 self._ncam_node = self._normal_scene.add(self._camera, pose=np.eye(4))
@@ -317,9 +310,7 @@ class MeshRenderer:
         covered = count > 0
         denom = np.maximum(count, 1.0)
         alpha = count / (s * s)
-        rgb = box_filter(color[..., :3].astype(np.float32) * hit[..., None], s) / (
-            255.0 * denom[..., None]
-        )
+        rgb = box_filter(color[..., :3].astype(np.float32) * hit[..., None], s) / (255.0 * denom[..., None])
         rgb = np.where(covered[..., None], rgb, self.background)
         out = {"rgba": np.concatenate([rgb, alpha[..., None]], -1).astype(np.float32)}
         if "depth" in self.outputs:
@@ -331,9 +322,7 @@ class MeshRenderer:
             n = self._facing(n, c2w) * (ndepth > 0)[..., None]
             n = box_filter(n, s)
             norm = np.linalg.norm(n, axis=-1, keepdims=True)
-            out["normal"] = np.where(norm > 1e-6, n / np.maximum(norm, 1e-6), 0.0).astype(
-                np.float32
-            )
+            out["normal"] = np.where(norm > 1e-6, n / np.maximum(norm, 1e-6), 0.0).astype(np.float32)
         return out
 
     def _facing(self, n: np.ndarray, c2w: np.ndarray) -> np.ndarray:

@@ -57,15 +57,14 @@ def load_mesh(path: str | Path) -> list:
     ext = path.suffix.lower()
     if ext not in SUPPORTED_EXTS:
         raise MeshError(
-            f"{path}: unsupported mesh format {ext or '(no extension)'!r} "
-            f"(supported: {', '.join(SUPPORTED_EXTS)})"
+            f"{path}: unsupported mesh format {ext or '(no extension)'!r} (supported: {', '.join(SUPPORTED_EXTS)})"
         )
     try:
         size = path.stat().st_size
         with open(path, "rb"):
             pass
     except OSError as e:
-        raise MeshError(f"{path}: cannot read ({e.strerror or e.__class__.__name__})")
+        raise MeshError(f"{path}: cannot read ({e.strerror or e.__class__.__name__})") from None
     if size == 0:
         raise MeshError(f"{path}: file is empty")
     try:
@@ -73,11 +72,11 @@ def load_mesh(path: str | Path) -> list:
     except IndexError as e:
         msg = " ".join(str(e).split())[:200] or "no details"
         if ext == ".obj":  # the OBJ parser indexes the vertices with the faces as it reads
-            raise MeshError(f"{path}: faces: vertex index out of range ({msg})")
-        raise MeshError(f"{path}: cannot read mesh (IndexError: {msg})")
+            raise MeshError(f"{path}: faces: vertex index out of range ({msg})") from None
+        raise MeshError(f"{path}: cannot read mesh (IndexError: {msg})") from None
     except Exception as e:  # noqa: BLE001 - any parser failure is a bad file
         msg = " ".join(str(e).split())[:200] or "no details"
-        raise MeshError(f"{path}: cannot read mesh ({e.__class__.__name__}: {msg})")
+        raise MeshError(f"{path}: cannot read mesh ({e.__class__.__name__}: {msg})") from None
     meshes = _scene_meshes(loaded, path)
     lo, hi = mesh_bounds(meshes)
     if not np.max(hi - lo) > 0:
@@ -123,13 +122,10 @@ def _check_arrays(m, path: Path) -> None:
     f = np.asarray(m.faces)
     bad = ~np.all(np.isfinite(v), axis=1) if len(v) else np.zeros(0, bool)
     if bad.any():
-        raise MeshError(
-            f"{path}: vertices: {int(bad.sum())} of {len(v)} have NaN or Inf coordinates"
-        )
+        raise MeshError(f"{path}: vertices: {int(bad.sum())} of {len(v)} have NaN or Inf coordinates")
     if len(f) and (f.min() < 0 or f.max() >= len(v)):
         raise MeshError(
-            f"{path}: faces: vertex index out of range (indices {int(f.min())}..{int(f.max())}, "
-            f"{len(v)} vertices)"
+            f"{path}: faces: vertex index out of range (indices {int(f.min())}..{int(f.max())}, {len(v)} vertices)"
         )
 
 

@@ -28,9 +28,9 @@ from pathlib import Path
 import numpy as np
 
 from nerfkit.config import config_field
+from nerfkit.errors import MeshError, UserError
 from nerfkit.mesh import load_mesh
 from nerfkit.meta import jsonable
-from nerfkit.errors import MeshError, UserError
 
 DEFAULT_TAU_FRACTIONS = (0.005, 0.01, 0.02, 0.05)
 
@@ -142,8 +142,7 @@ def compare_meshes(
         "accuracy": acc,
         "completeness": comp,
         "chamfer_l1": 0.5 * (acc + comp),
-        "chamfer_l2": 0.5 * (float(np.mean(dpg**2)) if len(dpg) else float("nan"))
-        + 0.5 * float(np.mean(dgp**2)),
+        "chamfer_l2": 0.5 * (float(np.mean(dpg**2)) if len(dpg) else float("nan")) + 0.5 * float(np.mean(dgp**2)),
         "normal_consistency": 0.5 * (float(dot_pg[keep_p].mean()) if keep_p.any() else 0.0)
         + 0.5 * float(dot_gp[keep_g].mean()),
         "tau": tau,
@@ -151,8 +150,12 @@ def compare_meshes(
         "recall": r,
         "fscore": f,
         "thresholds": [
-            dict(zip(("tau", "tau_fraction_of_diagonal", "precision", "recall", "fscore"),
-                     (float(t), float(t) / diag, *_prf(dpg, dgp, float(t)))))
+            dict(
+                zip(
+                    ("tau", "tau_fraction_of_diagonal", "precision", "recall", "fscore"),
+                    (float(t), float(t) / diag, *_prf(dpg, dgp, float(t))),
+                )
+            )
             for t in taus
         ],
         "gt_diagonal": diag,
@@ -202,8 +205,7 @@ def depth_points(frames, stride: int = 4) -> np.ndarray:
 PICTURE_VIEWS = ((45.0, 30.0), (165.0, 15.0), (285.0, 50.0))
 
 
-def render_comparison(pred, gt, pred_dist: np.ndarray, path: str | Path, vmax: float,
-                      size: int = 320) -> Path:
+def render_comparison(pred, gt, pred_dist: np.ndarray, path: str | Path, vmax: float, size: int = 320) -> Path:
     """Picture of the predicted mesh coloured by its distance to the GT, beside the GT.
 
     Both meshes are rendered with pyrender through OSMesa (as ``datagen``), shaded by the same
@@ -229,8 +231,8 @@ def render_comparison(pred, gt, pred_dist: np.ndarray, path: str | Path, vmax: f
     import trimesh
     from matplotlib import colormaps
 
-    from nerfkit.cameras import camera_radius, focal_from_fov, look_at_c2w
     from datagen.render import Intrinsics, MeshRenderer
+    from nerfkit.cameras import camera_radius, focal_from_fov, look_at_c2w
 
     centre = 0.5 * (gt.bounds[0] + gt.bounds[1])
     radius = 0.5 * float(np.linalg.norm(gt.bounds[1] - gt.bounds[0]))
@@ -249,16 +251,21 @@ def render_comparison(pred, gt, pred_dist: np.ndarray, path: str | Path, vmax: f
     plain = trimesh.Trimesh(np.asarray(gt.vertices), np.asarray(gt.faces), process=False)
     rows = []
     for mesh in (colored, plain):
-        with MeshRenderer([mesh], k, znear=max(dist - 2 * radius, 1e-3), zfar=dist + 2 * radius,
-                          supersample=2, outputs=("rgb",), background="white",
-                          smooth=len(mesh.faces) < 200_000) as r:
+        with MeshRenderer(
+            [mesh],
+            k,
+            znear=max(dist - 2 * radius, 1e-3),
+            zfar=dist + 2 * radius,
+            supersample=2,
+            outputs=("rgb",),
+            background="white",
+            smooth=len(mesh.faces) < 200_000,
+        ) as r:
             rows.append(np.concatenate([r.render(c)["rgba"][..., :3] for c in c2w], 1))
-    fig, ax = plt.subplots(figsize=(3 * size / 100 + 1.2, 2 * size / 100 + 0.4), dpi=100,
-                           constrained_layout=True)
+    fig, ax = plt.subplots(figsize=(3 * size / 100 + 1.2, 2 * size / 100 + 0.4), dpi=100, constrained_layout=True)
     im = ax.imshow(np.clip(np.concatenate(rows, 0), 0, 1), extent=None)
     ax.set_axis_off()
-    ax.set_title("top: prediction coloured by distance to the ground truth; bottom: ground truth",
-                 fontsize=9)
+    ax.set_title("top: prediction coloured by distance to the ground truth; bottom: ground truth", fontsize=9)
     sm = plt.cm.ScalarMappable(cmap="viridis", norm=plt.Normalize(0, vmax))
     fig.colorbar(sm, ax=ax, shrink=0.8, label="distance to GT (world units)")
     del im
@@ -341,16 +348,21 @@ def eval_geometry(cfg: GeometryConfig) -> dict:
     diag = float(np.linalg.norm(gt.bounds[1] - gt.bounds[0]))
     vis = depth_points(ds.splits["train"], cfg.depth_stride) if cfg.visible_only else None
     res = compare_meshes(
-        pred, gt, n_points=cfg.n_points, taus=[f * diag for f in cfg.tau_fractions],
-        seed=cfg.seed, tau=cfg.tau_fraction * diag, gt_visible_points=vis, return_samples=True,
+        pred,
+        gt,
+        n_points=cfg.n_points,
+        taus=[f * diag for f in cfg.tau_fractions],
+        seed=cfg.seed,
+        tau=cfg.tau_fraction * diag,
+        gt_visible_points=vis,
+        return_samples=True,
     )
     res.pop("samples")
     res.update(pred_mesh=str(mesh_path), gt_mesh=str(gt_path))
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "geometry.json").write_text(json.dumps(jsonable(res), indent=2))
     gt_pts, _ = sample_surface(gt, cfg.n_points, cfg.seed)
-    render_comparison(pred, gt, vertex_distances(pred, gt_pts), out_dir / "geometry.png",
-                      vmax=2 * res["tau"])
+    render_comparison(pred, gt, vertex_distances(pred, gt_pts), out_dir / "geometry.png", vmax=2 * res["tau"])
     print(
         f"accuracy {res['accuracy']:.5f}  completeness {res['completeness']:.5f}  "
         f"chamfer-L1 {res['chamfer_l1']:.5f}  F@{res['tau']:.4g} {res['fscore']:.4f}  "

@@ -42,15 +42,15 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from nerfkit.config import config_field
-from nerfkit.mesh import export_mesh
 from nerfkit.errors import UserError
+from nerfkit.mesh import export_mesh
 
 
 def default_level(aabb, res: int) -> float:
@@ -68,8 +68,9 @@ def default_level(aabb, res: int) -> float:
     return math.log(2.0) / voxel
 
 
-def calibrated_level(model, field, frames, n_rays: int = 8192, n_samples: int = 256, seed: int = 0,
-                     transmittance: float = 0.5) -> float | None:
+def calibrated_level(
+    model, field, frames, n_rays: int = 8192, n_samples: int = 256, seed: int = 0, transmittance: float = 0.5
+) -> float | None:
     """Density at which the field becomes opaque along the training rays (see module docstring).
 
     Parameters
@@ -142,8 +143,9 @@ class GridDensity:
 
         x = xyz.to(self.grid.device, torch.float32)
         u = (x - self.lo) / (self.hi - self.lo) * 2.0 - 1.0
-        out = F.grid_sample(self.grid, u.view(1, -1, 1, 1, 3), mode="bilinear", padding_mode="zeros",
-                            align_corners=True)
+        out = F.grid_sample(
+            self.grid, u.view(1, -1, 1, 1, 3), mode="bilinear", padding_mode="zeros", align_corners=True
+        )
         return out.view(-1)
 
 
@@ -260,8 +262,7 @@ def density_grid(
     bad_nan = ~np.isfinite(grid)
     if bad_nan.any():
         warnings.warn(
-            f"density grid has {int(bad_nan.sum())} NaN/Inf values; NaN and -Inf treated as 0, "
-            "+Inf as 1e30",
+            f"density grid has {int(bad_nan.sum())} NaN/Inf values; NaN and -Inf treated as 0, +Inf as 1e30",
             RuntimeWarning,
             stacklevel=2,
         )
@@ -294,9 +295,15 @@ def fill_interior(grid: np.ndarray, level: float, close: int = 0) -> np.ndarray:
     labels, n = ndimage.label(core)  # face connectivity: a pocket is outside only if open
     if n == 0:
         return grid.copy()
-    border = np.unique(np.concatenate([
-        labels[[0, -1]].ravel(), labels[:, [0, -1]].ravel(), labels[:, :, [0, -1]].ravel(),
-    ]))
+    border = np.unique(
+        np.concatenate(
+            [
+                labels[[0, -1]].ravel(),
+                labels[:, [0, -1]].ravel(),
+                labels[:, :, [0, -1]].ravel(),
+            ]
+        )
+    )
     outside = np.isin(labels, border[border > 0])
     if close > 0:  # grow the outside back into the empty space it was eroded from
         outside = ndimage.binary_dilation(outside, iterations=close, mask=empty)
@@ -306,7 +313,11 @@ def fill_interior(grid: np.ndarray, level: float, close: int = 0) -> np.ndarray:
 
 
 def marching_cubes_grid(
-    grid: np.ndarray, axes: list[np.ndarray], level: float, pad: bool = True, fill: bool = False,
+    grid: np.ndarray,
+    axes: list[np.ndarray],
+    level: float,
+    pad: bool = True,
+    fill: bool = False,
     close: int = 0,
 ):
     """Marching cubes on a density grid, vertices in world coordinates, normals outward.
@@ -344,11 +355,9 @@ def marching_cubes_grid(
     if fill:
         vol = fill_interior(vol, level, close)
     try:
-        verts, faces, _, _ = marching_cubes(
-            vol, level=level, spacing=spacing, gradient_direction="ascent"
-        )
+        verts, faces, _, _ = marching_cubes(vol, level=level, spacing=spacing, gradient_direction="ascent")
     except (ValueError, RuntimeError) as e:
-        raise UserError(f"no surface at level {level:.6g}: density range [{lo:.6g}, {hi:.6g}] ({e})")
+        raise UserError(f"no surface at level {level:.6g}: density range [{lo:.6g}, {hi:.6g}] ({e})") from None
     if len(faces) == 0:
         raise UserError(f"no surface at level {level:.6g}: density range [{lo:.6g}, {hi:.6g}]")
     verts = verts.astype(np.float64) + origin
@@ -444,9 +453,7 @@ def clean_mesh(
     if keep.all():
         return mesh
     if not keep.any():
-        raise UserError(
-            f"cleaning removed every face (largest component has {int(counts.max())} of {nf} faces)"
-        )
+        raise UserError(f"cleaning removed every face (largest component has {int(counts.max())} of {nf} faces)")
     out = trimesh.Trimesh(mesh.vertices, mesh.faces[keep], process=False)
     if mesh.visual.kind == "vertex":
         out.visual.vertex_colors = mesh.visual.vertex_colors
@@ -525,16 +532,33 @@ class MeshConfig:
 
     run: str = config_field("", "run directory (newest checkpoint is used)")
     out: str = config_field("", "output mesh (.ply/.obj/.glb); empty: RUN/mesh.ply")
-    method: str = config_field("tsdf", "tsdf: fuse the rendered median depth of the training views (Open3D; wins in bench/results/geometry); mc: marching cubes on the density", choices=["tsdf", "mc"])
+    method: str = config_field(
+        "tsdf",
+        "tsdf: fuse the rendered median depth of the training views (Open3D; wins in "
+        "bench/results/geometry); mc: marching cubes on the density",
+        choices=["tsdf", "mc"],
+    )
     res: int = config_field(256, "grid points per axis over the model's aabb (tsdf: voxel = box / res)")
-    level: float | None = config_field(None, "density iso-level; default: calibrated on the training views (the density where rays become opaque), else ln2/voxel")
+    level: float | None = config_field(
+        None,
+        "density iso-level; default: calibrated on the training views (the density where rays "
+        "become opaque), else ln2/voxel",
+    )
     network: str = config_field("fine", "which field to extract", choices=["fine", "coarse"])
     chunk: int = config_field(2**18, "points per density query")
     pad: bool = config_field(True, "zero-density border so surfaces close")
     use_occupancy: bool = config_field(True, "query only occupied cells (dilated) when the run has a grid")
-    smooth: float = config_field(0.5, "mc: Gaussian smoothing (sigma) of the density before extraction, in voxels of the field's density grid (of the extraction grid for MLP fields); 0 = none")
-    level_transmittance: float = config_field(0.95, "mc: calibrate the level where the training rays' transmittance first falls below this")
-    fill: bool = config_field(True, "mc: outer surface only (flood-fill the empty space from outside; no shells inside solids)")
+    smooth: float = config_field(
+        0.5,
+        "mc: Gaussian smoothing (sigma) of the density before extraction, in voxels of the field's "
+        "density grid (of the extraction grid for MLP fields); 0 = none",
+    )
+    level_transmittance: float = config_field(
+        0.95, "mc: calibrate the level where the training rays' transmittance first falls below this"
+    )
+    fill: bool = config_field(
+        True, "mc: outer surface only (flood-fill the empty space from outside; no shells inside solids)"
+    )
     keep_largest: bool = config_field(False, "keep only the largest component")
     min_component_faces: int = config_field(0, "drop components with fewer faces")
     min_component_fraction: float = config_field(
@@ -609,8 +633,7 @@ def _mc_from_run(run, cfg: MeshConfig, fld, device):
     if level is None:
         frames = _train_frames(run)
         if frames is not None:
-            level = calibrated_level(model, GridDensity(grid, axes), frames,
-                                     transmittance=cfg.level_transmittance)
+            level = calibrated_level(model, GridDensity(grid, axes), frames, transmittance=cfg.level_transmittance)
         if level is not None:
             print(f"iso-level calibrated on the training views: {level:.4g}")
         else:
@@ -625,8 +648,15 @@ def _tsdf_from_run(run, cfg: MeshConfig):
     if frames is None:
         raise UserError(f"{run.data_dir}: --method tsdf needs the run's training views (dataset not found)")
     views = render_training_depths(run, frames, cfg.min_opacity, progress=cfg.progress)
-    m = fuse_depth_maps(views["depths"], views["c2w"], views["intrinsics"], _check_aabb(run.model.aabb),
-                        cfg.res, depth_max=float(run.model.far), progress=cfg.progress)
+    m = fuse_depth_maps(
+        views["depths"],
+        views["c2w"],
+        views["intrinsics"],
+        _check_aabb(run.model.aabb),
+        cfg.res,
+        depth_max=float(run.model.far),
+        progress=cfg.progress,
+    )
     if len(m.faces) == 0:
         raise UserError(f"{run.run_dir}: no surface: no training pixel reaches opacity {cfg.min_opacity}")
     return m
@@ -660,7 +690,17 @@ def eval_mesh(cfg: MeshConfig) -> Path:
 
 
 __all__ = [
-    "MeshConfig", "clean_mesh", "color_vertices", "decimate", "default_level", "density_grid",
-    "eval_mesh", "extract_mesh", "fill_interior", "marching_cubes_grid",
-    "mesh_from_run", "occupancy_mask", "target_faces",
+    "MeshConfig",
+    "clean_mesh",
+    "color_vertices",
+    "decimate",
+    "default_level",
+    "density_grid",
+    "eval_mesh",
+    "extract_mesh",
+    "fill_interior",
+    "marching_cubes_grid",
+    "mesh_from_run",
+    "occupancy_mask",
+    "target_faces",
 ]

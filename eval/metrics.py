@@ -42,9 +42,7 @@ def _check_images(pred, gt) -> tuple[np.ndarray, np.ndarray]:
             raise ValueError(f"{name} of shape {a.shape} has NaN or Inf values")
         lo, hi = float(a.min()), float(a.max())
         if lo < -_RANGE_TOL or hi > 1 + _RANGE_TOL:
-            raise ValueError(
-                f"{name} of shape {a.shape} has values in [{lo:.6g}, {hi:.6g}]; expected [0, 1]"
-            )
+            raise ValueError(f"{name} of shape {a.shape} has values in [{lo:.6g}, {hi:.6g}]; expected [0, 1]")
     return np.clip(p, 0.0, 1.0), np.clip(g, 0.0, 1.0)
 
 

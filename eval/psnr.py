@@ -28,11 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
+from eval import metrics
 from nerfkit.config import config_field
+from nerfkit.errors import UserError
 from nerfkit.image import PSNR_CAP_DB, background_rgb, composite, psnr_from_mse
 from nerfkit.meta import jsonable, versions
-from nerfkit.errors import UserError
-from eval import metrics
 
 ERROR_VMAX = 0.25
 """Per-pixel RGB error (L2 / sqrt 3) shown at the top of the error heat-map scale."""
@@ -58,8 +58,9 @@ class PsnrConfig:
     save_images: bool = config_field(True, "write a comparison PNG per view")
 
 
-def view_metrics(pred_rgb, gt_rgba, background, pred_depth=None, gt_depth=None,
-                 diagonal: float | None = None, pred_depth_median=None) -> dict:
+def view_metrics(
+    pred_rgb, gt_rgba, background, pred_depth=None, gt_depth=None, diagonal: float | None = None, pred_depth_median=None
+) -> dict:
     """Metrics of one view.
 
     Parameters
@@ -80,9 +81,7 @@ def view_metrics(pred_rgb, gt_rgba, background, pred_depth=None, gt_depth=None,
     m = metrics.mse(pred_rgb, gt_rgb)
     out = {"mse": m, "psnr": psnr_from_mse(m), "ssim": metrics.ssim(pred_rgb, gt_rgb)}
     mask = gt_rgba[..., 3] > 0.5 if gt_rgba.shape[-1] == 4 else None
-    out["psnr_masked"] = (
-        metrics.masked_psnr(pred_rgb, gt_rgb, mask) if mask is not None else float("nan")
-    )
+    out["psnr_masked"] = metrics.masked_psnr(pred_rgb, gt_rgb, mask) if mask is not None else float("nan")
     if pred_depth is not None and gt_depth is not None:
         mae = metrics.depth_mae(pred_depth, gt_depth, mask)
         out["depth_mae"] = mae
@@ -105,8 +104,9 @@ def _mean(views: list[dict]) -> dict:
     return out
 
 
-def comparison_png(path: Path, gt_rgb, pred_rgb, depth=None, opacity=None,
-                   depth_range: tuple[float, float] | None = None) -> None:
+def comparison_png(
+    path: Path, gt_rgb, pred_rgb, depth=None, opacity=None, depth_range: tuple[float, float] | None = None
+) -> None:
     """Write ``GT | render | error heat map | colorised depth`` (each (h, w, 3)) as one PNG."""
     import imageio.v3 as iio
     from matplotlib import colormaps
@@ -168,8 +168,7 @@ def compare_folders(pred_dir: Path, gt_dir: Path, background: str = "white") -> 
         p = read_image(pred[name], str(pred[name]))
         if p.shape[:2] != g.shape[:2]:
             raise UserError(
-                f"{pred[name]}: image size {p.shape[1]}x{p.shape[0]} differs from "
-                f"{gt[name]} {g.shape[1]}x{g.shape[0]}"
+                f"{pred[name]}: image size {p.shape[1]}x{p.shape[0]} differs from {gt[name]} {g.shape[1]}x{g.shape[0]}"
             )
         g_has_alpha = bool(np.any(g[..., 3] < 1))
         rows.append((name, view_metrics(composite(p, bg), g if g_has_alpha else g[..., :3], bg)))
@@ -218,14 +217,19 @@ def eval_run(cfg: PsnrConfig) -> dict:
 
     for i in tqdm(range(n), desc=f"render {cfg.split}", leave=False):
         out = render_image(
-            run.model, torch.from_numpy(np.asarray(frames.c2w[i], np.float32)),
-            frames.intrinsics(i), frames.width, frames.height, run.config, bg_t, chunk=cfg.chunk,
+            run.model,
+            torch.from_numpy(np.asarray(frames.c2w[i], np.float32)),
+            frames.intrinsics(i),
+            frames.width,
+            frames.height,
+            run.config,
+            bg_t,
+            chunk=cfg.chunk,
         )
         pred = np.clip(out["rgb"].cpu().numpy().astype(np.float64), 0, 1)
         pdepth = out["depth"].cpu().numpy()
         gdepth = frames.depth[i] if frames.depth is not None else None
-        r = view_metrics(pred, frames.images[i], bg, pdepth, gdepth, diag,
-                         out["depth_median"].cpu().numpy())
+        r = view_metrics(pred, frames.images[i], bg, pdepth, gdepth, diag, out["depth_median"].cpu().numpy())
         for k in ("depth_mae", "depth_median_mae"):
             if k in r:
                 r[k + "_source"] = r[k] * ds.scale_to_source
@@ -235,8 +239,14 @@ def eval_run(cfg: PsnrConfig) -> dict:
         if cfg.save_images:
             hits = gdepth[gdepth > 0] if gdepth is not None else np.zeros(0)
             rng = (float(hits.min()), float(hits.max())) if hits.size else (ds.near, ds.far)
-            comparison_png(out_dir / f"{name}.png", composite(frames.images[i], bg), pred,
-                           out["depth_median"].cpu().numpy(), out["opacity"].cpu().numpy(), rng)
+            comparison_png(
+                out_dir / f"{name}.png",
+                composite(frames.images[i], bg),
+                pred,
+                out["depth_median"].cpu().numpy(),
+                out["opacity"].cpu().numpy(),
+                rng,
+            )
     mean = _mean([r for _, r in rows])
     result = {
         "mean": mean,
@@ -268,9 +278,15 @@ def eval_psnr(cfg: PsnrConfig) -> dict:
             raise UserError("folder mode needs both --pred DIR and --gt DIR")
         rows = compare_folders(Path(cfg.pred), Path(cfg.gt), cfg.background or "white")
         mean = _mean([r for _, r in rows])
-        result = {"mean": mean, "views": [dict(r, name=n) for n, r in rows],
-                  "pred": cfg.pred, "gt": cfg.gt, "background": cfg.background or "white",
-                  "psnr_cap_db": PSNR_CAP_DB, "versions": versions("torch", "numpy", "scikit-image", "nerfkit")}
+        result = {
+            "mean": mean,
+            "views": [dict(r, name=n) for n, r in rows],
+            "pred": cfg.pred,
+            "gt": cfg.gt,
+            "background": cfg.background or "white",
+            "psnr_cap_db": PSNR_CAP_DB,
+            "versions": versions("torch", "numpy", "scikit-image", "nerfkit"),
+        }
         _print_table(rows, mean)
         if cfg.out:
             Path(cfg.out).mkdir(parents=True, exist_ok=True)

@@ -41,8 +41,8 @@ import numpy as np
 
 from nerfkit.atomic import write_text_atomic
 from nerfkit.config import config_field
-from nerfkit.meta import versions
 from nerfkit.errors import UserError
+from nerfkit.meta import versions
 
 ASSETS = Path(__file__).resolve().parent / "assets"
 THREE_VERSION = "0.170.0"
@@ -67,7 +67,7 @@ def _read_json(path: Path):
     try:
         return json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise UserError(f"{path}: not valid JSON ({e})")
+        raise UserError(f"{path}: not valid JSON ({e})") from None
 
 
 def check_run_dir(run_dir: str | Path) -> tuple[Path, dict]:
@@ -103,7 +103,7 @@ def read_metrics_jsonl(path: Path) -> list[dict]:
         except json.JSONDecodeError as e:
             if i == len(lines) - 1:
                 break
-            raise UserError(f"{path}: line {i + 1}: not valid JSON ({e})")
+            raise UserError(f"{path}: line {i + 1}: not valid JSON ({e})") from None
         if not isinstance(r, dict):
             raise UserError(f"{path}: line {i + 1}: expected a JSON object")
         rows.append(r)
@@ -127,8 +127,9 @@ def numeric_keys(rows: list[dict]) -> list[str]:
 # ----------------------------------------------------------------------------- mesh and cameras
 
 
-def decimate_vertex_clustering(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None,
-                               max_faces: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+def decimate_vertex_clustering(
+    vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None, max_faces: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Cap a mesh at ``max_faces`` faces by vertex clustering on a regular grid.
 
     Vertices in one cell of a cubic grid become their mean (position and colour); faces whose
@@ -195,8 +196,7 @@ def decimate_vertex_clustering(vertices: np.ndarray, faces: np.ndarray, colors: 
     return pos[used].astype(np.float32), remap[ff], (col[used] if col is not None else None)
 
 
-def frustum_segments(c2w: np.ndarray, fx, fy, cx, cy, width: int, height: int,
-                     depth: float) -> np.ndarray:
+def frustum_segments(c2w: np.ndarray, fx, fy, cx, cy, width: int, height: int, depth: float) -> np.ndarray:
     """Line segments of camera frustums (apex to the four image corners, and the image rectangle).
 
     Parameters
@@ -248,13 +248,18 @@ def scene_payload(mesh_path: Path | None, cams: dict | None, max_faces: int) -> 
             "faces": _b64(f.astype("<u2" if len(v) < 2**16 else "<u4")),
             "index_bits": 16 if len(v) < 2**16 else 32,
             "colors": _b64(c) if c is not None else None,
-            "n_vertices": len(v), "n_faces": len(f), "n_faces_file": len(m.faces),
+            "n_vertices": len(v),
+            "n_faces": len(f),
+            "n_faces_file": len(m.faces),
         }
         pts.append(v)
     if cams is not None:
         seg = cams["segments"]
-        out["cameras"] = {"segments": _b64(seg.reshape(-1, 3).astype("<f4")), "n": int(seg.shape[0]),
-                          "n_total": cams["n_total"]}
+        out["cameras"] = {
+            "segments": _b64(seg.reshape(-1, 3).astype("<f4")),
+            "n": int(seg.shape[0]),
+            "n_total": cams["n_total"],
+        }
         pts.append(seg.reshape(-1, 3))
         out["up"] = cams["up"].tolist()
     if pts:
@@ -279,8 +284,7 @@ def training_cameras(data_dir: Path, max_cameras: int) -> dict:
     c2w = fr.c2w[idx].astype(np.float64)
     centre = np.asarray(ds.aabb, np.float64).mean(0)
     dist = float(np.median(np.linalg.norm(c2w[:, :3, 3] - centre, axis=1)))
-    seg = frustum_segments(c2w, fr.fx[idx], fr.fy[idx], fr.cx[idx], fr.cy[idx], fr.width, fr.height,
-                           depth=0.12 * dist)
+    seg = frustum_segments(c2w, fr.fx[idx], fr.fy[idx], fr.cx[idx], fr.cy[idx], fr.width, fr.height, depth=0.12 * dist)
     up = fr.c2w[:, :3, 1].mean(0).astype(np.float64)
     up = up / np.linalg.norm(up) if np.linalg.norm(up) > 1e-3 else np.array([0.0, 0.0, 1.0])
     return {"segments": seg, "n_total": fr.n, "up": up}
@@ -317,15 +321,13 @@ def curves_png(rows: list[dict]) -> bytes | None:
     import matplotlib.pyplot as plt
 
     def series(key, x):
-        pts = [(r[x], r[key]) for r in rows if _is_num(r.get(x)) and _is_num(r.get(key))
-               and math.isfinite(r[key])]
+        pts = [(r[x], r[key]) for r in rows if _is_num(r.get(x)) and _is_num(r.get(key)) and math.isfinite(r[key])]
         return (np.array([p[0] for p in pts]), np.array([p[1] for p in pts])) if pts else None
 
     if not any(series(k, "step") for k in ("loss", "psnr", "val_psnr")):
         return None
     xs = [x for x in ("step", "time") if any(_is_num(r.get(x)) for r in rows)]
-    fig, axs = plt.subplots(2, len(xs), figsize=(6.2 * len(xs), 6.4), squeeze=False,
-                            constrained_layout=True)
+    fig, axs = plt.subplots(2, len(xs), figsize=(6.2 * len(xs), 6.4), squeeze=False, constrained_layout=True)
     labels = {"step": "step", "time": "training time (s)"}
     for j, x in enumerate(xs):
         loss = series("loss", x)
@@ -338,9 +340,10 @@ def curves_png(rows: list[dict]) -> bytes | None:
         ax.set_xlabel(labels[x])
         ax.grid(alpha=0.3)
         ax = axs[1, j]
-        for key, style in (("psnr", {"color": "tab:blue", "lw": 1.2, "label": "train PSNR"}),
-                           ("val_psnr", {"color": "tab:green", "marker": "o", "ms": 4, "lw": 1,
-                                         "label": "validation PSNR"})):
+        for key, style in (
+            ("psnr", {"color": "tab:blue", "lw": 1.2, "label": "train PSNR"}),
+            ("val_psnr", {"color": "tab:green", "marker": "o", "ms": 4, "lw": 1, "label": "validation PSNR"}),
+        ):
             s = series(key, x)
             if s is not None:
                 ax.plot(*s, **style)
@@ -382,8 +385,10 @@ def _kv_table(d: dict, cls: str = "kv") -> str:
 
 
 def _missing(what: str, cmd: str) -> str:
-    return (f'<div class="missing" data-missing="{E(what)}"><b>missing:</b> {E(what)}. '
-            f"Make it with <code>{E(cmd)}</code></div>")
+    return (
+        f'<div class="missing" data-missing="{E(what)}"><b>missing:</b> {E(what)}. '
+        f"Make it with <code>{E(cmd)}</code></div>"
+    )
 
 
 def _cmd(*parts) -> str:
@@ -403,12 +408,18 @@ def _section_config(run: Path, cfg: dict, scene_versions: dict | None, eval_vers
         ck = list_checkpoints(run)
     except ImportError:
         ck = []
-    info = {"run": str(run.resolve()), "newest checkpoint": ck[0].name if ck else None,
-            "report written": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
+    info = {
+        "run": str(run.resolve()),
+        "newest checkpoint": ck[0].name if ck else None,
+        "report written": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+    }
     parts.append(_kv_table(info))
     if not ck:
-        parts.append(_missing("checkpoint", _cmd("python", "-m", "nerf", "train", "--data",
-                                                 cfg.get("data", "DATA"), "--out", run)))
+        parts.append(
+            _missing(
+                "checkpoint", _cmd("python", "-m", "nerf", "train", "--data", cfg.get("data", "DATA"), "--out", run)
+            )
+        )
     parts.append("<div class='cols'><div><h3>config.json</h3>" + _kv_table(cfg) + "</div><div>")
     parts.append("<h3>versions (report)</h3>" + _kv_table(_versions_now()))
     for where, vers in eval_versions.items():
@@ -425,9 +436,12 @@ def _section_training(run: Path, cfg: dict) -> str:
     rows = read_metrics_jsonl(path) if path.is_file() else []
     png = curves_png(rows) if rows else None
     if png is None:
-        parts.append(_missing("training metrics (metrics.jsonl)",
-                              _cmd("python", "-m", "nerf", "train", "--data", cfg.get("data", "DATA"),
-                                   "--out", run, "--resume")))
+        parts.append(
+            _missing(
+                "training metrics (metrics.jsonl)",
+                _cmd("python", "-m", "nerf", "train", "--data", cfg.get("data", "DATA"), "--out", run, "--resume"),
+            )
+        )
     else:
         last = {k: v for k, v in rows[-1].items()}
         vals = [r for r in rows if _is_num(r.get("val_psnr"))]
@@ -442,21 +456,29 @@ def _section_training(run: Path, cfg: dict) -> str:
         for p in pngs:
             groups.setdefault(re.sub(r"_view\d+$", "", p.stem), []).append(p)
         newest = max(groups)
-        imgs = "".join(f'<figure><img src="{_image_uri(p)}" alt="{E(p.name)}"><figcaption>{E(p.name)}'
-                       "</figcaption></figure>" for p in groups[newest][:8])
-        parts.append(f"<h3>newest validation renders ({E(newest)}; ground truth | render)</h3>"
-                     f"<div class='gallery'>{imgs}</div>")
+        imgs = "".join(
+            f'<figure><img src="{_image_uri(p)}" alt="{E(p.name)}"><figcaption>{E(p.name)}</figcaption></figure>'
+            for p in groups[newest][:8]
+        )
+        parts.append(
+            f"<h3>newest validation renders ({E(newest)}; ground truth | render)</h3><div class='gallery'>{imgs}</div>"
+        )
     return "".join(parts)
 
 
 def _section_views(run: Path) -> tuple[str, dict]:
     parts = ["<h2 id='views'>Views</h2>"]
     versions = {}
-    dirs = sorted((d for d in run.glob("eval_*") if (d / "metrics.json").is_file()),
-                  key=lambda d: (d.name != "eval_test", d.name))
+    dirs = sorted(
+        (d for d in run.glob("eval_*") if (d / "metrics.json").is_file()), key=lambda d: (d.name != "eval_test", d.name)
+    )
     if not any(d.name == "eval_test" for d in dirs):
-        parts.append(_missing("evaluation of the test views (eval_test/metrics.json)",
-                              _cmd("python", "-m", "eval", "psnr", "--run", run, "--split", "test")))
+        parts.append(
+            _missing(
+                "evaluation of the test views (eval_test/metrics.json)",
+                _cmd("python", "-m", "eval", "psnr", "--run", run, "--split", "test"),
+            )
+        )
     for d in dirs:
         mpath = d / "metrics.json"
         m = _read_json(mpath)
@@ -465,11 +487,13 @@ def _section_views(run: Path) -> tuple[str, dict]:
             raise UserError(f"{mpath}: views: expected a list of objects")
         if isinstance(m.get("versions"), dict):
             versions[f"{d.name}/metrics.json"] = m["versions"]
-        split = m.get("split", d.name[len("eval_"):])
+        split = m.get("split", d.name[len("eval_") :])
         keys = numeric_keys(views)
         sort_key = "psnr" if "psnr" in keys else (keys[0] if keys else "")
-        parts.append(f"<h3>{E(str(split))} split: {len(views)} views "
-                     f"(<code>{E(d.name)}/</code>, step {_fmt(m.get('step'))})</h3>")
+        parts.append(
+            f"<h3>{E(str(split))} split: {len(views)} views "
+            f"(<code>{E(d.name)}/</code>, step {_fmt(m.get('step'))})</h3>"
+        )
         if isinstance(m.get("mean"), dict):
             mean = {k: v for k, v in m["mean"].items() if _is_num(v) or v is None}
             parts.append("<p>mean over views:</p>" + _kv_table(mean, "kv wide"))
@@ -478,18 +502,23 @@ def _section_views(run: Path) -> tuple[str, dict]:
         for v in views:
             name = str(v.get("name", ""))
             img = d / f"{Path(name).name}.png"
-            pic = (f'<img class="view" loading="eager" alt="{E(name)}" src="{_image_uri(img)}">'
-                   if img.is_file() else '<span class="missing-img">no picture</span>')
+            pic = (
+                f'<img class="view" loading="eager" alt="{E(name)}" src="{_image_uri(img)}">'
+                if img.is_file()
+                else '<span class="missing-img">no picture</span>'
+            )
             cells = "".join(
-                f'<td data-value="{v[k] if _is_num(v.get(k)) and math.isfinite(v[k]) else ""}">'
-                f"{_fmt(v.get(k))}</td>" for k in keys)
+                f'<td data-value="{v[k] if _is_num(v.get(k)) and math.isfinite(v[k]) else ""}">{_fmt(v.get(k))}</td>'
+                for k in keys
+            )
             body.append(f"<tr><td class='name'>{E(name)}<br>{pic}</td>{cells}</tr>")
         parts.append(
             f'<p class="hint">Pictures: ground truth | render | error | depth. Click a column to sort '
             f"(sorted by {E(sort_key)}, worst first).</p>"
             f'<table class="views sortable-table" data-sort="{keys.index(sort_key) + 1 if keys else 0}">'
-            f'<thead><tr><th>view (GT | render | error | depth)</th>{head}</tr></thead>'
-            f"<tbody>{''.join(body)}</tbody></table>")
+            f"<thead><tr><th>view (GT | render | error | depth)</th>{head}</tr></thead>"
+            f"<tbody>{''.join(body)}</tbody></table>"
+        )
     return "".join(parts), versions
 
 
@@ -508,11 +537,17 @@ def _section_spiral(run: Path, spiral: str) -> str:
     parts = ["<h2 id='spiral'>Spiral render</h2>"]
     gif = _find_spiral(run, spiral)
     if gif is None:
-        parts.append(_missing("spiral render (video.gif)", _cmd(
-            "python", "-m", "nerf", "render", "--run", run, "--path", "spiral", "--out", run / "spiral")))
+        parts.append(
+            _missing(
+                "spiral render (video.gif)",
+                _cmd("python", "-m", "nerf", "render", "--run", run, "--path", "spiral", "--out", run / "spiral"),
+            )
+        )
     else:
-        parts.append(f"<p><code>{E(str(gif))}</code> (colour | depth)</p>"
-                     f'<img class="spiral" alt="spiral render" src="{_image_uri(gif)}">')
+        parts.append(
+            f"<p><code>{E(str(gif))}</code> (colour | depth)</p>"
+            f'<img class="spiral" alt="spiral render" src="{_image_uri(gif)}">'
+        )
     return "".join(parts)
 
 
@@ -520,8 +555,11 @@ def _section_geometry(run: Path) -> str:
     parts = ["<h2 id='geometry'>Geometry</h2>"]
     gj = run / "geometry.json"
     if not gj.is_file():
-        parts.append(_missing("geometry metrics (geometry.json, geometry.png)",
-                              _cmd("python", "-m", "eval", "geometry", "--run", run)))
+        parts.append(
+            _missing(
+                "geometry metrics (geometry.json, geometry.png)", _cmd("python", "-m", "eval", "geometry", "--run", run)
+            )
+        )
         return "".join(parts)
     g = _read_json(gj)
     if not isinstance(g, dict):
@@ -533,8 +571,9 @@ def _section_geometry(run: Path) -> str:
             cols = list(dict.fromkeys(c for r in v for c in r))
             head = "".join(f"<th>{E(c)}</th>" for c in cols)
             body = "".join("<tr>" + "".join(f"<td>{_fmt(r.get(c))}</td>" for c in cols) + "</tr>" for r in v)
-            parts.append(f"<h3>{E(k)}</h3><table class='grid'><thead><tr>{head}</tr></thead>"
-                         f"<tbody>{body}</tbody></table>")
+            parts.append(
+                f"<h3>{E(k)}</h3><table class='grid'><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+            )
     png = run / "geometry.png"
     if png.is_file():
         parts.append(f'<img class="plot" alt="geometry.png" src="{_image_uri(png, 200_000)}">')
@@ -545,8 +584,11 @@ def _section_3d(run: Path, cfg: dict, rcfg: ReportConfig) -> str:
     parts = ["<h2 id='view3d'>3D view</h2>"]
     mesh_path = run / "mesh.ply"
     if not mesh_path.is_file():
-        parts.append(_missing("extracted mesh (mesh.ply)",
-                              _cmd("python", "-m", "eval", "mesh", "--run", run, "--out", mesh_path)))
+        parts.append(
+            _missing(
+                "extracted mesh (mesh.ply)", _cmd("python", "-m", "eval", "mesh", "--run", run, "--out", mesh_path)
+            )
+        )
         mesh_path = None
     cams, note = None, ""
     data = cfg.get("data")
@@ -583,7 +625,8 @@ def _section_3d(run: Path, cfg: dict, rcfg: ReportConfig) -> str:
         '<label><input type="checkbox" id="show-shading" checked> shading</label> '
         '<span id="view3d-status">loading…</span></div>'
         '<canvas id="view3d-canvas" width="960" height="540"></canvas>'
-        f'<script type="application/json" id="scene-data">{js}</script>')
+        f'<script type="application/json" id="scene-data">{js}</script>'
+    )
     return "".join(parts)
 
 
@@ -750,13 +793,23 @@ def build_html(run: Path, cfg: dict, rcfg: ReportConfig) -> str:
     has3d = 'id="scene-data"' in out["3d"]
     scripts = ""
     if has3d:
-        scripts = (f'<script type="text/plain" id="three-js">{_asset("three.module.min.js")}</script>'
-                   f'<script type="text/plain" id="orbit-js">{_asset("OrbitControls.js")}</script>'
-                   f"<script>{_VIEW_JS}</script>")
+        scripts = (
+            f'<script type="text/plain" id="three-js">{_asset("three.module.min.js")}</script>'
+            f'<script type="text/plain" id="orbit-js">{_asset("OrbitControls.js")}</script>'
+            f"<script>{_VIEW_JS}</script>"
+        )
     title = f"nerfkit report: {run.resolve().name}"
-    nav = " ".join(f'<a href="#{a}">{t}</a>' for a, t in (
-        ("training", "training"), ("views", "views"), ("spiral", "spiral"), ("geometry", "geometry"),
-        ("view3d", "3D view"), ("config", "config")))
+    nav = " ".join(
+        f'<a href="#{a}">{t}</a>'
+        for a, t in (
+            ("training", "training"),
+            ("views", "views"),
+            ("spiral", "spiral"),
+            ("geometry", "geometry"),
+            ("view3d", "3D view"),
+            ("config", "config"),
+        )
+    )
     return (
         "<!doctype html><html lang='en'><head><meta charset='utf-8'>"
         "<meta name='viewport' content='width=device-width, initial-scale=1'>"

@@ -69,12 +69,19 @@ def fuse_depth_maps(
     if not (length > 0 and int(res) >= 2):
         raise ValueError(f"need a non-empty aabb and res >= 2, got {aabb.tolist()} and {res}")
     voxel = length / int(res)
-    color_type = (o3d.pipelines.integration.TSDFVolumeColorType.RGB8 if colors is not None
-                  else o3d.pipelines.integration.TSDFVolumeColorType.NoColor)
+    color_type = (
+        o3d.pipelines.integration.TSDFVolumeColorType.RGB8
+        if colors is not None
+        else o3d.pipelines.integration.TSDFVolumeColorType.NoColor
+    )
     # (ScalableTSDFVolume of open3d 0.20 extracts nothing from the same input; the uniform one works)
     vol = o3d.pipelines.integration.UniformTSDFVolume(
-        length=length, resolution=int(res), sdf_trunc=float(trunc_voxels) * voxel,
-        color_type=color_type, origin=aabb[0].reshape(3, 1))
+        length=length,
+        resolution=int(res),
+        sdf_trunc=float(trunc_voxels) * voxel,
+        color_type=color_type,
+        origin=aabb[0].reshape(3, 1),
+    )
     dmax = float(depths.max()) * 1.01 + 1.0 if depth_max is None else float(depth_max)
     for i in tqdm(range(n), desc="tsdf fusion", unit="view", disable=not progress, leave=False):
         fx, fy, cx, cy = (float(x) for x in intrinsics[i])
@@ -85,8 +92,12 @@ def fuse_depth_maps(
         else:
             col = np.zeros((h, w, 3), np.uint8)
         rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
-            o3d.geometry.Image(col), o3d.geometry.Image(np.ascontiguousarray(depths[i])),
-            depth_scale=1.0, depth_trunc=dmax, convert_rgb_to_intensity=False)
+            o3d.geometry.Image(col),
+            o3d.geometry.Image(np.ascontiguousarray(depths[i])),
+            depth_scale=1.0,
+            depth_trunc=dmax,
+            convert_rgb_to_intensity=False,
+        )
         vol.integrate(rgbd, cam, extrinsic)
     om = vol.extract_triangle_mesh()
     v = np.asarray(om.vertices)
@@ -95,12 +106,12 @@ def fuse_depth_maps(
     if colors is not None and om.has_vertex_colors() and len(v):
         c = np.asarray(om.vertex_colors)
         mesh.visual.vertex_colors = np.concatenate(
-            [np.round(np.clip(c, 0, 1) * 255), np.full((len(c), 1), 255)], 1).astype(np.uint8)
+            [np.round(np.clip(c, 0, 1) * 255), np.full((len(c), 1), 255)], 1
+        ).astype(np.uint8)
     return mesh
 
 
-def render_training_depths(run, frames, min_opacity: float = 0.5, stride: int = 1,
-                           progress: bool = True) -> dict:
+def render_training_depths(run, frames, min_opacity: float = 0.5, stride: int = 1, progress: bool = True) -> dict:
     """Render the run at the training cameras: colour, median depth masked by opacity.
 
     Parameters
@@ -126,12 +137,20 @@ def render_training_depths(run, frames, min_opacity: float = 0.5, stride: int = 
     idx = list(range(0, frames.n, max(1, int(stride))))
     depths, colors = [], []
     for i in tqdm(idx, desc="render depth", unit="view", disable=not progress, leave=False):
-        out = render_image(run.model, torch.from_numpy(np.asarray(frames.c2w[i], np.float32)),
-                           frames.intrinsics(i), frames.width, frames.height, run.config, bg)
+        out = render_image(
+            run.model,
+            torch.from_numpy(np.asarray(frames.c2w[i], np.float32)),
+            frames.intrinsics(i),
+            frames.width,
+            frames.height,
+            run.config,
+            bg,
+        )
         d = out["depth_median"].cpu().numpy()
         keep = (out["opacity"].cpu().numpy() >= min_opacity) & (d > 0)
         depths.append(np.where(keep, d, 0.0).astype(np.float32))
         colors.append(out["rgb"].clamp(0, 1).cpu().numpy().astype(np.float32))
     K = np.stack([frames.fx, frames.fy, frames.cx, frames.cy], -1)[idx].astype(np.float32)
-    return dict(depths=np.stack(depths), colors=np.stack(colors),
-                c2w=np.asarray(frames.c2w, np.float32)[idx], intrinsics=K)
+    return dict(
+        depths=np.stack(depths), colors=np.stack(colors), c2w=np.asarray(frames.c2w, np.float32)[idx], intrinsics=K
+    )

@@ -21,10 +21,10 @@ from pathlib import Path
 
 import torch
 
+from nerf.config import TrainConfig
 from nerfkit.atomic import fsync_dir, remove_orphans
 from nerfkit.errors import UserError
 from nerfkit.image import background_rgb
-from nerf.config import TrainConfig
 
 FORMAT = "nerfkit-checkpoint-1"
 _NAME = re.compile(r"^ckpt_(\d{7,})\.pt$")
@@ -65,7 +65,7 @@ def save_checkpoint(run: Path, step: int, state: dict, keep: int = 3) -> Path:
     names = list_checkpoints(run)
     newer = [q for q in names if int(_NAME.match(q.name).group(1)) > step]
     older = [q for q in names if q not in newer]
-    for old in newer + older[max(1, keep):]:
+    for old in newer + older[max(1, keep) :]:
         old.unlink(missing_ok=True)
     remove_orphans(d, ".ckpt_*.pt.tmp*", sep=".tmp")  # of writers killed mid-save
     return final
@@ -110,9 +110,23 @@ def config_from_dict(d: dict, source: str) -> TrainConfig:
 
 # fields whose change makes a checkpoint unusable (the architecture and the scene)
 ARCH_FIELDS = (
-    "field", "n_layers", "hidden", "hidden_dir", "skips", "n_harmonic_xyz", "n_harmonic_dir",
-    "res_density", "res_color", "coarse_res_density", "coarse_res_color", "color_channels",
-    "grid_hidden", "density_act", "view_dependent", "occupancy", "occ_res",
+    "field",
+    "n_layers",
+    "hidden",
+    "hidden_dir",
+    "skips",
+    "n_harmonic_xyz",
+    "n_harmonic_dir",
+    "res_density",
+    "res_color",
+    "coarse_res_density",
+    "coarse_res_color",
+    "color_channels",
+    "grid_hidden",
+    "density_act",
+    "view_dependent",
+    "occupancy",
+    "occ_res",
 )
 
 
@@ -120,7 +134,9 @@ def check_compatible(saved: dict, cfg: TrainConfig, where: str) -> None:
     now = config_to_dict(cfg)
     for k in ARCH_FIELDS:
         if k in saved and saved[k] != now[k]:
-            raise UserError(f"{where}: config.{k} is {saved[k]!r} in the checkpoint but {now[k]!r} now; incompatible checkpoint")
+            raise UserError(
+                f"{where}: config.{k} is {saved[k]!r} in the checkpoint but {now[k]!r} now; incompatible checkpoint"
+            )
 
 
 @dataclass

@@ -11,23 +11,27 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from nerf.config import TrainConfig, preset_config
 from nerfkit.cli import OneLineParser, run_main
 from nerfkit.config import add_config_args, config_from_args
 from nerfkit.errors import UserError
-from nerf.config import TrainConfig, preset_config
-
 
 
 def _train(argv: list[str]) -> int:
     p = OneLineParser(
         prog="nerf train",
-        description="Train a coarse/fine NeRF on a posed dataset. Precedence: defaults <- --preset <- --config <- flags. "
+        description="Train a coarse/fine NeRF on a posed dataset. "
+        "Precedence: defaults <- --preset <- --config <- flags. "
         "Data-parallel on several processes or machines: torchrun --nproc_per_node N -m nerf train ... "
         "(gloo on CPU, nccl on CUDA; --rays is the global batch; rank 0 writes the run).",
     )
     p.add_argument("--config", type=Path, default=None, help="JSON file of config fields")
     p.add_argument("--resume", action="store_true", help="continue from the newest good checkpoint in --out")
-    p.add_argument("--overwrite", action="store_true", help="delete an existing run directory (one with a config.json) and start afresh")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="delete an existing run directory (one with a config.json) and start afresh",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_config_args(p, TrainConfig)
     args = p.parse_args(argv)
@@ -44,10 +48,13 @@ def _train(argv: list[str]) -> int:
     cfg = config_from_args(TrainConfig, args, base=base, config_file=args.config)
     if args.resume and Path(cfg.out, "config.json").is_file() and args.preset is None and args.config is None:
         # resume with the run's own config unless told otherwise; flags still override
-        from nerf.checkpoint import config_from_dict
         import json
 
-        saved = config_from_dict(json.loads(Path(cfg.out, "config.json").read_text()), str(Path(cfg.out, "config.json")))
+        from nerf.checkpoint import config_from_dict
+
+        saved = config_from_dict(
+            json.loads(Path(cfg.out, "config.json").read_text()), str(Path(cfg.out, "config.json"))
+        )
         cfg = config_from_args(TrainConfig, args, base=saved)
     from nerf import distributed
     from nerf.train import train
@@ -58,12 +65,15 @@ def _train(argv: list[str]) -> int:
     distributed.cleanup()
     if main:
         val = f", val PSNR {res.val_psnr:.2f} dB" if res.val_psnr is not None else ""
-        print(f"trained {res.step} steps in {res.wall_time:.1f} s (train PSNR {res.last_psnr:.2f} dB{val}) -> {res.run_dir}")
+        psnr = f"train PSNR {res.last_psnr:.2f} dB{val}"
+        print(f"trained {res.step} steps in {res.wall_time:.1f} s ({psnr}) -> {res.run_dir}")
     return 0
 
 
 def _render(argv: list[str]) -> int:
-    p = OneLineParser(prog="nerf render", description="Render a trained run's views (PNG colour and depth) and a video.")
+    p = OneLineParser(
+        prog="nerf render", description="Render a trained run's views (PNG colour and depth) and a video."
+    )
     p.add_argument("--run", type=Path, required=True, help="run directory")
     p.add_argument("--path", default="test", help="test, val, train, or spiral (a smooth orbit around the scene)")
     p.add_argument("--out", type=Path, required=True, help="output directory")
@@ -104,11 +114,13 @@ def _view(argv: list[str]) -> int:
 
 def _main(argv: list[str]) -> int:
     if not argv or argv[0] in ("-h", "--help"):
-        print("usage: nerf {train,render,view,eval} ...\n\n"
-              "  train   train a coarse/fine NeRF on a dataset (nerf train --help)\n"
-              "  render  render a trained run's views and a video (nerf render --help)\n"
-              "  view    a live browser viewer of a run or a dataset (nerf view --help)\n"
-              "  eval    the eval commands: psnr, mesh, geometry (same as python -m eval)")
+        print(
+            "usage: nerf {train,render,view,eval} ...\n\n"
+            "  train   train a coarse/fine NeRF on a dataset (nerf train --help)\n"
+            "  render  render a trained run's views and a video (nerf render --help)\n"
+            "  view    a live browser viewer of a run or a dataset (nerf view --help)\n"
+            "  eval    the eval commands: psnr, mesh, geometry (same as python -m eval)"
+        )
         return 0 if argv else 2
     cmd, rest = argv[0], argv[1:]
     if cmd == "train":

@@ -56,7 +56,7 @@ def setup(device: torch.device) -> torch.device:
     try:
         dist.init_process_group(backend=backend_for(device))
     except (RuntimeError, ValueError) as e:
-        raise UserError(f"torchrun: cannot join the process group ({' '.join(str(e).split())[:200]})")
+        raise UserError(f"torchrun: cannot join the process group ({' '.join(str(e).split())[:200]})") from None
     return device
 
 
@@ -168,11 +168,12 @@ def average_gradients(params) -> None:
     if not params:
         return
     dev = params[0].device
-    flat = torch.cat([
-        (p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1).float() for p in params
-    ] + [torch.tensor([float(p.grad is not None) for p in params], device=dev)])
+    flat = torch.cat(
+        [(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1).float() for p in params]
+        + [torch.tensor([float(p.grad is not None) for p in params], device=dev)]
+    )
     dist.all_reduce(flat, op=dist.ReduceOp.SUM)
-    has = flat[-len(params):] > 0
+    has = flat[-len(params) :] > 0
     has_list = has.tolist()
     flat = flat[: -len(params)] / n
     i = 0

@@ -27,7 +27,9 @@ def colorize_depth(depth: np.ndarray, opacity: np.ndarray | None = None, lo=None
     return rgb
 
 
-def orbit_c2w(n: int, radius: float, elevation_deg: float = 25.0, centre=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)) -> np.ndarray:
+def orbit_c2w(
+    n: int, radius: float, elevation_deg: float = 25.0, centre=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)
+) -> np.ndarray:
     """``n`` OpenGL cameras on a circle around ``centre`` at ``elevation_deg`` above the plane
     orthogonal to ``up``, each looking at ``centre``: (n, 4, 4) camera-to-world."""
     c = np.asarray(centre, float)
@@ -44,7 +46,9 @@ def orbit_c2w(n: int, radius: float, elevation_deg: float = 25.0, centre=(0.0, 0
     return look_at_c2w(eyes, c, up).astype(np.float32)
 
 
-def render_run(run_dir: Path, path: str, out: Path, n_frames: int = 40, size: int = 0, fps: int = 15, device: str = "auto"):
+def render_run(
+    run_dir: Path, path: str, out: Path, n_frames: int = 40, size: int = 0, fps: int = 15, device: str = "auto"
+):
     import imageio.v3 as iio
 
     from nerf.checkpoint import load_run_checked
@@ -82,8 +86,9 @@ def render_run(run_dir: Path, path: str, out: Path, n_frames: int = 40, size: in
     for i, (c2w, K, w, h) in enumerate(tqdm(cams, desc="render", unit="view")):
         r = render_image(run.model, torch.as_tensor(c2w, device=dev), K, w, h, run.config, bg)
         rgb = (r["rgb"].clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
-        dep = colorize_depth(r["depth"].cpu().numpy(), r["opacity"].cpu().numpy(),
-                             float(run.model.near), float(run.model.far))
+        dep = colorize_depth(
+            r["depth"].cpu().numpy(), r["opacity"].cpu().numpy(), float(run.model.near), float(run.model.far)
+        )
         iio.imwrite(out / f"{i:03d}.png", rgb)
         iio.imwrite(out / f"{i:03d}_depth.png", dep)
         frames.append(np.concatenate([rgb, dep], axis=1))

@@ -31,8 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from nerfkit.config import config_field
-from nerfkit.mesh import load_mesh
 from nerfkit.errors import UserError
+from nerfkit.mesh import load_mesh
 
 log = logging.getLogger("nerf.view")
 
@@ -110,8 +110,7 @@ class _Renderer:
 
     def _pose(self, client):
         cam = client.camera
-        return (tuple(np.round(cam.wxyz, 6)), tuple(np.round(cam.position, 6)), round(cam.fov, 6),
-                round(cam.aspect, 4))
+        return (tuple(np.round(cam.wxyz, 6)), tuple(np.round(cam.position, 6)), round(cam.fov, 6), round(cam.aspect, 4))
 
     def _render(self, client, res: int) -> None:
         import torch
@@ -159,11 +158,7 @@ class _Renderer:
                 self.stop.wait(0.03)
 
 
-def view(cfg: ViewConfig, stop: threading.Event | None = None, ready=None) -> int:
-    """Serve the viewer until Ctrl-C or ``stop`` is set; returns the number of renders made.
-
-    ``ready(url)`` is called once the server listens (the CLI prints the URL there).
-    """
+def _check(cfg: ViewConfig) -> None:
     if not cfg.run and not cfg.data:
         raise UserError("give --run RUN or --data DIR")
     for name in ("render_res", "preview_res", "thumb"):
@@ -171,10 +166,10 @@ def view(cfg: ViewConfig, stop: threading.Event | None = None, ready=None) -> in
             raise UserError(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(cfg, name)}")
     if not 0 <= cfg.port <= 65535:
         raise UserError(f"--port: must be in 0..65535, got {cfg.port}")
-    try:
-        import viser
-    except ImportError:
-        raise UserError('nerf view needs viser: pip install -e ".[viewer]" (or: pip install viser)') from None
+
+
+def _load(cfg: ViewConfig):
+    """The run (or None), its (or --data's) training frames, the dataset, the two meshes."""
     from datagen.dataset import load_dataset
 
     run = None
@@ -185,64 +180,113 @@ def view(cfg: ViewConfig, stop: threading.Event | None = None, ready=None) -> in
         run = load_run_checked(cfg.run, "--run", resolve_device(cfg.device))
     data_dir = Path(cfg.data) if cfg.data else Path(run.data_dir)
     ds = run.dataset(data_dir=data_dir) if run else load_dataset(data_dir, ("train",), False)
-    fr = ds.splits["train"]
     mesh_path = Path(cfg.run) / "mesh.ply" if cfg.run else None
     pred_mesh = load_mesh(mesh_path) if mesh_path is not None and mesh_path.is_file() else None
     gt_mesh = load_mesh(ds.mesh_path) if ds.mesh_path is not None else None
+    return run, ds, pred_mesh, gt_mesh
 
+
+def _place_initial_camera(server, fr, aabb) -> float:
+    """Look at the scene from behind the first training camera; returns the median camera
+    distance to the scene centre (the scale of the frustums)."""
+    up = fr.c2w[:, :3, 1].mean(0).astype(np.float64)
+    up = up / np.linalg.norm(up) if np.linalg.norm(up) > 1e-3 else np.array([0.0, 0.0, 1.0])
+    server.scene.set_up_direction(up)
+    centre = np.asarray(aabb, np.float64).mean(0)
+    # behind the first training camera, so that its frustum does not fill the view
+    eye = centre + 1.6 * (fr.c2w[0, :3, 3].astype(np.float64) - centre)
+    server.initial_camera.position = tuple(eye)
+    server.initial_camera.look_at = tuple(centre)
+    server.initial_camera.up = tuple(up)
+    return float(np.median(np.linalg.norm(fr.c2w[:, :3, 3] - centre, axis=1)))
+
+
+def _add_cameras(server, fr, cfg: ViewConfig, dist: float) -> list:
+    """A frustum with a thumbnail per training camera (at most ``cfg.max_cameras``, spread)."""
+    idx = np.arange(fr.n)
+    if fr.n > cfg.max_cameras:
+        idx = np.unique(np.linspace(0, fr.n - 1, max(cfg.max_cameras, 1)).round().astype(int))
+    cams = []
+    for i in idx:
+        wxyz, pos = c2w_gl_to_wxyz_position(fr.c2w[i])
+        fov = 2 * math.atan(0.5 * fr.height / float(fr.fy[i]))
+        cams.append(
+            server.scene.add_camera_frustum(
+                f"/cameras/{i:04d}",
+                fov=fov,
+                aspect=fr.width / fr.height,
+                scale=0.08 * dist,
+                thickness=0.003 * dist,
+                color=(200, 40, 40),
+                image=_thumb(fr.images[i], cfg.thumb),
+                wxyz=wxyz,
+                position=pos,
+            )
+        )
+    return cams
+
+
+def _add_scene_layers(server, run, cfg: ViewConfig, gt_mesh, pred_mesh) -> dict[str, list]:
+    """The meshes and the occupancy grid, each a toggle of the "Show" panel."""
+    handles: dict[str, list] = {}
+    if gt_mesh is not None:
+        verts, faces = np.asarray(gt_mesh.vertices, np.float32), np.asarray(gt_mesh.faces, np.uint32)
+        handles["ground-truth mesh"] = [
+            server.scene.add_mesh_simple("/gt_mesh", verts, faces, color=(180, 180, 200), opacity=None, visible=False)
+        ]
+    if pred_mesh is not None:
+        # hidden at first where the NeRF render is shown behind it
+        handles["extracted mesh (mesh.ply)"] = [server.scene.add_mesh_trimesh("/mesh", pred_mesh, visible=run is None)]
+    if run is not None and getattr(run.model, "occupancy", None) is not None:
+        occ = run.model.occupancy
+        pts = occ.cell_centres()[occ.binary].cpu().numpy()
+        if len(pts) > cfg.occ_points:
+            pts = pts[np.linspace(0, len(pts) - 1, cfg.occ_points).round().astype(int)]
+        handles["occupancy grid"] = [
+            server.scene.add_point_cloud(
+                "/occupancy",
+                pts.astype(np.float32),
+                colors=(40, 120, 220),
+                point_size=float(occ.cell_size.amax()) * 0.5,
+                visible=False,
+            )
+        ]
+    return handles
+
+
+def _add_toggles(server, handles: dict[str, list], run):
+    """One checkbox per layer, and the NeRF-render checkbox (returned)."""
+    with server.gui.add_folder("Show"):
+        for label, hs in handles.items():
+            box = server.gui.add_checkbox(label, initial_value=bool(hs[0].visible))
+
+            def _toggle(event, hs=hs):
+                for h in hs:
+                    h.visible = event.target.value
+
+            box.on_update(_toggle)
+        return server.gui.add_checkbox("NeRF render", initial_value=run is not None, disabled=run is None)
+
+
+def view(cfg: ViewConfig, stop: threading.Event | None = None, ready=None) -> int:
+    """Serve the viewer until Ctrl-C or ``stop`` is set; returns the number of renders made.
+
+    ``ready(url)`` is called once the server listens (the CLI prints the URL there).
+    """
+    _check(cfg)
+    try:
+        import viser
+    except ImportError:
+        raise UserError('nerf view needs viser: pip install -e ".[viewer]" (or: pip install viser)') from None
+    run, ds, pred_mesh, gt_mesh = _load(cfg)
+    fr = ds.splits["train"]
     server = viser.ViserServer(host=cfg.host, port=cfg.port, verbose=False)
     renderer = None
     try:
-        up = fr.c2w[:, :3, 1].mean(0).astype(np.float64)
-        up = up / np.linalg.norm(up) if np.linalg.norm(up) > 1e-3 else np.array([0.0, 0.0, 1.0])
-        server.scene.set_up_direction(up)
-        centre = np.asarray(ds.aabb, np.float64).mean(0)
-        # behind the first training camera, so that its frustum does not fill the view
-        eye = centre + 1.6 * (fr.c2w[0, :3, 3].astype(np.float64) - centre)
-        server.initial_camera.position = tuple(eye)
-        server.initial_camera.look_at = tuple(centre)
-        server.initial_camera.up = tuple(up)
-        dist = float(np.median(np.linalg.norm(fr.c2w[:, :3, 3] - centre, axis=1)))
-
-        idx = np.arange(fr.n)
-        if fr.n > cfg.max_cameras:
-            idx = np.unique(np.linspace(0, fr.n - 1, max(cfg.max_cameras, 1)).round().astype(int))
-        cams = []
-        for i in idx:
-            wxyz, pos = c2w_gl_to_wxyz_position(fr.c2w[i])
-            fov = 2 * math.atan(0.5 * fr.height / float(fr.fy[i]))
-            cams.append(server.scene.add_camera_frustum(
-                f"/cameras/{i:04d}", fov=fov, aspect=fr.width / fr.height, scale=0.08 * dist,
-                thickness=0.003 * dist, color=(200, 40, 40), image=_thumb(fr.images[i], cfg.thumb),
-                wxyz=wxyz, position=pos))
-        handles: dict[str, list] = {"cameras": cams}
-        if gt_mesh is not None:
-            handles["ground-truth mesh"] = [server.scene.add_mesh_simple(
-                "/gt_mesh", np.asarray(gt_mesh.vertices, np.float32), np.asarray(gt_mesh.faces, np.uint32),
-                color=(180, 180, 200), opacity=None, visible=False)]
-        if pred_mesh is not None:
-            # hidden at first where the NeRF render is shown behind it
-            handles["extracted mesh (mesh.ply)"] = [server.scene.add_mesh_trimesh(
-                "/mesh", pred_mesh, visible=run is None)]
-        if run is not None and getattr(run.model, "occupancy", None) is not None:
-            occ = run.model.occupancy
-            pts = occ.cell_centres()[occ.binary].cpu().numpy()
-            if len(pts) > cfg.occ_points:
-                pts = pts[np.linspace(0, len(pts) - 1, cfg.occ_points).round().astype(int)]
-            handles["occupancy grid"] = [server.scene.add_point_cloud(
-                "/occupancy", pts.astype(np.float32), colors=(40, 120, 220),
-                point_size=float(occ.cell_size.amax()) * 0.5, visible=False)]
-        with server.gui.add_folder("Show"):
-            for label, hs in handles.items():
-                box = server.gui.add_checkbox(label, initial_value=bool(hs[0].visible))
-
-                def _toggle(event, hs=hs):
-                    for h in hs:
-                        h.visible = event.target.value
-
-                box.on_update(_toggle)
-            render_box = server.gui.add_checkbox("NeRF render", initial_value=run is not None,
-                                                 disabled=run is None)
+        dist = _place_initial_camera(server, fr, ds.aabb)
+        handles = {"cameras": _add_cameras(server, fr, cfg, dist)}
+        handles.update(_add_scene_layers(server, run, cfg, gt_mesh, pred_mesh))
+        render_box = _add_toggles(server, handles, run)
 
         @server.on_client_connect
         def _(client) -> None:
@@ -251,9 +295,8 @@ def view(cfg: ViewConfig, stop: threading.Event | None = None, ready=None) -> in
         if run is not None:
             renderer = _Renderer(server, run, cfg, lambda: bool(render_box.value))
             renderer.thread.start()
-        url = f"http://{cfg.host}:{server.get_port()}"
         if ready is not None:
-            ready(url)
+            ready(f"http://{cfg.host}:{server.get_port()}")
         stop = stop or threading.Event()
         try:
             while not stop.wait(0.2):

@@ -52,7 +52,7 @@ def _parse_tuple_of(elem):
         try:
             return tuple(elem(p) for p in parts)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {s!r}")
+            raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {s!r}") from None
 
     return parse
 
@@ -63,8 +63,10 @@ def add_config_args(parser: argparse.ArgumentParser, cls, skip: tuple[str, ...] 
         if f.name in skip or f.metadata.get("cli") is False:
             continue
         t = _field_type(cls, f)
-        default = f.default if f.default is not dataclasses.MISSING else (
-            f.default_factory() if f.default_factory is not dataclasses.MISSING else None
+        default = (
+            f.default
+            if f.default is not dataclasses.MISSING
+            else (f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
         )
         help_text = f.metadata.get("help", "")
         shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
@@ -117,7 +119,7 @@ def config_from_dict(cls, values: dict, source: str, base=None):
         except (TypeError, argparse.ArgumentTypeError):
             if typing.get_origin(t) is tuple:
                 name = f"a list of {typing.get_args(t)[0].__name__}"
-            raise UserError(f"{source}: {key}: expected {name}, got {val!r}")
+            raise UserError(f"{source}: {key}: expected {name}, got {val!r}") from None
         choices = names[k].metadata.get("choices")
         if choices is not None and val not in choices:
             raise UserError(f"{source}: {key}: {val!r} is not one of {', '.join(map(str, choices))}")
@@ -129,9 +131,9 @@ def load_config_file(path: Path) -> dict:
     try:
         data = json.loads(Path(path).read_text())
     except FileNotFoundError:
-        raise UserError(f"{path}: config file not found")
+        raise UserError(f"{path}: config file not found") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise UserError(f"{path}: not valid JSON ({e})")
+        raise UserError(f"{path}: not valid JSON ({e})") from None
     if not isinstance(data, dict):
         raise UserError(f"{path}: expected a JSON object of config fields")
     return data
@@ -142,9 +144,5 @@ def config_from_args(cls, args: argparse.Namespace, base=None, config_file: Path
     cfg = base if base is not None else cls()
     if config_file is not None:
         cfg = config_from_dict(cls, load_config_file(config_file), str(config_file), base=cfg)
-    given = {
-        f.name: getattr(args, f.name)
-        for f in dataclasses.fields(cls)
-        if getattr(args, f.name, None) is not None
-    }
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if getattr(args, f.name, None) is not None}
     return config_from_dict(cls, given, "command line", base=cfg)

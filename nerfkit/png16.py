@@ -18,8 +18,15 @@ class PngError(ValueError):
 
 _PNG_SIG = b"\x89PNG\r\n\x1a\n"
 _PNG16_CHANNELS = {0: 1, 2: 3, 4: 2, 6: 4}  # colour type -> samples per pixel
-_ADAM7 = ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4), (1, 0, 2, 2),
-          (0, 1, 1, 2))  # (x0, y0, dx, dy) of each interlace pass
+_ADAM7 = (
+    (0, 0, 8, 8),
+    (4, 0, 8, 8),
+    (0, 4, 4, 8),
+    (2, 0, 4, 4),
+    (0, 2, 2, 4),
+    (1, 0, 2, 2),
+    (0, 1, 1, 2),
+)  # (x0, y0, dx, dy) of each interlace pass
 
 
 def png16_colour_type(path: Path) -> int | None:
@@ -49,16 +56,16 @@ def _unfilter(rows: np.ndarray, bpp: int) -> np.ndarray:
         elif f in (3, 4):  # average, Paeth: sequential along the row
             cur = line.copy()
             for x in range(0, stride, bpp):
-                up = prev[x:x + bpp]
-                left = cur[x - bpp:x] if x else np.zeros(bpp, np.int32)
+                up = prev[x : x + bpp]
+                left = cur[x - bpp : x] if x else np.zeros(bpp, np.int32)
                 if f == 3:
                     pred = (left + up) >> 1
                 else:
-                    ul = prev[x - bpp:x] if x else np.zeros(bpp, np.int32)
+                    ul = prev[x - bpp : x] if x else np.zeros(bpp, np.int32)
                     p = left + up - ul
                     pa, pb, pc = np.abs(p - left), np.abs(p - up), np.abs(p - ul)
                     pred = np.where((pa <= pb) & (pa <= pc), left, np.where(pb <= pc, up, ul))
-                cur[x:x + bpp] = (cur[x:x + bpp] + pred) & 255
+                cur[x : x + bpp] = (cur[x : x + bpp] + pred) & 255
         else:
             raise PngError(f"bad PNG filter type {f} in row {y}")
         out[y] = cur
@@ -74,8 +81,8 @@ def read_png16(path: Path) -> np.ndarray:
     data = path.read_bytes()
     pos, ihdr, idat = 8, None, []
     while pos + 8 <= len(data):
-        n, kind = struct.unpack(">I4s", data[pos:pos + 8])
-        body = data[pos + 8:pos + 8 + n]
+        n, kind = struct.unpack(">I4s", data[pos : pos + 8])
+        body = data[pos + 8 : pos + 8 + n]
         if len(body) < n:
             raise PngError(f"truncated PNG chunk {kind!r}")
         if kind == b"IHDR":

@@ -20,14 +20,48 @@ TIMEOUT = 180  # seconds per CLI call: generous, the machine is shared and slow
 
 # One torch thread: on 2 shared cores, more threads make the tiny runs 10-20x slower.
 TINY_TRAIN = [
-    "--iters", "5", "--rays", "256", "--n-coarse", "16", "--n-fine", "16",
-    "--res-density", "32", "--res-color", "16", "--coarse-res-density", "16",
-    "--coarse-res-color", "8", "--val-every", "0", "--ckpt-every", "5", "--no-progress",
-    "--threads", "1", "--device", "cpu", "--log-every", "1",
+    "--iters",
+    "5",
+    "--rays",
+    "256",
+    "--n-coarse",
+    "16",
+    "--n-fine",
+    "16",
+    "--res-density",
+    "32",
+    "--res-color",
+    "16",
+    "--coarse-res-density",
+    "16",
+    "--coarse-res-color",
+    "8",
+    "--val-every",
+    "0",
+    "--ckpt-every",
+    "5",
+    "--no-progress",
+    "--threads",
+    "1",
+    "--device",
+    "cpu",
+    "--log-every",
+    "1",
 ]
 TINY_SCENE = [
-    "--preset", "sphere", "--size", "32", "--views", "8", "--val-views", "2",
-    "--test-views", "2", "--supersample", "1", "--quiet",
+    "--preset",
+    "sphere",
+    "--size",
+    "32",
+    "--views",
+    "8",
+    "--val-views",
+    "2",
+    "--test-views",
+    "2",
+    "--supersample",
+    "1",
+    "--quiet",
 ]
 
 
@@ -43,14 +77,23 @@ def run_cli(module: str, *args, timeout: float = TIMEOUT, cwd=None) -> subproces
     """``python -m module args...`` with captured text output."""
     return subprocess.run(
         [sys.executable, "-m", module, *map(str, args)],
-        capture_output=True, text=True, timeout=timeout, env=env(), cwd=cwd or ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=env(),
+        cwd=cwd or ROOT,
     )
 
 
 def popen_cli(module: str, *args, **kw) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, "-m", module, *map(str, args)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env(), cwd=ROOT, **kw,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env(),
+        cwd=ROOT,
+        **kw,
     )
 
 
@@ -149,8 +192,7 @@ def _filter_row(f: int, line: np.ndarray, prev: np.ndarray, bpp: int) -> np.ndar
     return ((x - pred) & 255).astype(np.uint8)
 
 
-def write_png(path: Path, pixels: np.ndarray, mode: str, palette=None, trns=None,
-              filters=(0,)) -> None:
+def write_png(path: Path, pixels: np.ndarray, mode: str, palette=None, trns=None, filters=(0,)) -> None:
     """A PNG written by hand (independent of PIL and imageio), non-interlaced.
 
     pixels : (h, w) for L and P, (h, w, c) otherwise; uint8 (bit depth 8) or uint16 (16).

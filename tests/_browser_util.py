@@ -23,21 +23,29 @@ try:
 except ImportError:
     HAVE_SELENIUM = False
 
-_why = [w for w, ok in (("chromium", CHROMIUM), ("chromedriver", CHROMEDRIVER),
-                        ("selenium", HAVE_SELENIUM)) if not ok]
+_why = [w for w, ok in (("chromium", CHROMIUM), ("chromedriver", CHROMEDRIVER), ("selenium", HAVE_SELENIUM)) if not ok]
 MISSING = ", ".join(_why)
 
 
 def needs_browser(fn):
     """Mark ``fn`` a ``browser`` test, skipped (with the reason) where a browser part is missing."""
-    skip = pytest.mark.skipif(bool(_why), reason=f"browser test: {MISSING} not installed "
-                                                 "(bash scripts/setup.sh installs them)")
+    skip = pytest.mark.skipif(
+        bool(_why), reason=f"browser test: {MISSING} not installed (bash scripts/setup.sh installs them)"
+    )
     return pytest.mark.browser(skip(fn))
 
+
 CHROME_ARGS = [
-    "--headless=new", "--no-sandbox", "--disable-dev-shm-usage", "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader", "--window-size=1280,900", "--no-first-run",
-    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+    "--headless=new",
+    "--no-sandbox",
+    "--disable-dev-shm-usage",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--window-size=1280,900",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
 ]
 
 

@@ -7,9 +7,7 @@ import numpy as np
 MESH_DIR = __import__("pathlib").Path(__file__).parent / "data" / "meshes"
 
 
-def project(
-    xyz_world: np.ndarray, c2w: np.ndarray, fx, fy, cx, cy
-) -> tuple[np.ndarray, np.ndarray]:
+def project(xyz_world: np.ndarray, c2w: np.ndarray, fx, fy, cx, cy) -> tuple[np.ndarray, np.ndarray]:
     """World points to pixel coordinates with OpenGL camera axes (our own pinhole, not the renderer's).
 
     Returns ``uv (n, 2)`` (u right, v down, pixel centres at integer + 0.5) and ``z (n,)``, the
@@ -23,9 +21,7 @@ def project(
     return np.stack([u, v], -1), z
 
 
-def rasterise_silhouette(
-    uv: np.ndarray, faces: np.ndarray, width: int, height: int, factor: int = 4
-) -> np.ndarray:
+def rasterise_silhouette(uv: np.ndarray, faces: np.ndarray, width: int, height: int, factor: int = 4) -> np.ndarray:
     """Coverage in [0, 1] of the union of projected triangles, ``(height, width) float``."""
     from PIL import Image, ImageDraw
 

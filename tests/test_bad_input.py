@@ -221,8 +221,7 @@ def case_nerf_unknown_preset(tmp):
 
 
 def case_datagen_unknown_preset(tmp):
-    return "datagen", ["make-scene", "--preset", "nope", "--out", tmp / "out", "--quiet"], \
-        ["--preset", "'nope'"]
+    return "datagen", ["make-scene", "--preset", "nope", "--out", tmp / "out", "--quiet"], ["--preset", "'nope'"]
 
 
 def case_config_unknown_key(tmp):
@@ -265,26 +264,38 @@ def _flag_case(flag, value):
 
 
 def case_make_scene_size_0(tmp):
-    return "datagen", ["make-scene", "--preset", "sphere", "--size", "0", "--out", tmp / "out"], \
-        ["--size", "positive", "0"]
+    return (
+        "datagen",
+        ["make-scene", "--preset", "sphere", "--size", "0", "--out", tmp / "out"],
+        ["--size", "positive", "0"],
+    )
 
 
 def case_make_scene_views_neg(tmp):
-    return "datagen", ["make-scene", "--preset", "sphere", "--views", "-1", "--out", tmp / "out"], \
-        ["--views", "positive", "-1"]
+    return (
+        "datagen",
+        ["make-scene", "--preset", "sphere", "--views", "-1", "--out", tmp / "out"],
+        ["--views", "positive", "-1"],
+    )
 
 
 def case_make_scene_val_views_neg(tmp):
-    return "datagen", ["make-scene", "--preset", "sphere", "--val-views", "-2", "--out",
-                       tmp / "out"], ["--val-views", "-2"]
+    return (
+        "datagen",
+        ["make-scene", "--preset", "sphere", "--val-views", "-2", "--out", tmp / "out"],
+        ["--val-views", "-2"],
+    )
 
 
 def _mesh_case(name, content: bytes | str, needles):
     def build(tmp):
         p = tmp / name
         p.write_bytes(content.encode() if isinstance(content, str) else content)
-        return "datagen", ["make-scene", "--mesh", p, "--out", tmp / "out", "--size", "16",
-                           "--views", "2", "--quiet"], [name, *needles]
+        return (
+            "datagen",
+            ["make-scene", "--mesh", p, "--out", tmp / "out", "--size", "16", "--views", "2", "--quiet"],
+            [name, *needles],
+        )
 
     return build
 
@@ -299,11 +310,15 @@ def _glb(doc: dict) -> bytes:
     return struct.pack("<III", 0x46546C67, 2, 12 + len(body)) + body
 
 
-CAMERA_ONLY_GLB = _glb({
-    "asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": [0]}],
-    "nodes": [{"name": "camera", "camera": 0}],
-    "cameras": [{"type": "perspective", "perspective": {"yfov": 0.8, "znear": 0.01}}],
-})
+CAMERA_ONLY_GLB = _glb(
+    {
+        "asset": {"version": "2.0"},
+        "scene": 0,
+        "scenes": [{"nodes": [0]}],
+        "nodes": [{"name": "camera", "camera": 0}],
+        "cameras": [{"type": "perspective", "perspective": {"yfov": 0.8, "znear": 0.01}}],
+    }
+)
 
 
 def case_points_only_glb(tmp):
@@ -311,8 +326,11 @@ def case_points_only_glb(tmp):
 
     pts = np.random.default_rng(0).random((20, 3))
     (tmp / "points.glb").write_bytes(trimesh.Scene(trimesh.PointCloud(pts)).export(file_type="glb"))
-    return "datagen", ["make-scene", "--mesh", tmp / "points.glb", "--out", tmp / "out",
-                       "--quiet"], ["points.glb", "no triangle faces"]
+    return (
+        "datagen",
+        ["make-scene", "--mesh", tmp / "points.glb", "--out", tmp / "out", "--quiet"],
+        ["points.glb", "no triangle faces"],
+    )
 
 
 def case_eval_run_no_checkpoint(tmp):
@@ -344,8 +362,11 @@ def case_eval_run_not_a_run(tmp):
 
 def case_eval_incompatible_config(tmp):
     edit_json(tmp / "src_run" / "config.json", lambda c: c.update(res_density=64))
-    return "eval", ["psnr", "--run", tmp / "src_run", "--max-views", "1"], \
-        ["ckpt_0000005.pt", "res_density", "32", "64", "incompatible"]
+    return (
+        "eval",
+        ["psnr", "--run", tmp / "src_run", "--max-views", "1"],
+        ["ckpt_0000005.pt", "res_density", "32", "64", "incompatible"],
+    )
 
 
 def case_eval_mesh_incompatible_config(tmp):
@@ -366,8 +387,7 @@ def case_make_scene_out_exists(tmp):
     out = tmp / "out"
     out.mkdir()
     (out / "keep.txt").write_text("precious")
-    return "datagen", ["make-scene", *_tiny_scene(), "--out", out], ["--out", "out", "already exists",
-                                                                      "--overwrite"]
+    return "datagen", ["make-scene", *_tiny_scene(), "--out", out], ["--out", "out", "already exists", "--overwrite"]
 
 
 def case_make_scene_out_is_file(tmp):
@@ -384,13 +404,41 @@ def case_train_out_nonempty(tmp):
 
 def case_resume_incompatible(tmp):
     # resuming with a different architecture must refuse, not silently reinitialise
-    return "nerf", ["train", "--data", tmp / "ds", "--out", tmp / "src_run", *TINY_TRAIN,
-                    "--resume", "--res-density", "48", "--iters", "8"], ["res_density", "incompatible"]
+    return (
+        "nerf",
+        [
+            "train",
+            "--data",
+            tmp / "ds",
+            "--out",
+            tmp / "src_run",
+            *TINY_TRAIN,
+            "--resume",
+            "--res-density",
+            "48",
+            "--iters",
+            "8",
+        ],
+        ["res_density", "incompatible"],
+    )
 
 
 def _tiny_scene():
-    return ["--preset", "sphere", "--size", "16", "--views", "2", "--val-views", "0",
-            "--test-views", "0", "--supersample", "1", "--quiet"]
+    return [
+        "--preset",
+        "sphere",
+        "--size",
+        "16",
+        "--views",
+        "2",
+        "--val-views",
+        "0",
+        "--test-views",
+        "0",
+        "--supersample",
+        "1",
+        "--quiet",
+    ]
 
 
 CASES = {
@@ -437,14 +485,18 @@ CASES = {
     "make_scene_val_views_neg": case_make_scene_val_views_neg,
     "mesh_empty": _mesh_case("empty.obj", b"", ["empty"]),
     "mesh_nan_vertex": _mesh_case(
-        "nan.obj", "v 0 0 0\nv 1 0 0\nv nan 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\n",
-        ["vertices", "NaN"]),
+        "nan.obj", "v 0 0 0\nv 1 0 0\nv nan 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\n", ["vertices", "NaN"]
+    ),
     "mesh_face_out_of_range_obj": _mesh_case(
-        "oor.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n", ["faces", "out of range"]),
+        "oor.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n", ["faces", "out of range"]
+    ),
     "mesh_face_out_of_range_ply": _mesh_case(
-        "oor.ply", "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+        "oor.ply",
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
         "property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
-        "0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n", ["faces", "out of range"]),
+        "0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n",
+        ["faces", "out of range"],
+    ),
     "mesh_camera_only_glb": _mesh_case("camera.glb", CAMERA_ONLY_GLB, ["no geometry"]),
     "mesh_points_only_glb": case_points_only_glb,
     "mesh_unknown_ext": _mesh_case("mesh.xyz", "1 2 3\n", ["unsupported mesh format"]),
@@ -466,20 +518,41 @@ CASES = {
 
 # Variants of the cases above: run with ``-m stress`` to keep the default slice short.
 STRESS_CASES = {
-    "top_level_list", "frames_not_list", "matrix_ragged", "matrix_reflection", "not_a_png",
-    "truncated_png16", "data_is_file", "bad_aabb", "bad_near_far", "bad_focal", "config_not_json",
-    "config_missing", "flag_not_a_number", "unknown_flag", "rays_neg", "iters_neg",
-    "make_scene_val_views_neg", "mesh_face_out_of_range_ply", "mesh_points_only_glb",
-    "mesh_unknown_ext", "mesh_garbage_ply", "eval_run_only_garbage_checkpoint", "eval_run_missing",
-    "eval_run_not_a_run", "eval_mesh_incompatible_config", "eval_run_config_bad_json",
-    "eval_unknown_flag", "make_scene_out_is_file", "config_unknown_preset", "resume_incompatible",
+    "top_level_list",
+    "frames_not_list",
+    "matrix_ragged",
+    "matrix_reflection",
+    "not_a_png",
+    "truncated_png16",
+    "data_is_file",
+    "bad_aabb",
+    "bad_near_far",
+    "bad_focal",
+    "config_not_json",
+    "config_missing",
+    "flag_not_a_number",
+    "unknown_flag",
+    "rays_neg",
+    "iters_neg",
+    "make_scene_val_views_neg",
+    "mesh_face_out_of_range_ply",
+    "mesh_points_only_glb",
+    "mesh_unknown_ext",
+    "mesh_garbage_ply",
+    "eval_run_only_garbage_checkpoint",
+    "eval_run_missing",
+    "eval_run_not_a_run",
+    "eval_mesh_incompatible_config",
+    "eval_run_config_bad_json",
+    "eval_unknown_flag",
+    "make_scene_out_is_file",
+    "config_unknown_preset",
+    "resume_incompatible",
 }
 assert STRESS_CASES <= set(CASES)
 
 
-@pytest.mark.parametrize("name", [
-    pytest.param(n, marks=pytest.mark.stress) if n in STRESS_CASES else n for n in CASES
-])
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.stress) if n in STRESS_CASES else n for n in CASES])
 def test_bad_input_fails_cleanly(name, tiny_dataset, tiny_run, tmp_path):
     copy_tree(tiny_dataset, tmp_path / "ds")
     copy_tree(tiny_run, tmp_path / "src_run")
@@ -516,12 +589,12 @@ def _expected(px: np.ndarray, mode: str, peak: float) -> np.ndarray:
     return f
 
 
-PNG_MODES = [(m, bits, flt) for m in ("L", "LA", "RGB", "RGBA") for bits in (8, 16)
-             for flt in ((0,), (0, 1, 2, 3, 4))]
+PNG_MODES = [(m, bits, flt) for m in ("L", "LA", "RGB", "RGBA") for bits in (8, 16) for flt in ((0,), (0, 1, 2, 3, 4))]
 
 
-@pytest.mark.parametrize("mode,bits,filters", PNG_MODES,
-                         ids=[f"{m}{b}-f{''.join(map(str, f))}" for m, b, f in PNG_MODES])
+@pytest.mark.parametrize(
+    "mode,bits,filters", PNG_MODES, ids=[f"{m}{b}-f{''.join(map(str, f))}" for m, b, f in PNG_MODES]
+)
 def test_png_modes_are_converted(mode, bits, filters, tiny_dataset, tmp_path):
     """Grey is replicated to RGB, a missing alpha is 1, 16-bit is divided by 65535 (not 255)."""
     from datagen.dataset import load_dataset
@@ -577,8 +650,15 @@ def test_png16_interlaced_is_converted(tmp_path):
     h, w = 11, 13
     px = rng.integers(0, 65536, (h, w, 4)).astype(np.uint16)
     data = b""
-    for x0, y0, dx, dy in ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4),
-                           (1, 0, 2, 2), (0, 1, 1, 2)):
+    for x0, y0, dx, dy in (
+        (0, 0, 8, 8),
+        (4, 0, 8, 8),
+        (0, 4, 4, 8),
+        (2, 0, 4, 4),
+        (0, 2, 2, 4),
+        (1, 0, 2, 2),
+        (0, 1, 1, 2),
+    ):
         sub = px[y0::dy, x0::dx]
         if sub.size == 0:
             continue
@@ -588,8 +668,12 @@ def test_png16_interlaced_is_converted(tmp_path):
     def chunk(k, d):
         return struct.pack(">I", len(d)) + k + d + struct.pack(">I", zlib.crc32(k + d))
 
-    png = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 16, 6, 0, 0, 1))
-           + chunk(b"IDAT", zlib.compress(data)) + chunk(b"IEND", b""))
+    png = (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 16, 6, 0, 0, 1))
+        + chunk(b"IDAT", zlib.compress(data))
+        + chunk(b"IEND", b"")
+    )
     (tmp_path / "i.png").write_bytes(png)
     got = read_image(tmp_path / "i.png", "i.png")
     np.testing.assert_allclose(got, px / 65535.0, rtol=0, atol=1e-6)

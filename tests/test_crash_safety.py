@@ -79,7 +79,7 @@ def _kill_loop(data: Path, run: Path, n_kills: int, seed: int) -> int:
         proc = popen_cli("nerf", "train", "--data", data, "--out", run, *long_run, *extra)
         try:
             # wait for a checkpoint newer than the last one, then kill at a random moment
-            _wait_for(lambda: _steps(run) and _steps(run)[-1] > last, 120, "a new checkpoint", proc)
+            _wait_for(lambda last=last: _steps(run) and _steps(run)[-1] > last, 120, "a new checkpoint", proc)
             time.sleep(rng.uniform(0.0, 0.4))
             proc.send_signal(signal.SIGKILL)
         finally:
@@ -108,8 +108,22 @@ def _finish_with_strays(data: Path, run: Path, last: int) -> None:
     skipped = " ".join(str(w.message) for w in caught)
     assert "ckpt_9999999.pt" in skipped and "ckpt_0099999.pt" in skipped
     target = last + 3
-    p = run_cli("nerf", "train", "--data", data, "--out", run, *TINY_TRAIN, "--resume",
-                "--iters", target, "--ckpt-every", "1", "--keep-ckpts", "2")
+    p = run_cli(
+        "nerf",
+        "train",
+        "--data",
+        data,
+        "--out",
+        run,
+        *TINY_TRAIN,
+        "--resume",
+        "--iters",
+        target,
+        "--ckpt-every",
+        "1",
+        "--keep-ckpts",
+        "2",
+    )
     assert p.returncode == 0, p.stderr[-3000:]
     assert "Traceback" not in p.stderr
     assert "skipping" in p.stderr and "ckpt_9999999.pt" in p.stderr, p.stderr[-3000:]
@@ -142,10 +156,25 @@ def test_kill9_during_checkpoints_many(tiny_dataset, tmp_path):
 def _tiny_cfg(data: Path, out: Path, **kw):
     from nerf.config import TrainConfig
 
-    base = dict(data=str(data), out=str(out), iters=12, rays=256, n_coarse=16, n_fine=16,
-                res_density=32, res_color=16, coarse_res_density=16, coarse_res_color=8,
-                val_every=0, ckpt_every=6, threads=1, device="cpu", log_every=1,
-                occ_every=4, occ_warmup=4)  # the occupancy grid updates (and skips) in 12 steps
+    base = dict(
+        data=str(data),
+        out=str(out),
+        iters=12,
+        rays=256,
+        n_coarse=16,
+        n_fine=16,
+        res_density=32,
+        res_color=16,
+        coarse_res_density=16,
+        coarse_res_color=8,
+        val_every=0,
+        ckpt_every=6,
+        threads=1,
+        device="cpu",
+        log_every=1,
+        occ_every=4,
+        occ_warmup=4,
+    )  # the occupancy grid updates (and skips) in 12 steps
     base.update(kw)
     return TrainConfig(**base)
 
@@ -209,8 +238,7 @@ def test_resumed_equals_uninterrupted(tiny_dataset, tmp_path):
     _train_in_process(_tiny_cfg(tiny_dataset, a, **cfg))
     _train_in_process(_tiny_cfg(tiny_dataset, b, **{**cfg, "iters": 10}))
     # the CLI resumes with the run's own config.json; only --iters changes
-    p = run_cli("nerf", "train", "--data", tiny_dataset, "--out", b, "--resume", "--iters", "20",
-                "--no-progress")
+    p = run_cli("nerf", "train", "--data", tiny_dataset, "--out", b, "--resume", "--iters", "20", "--no-progress")
     assert p.returncode == 0, p.stderr[-3000:]
     assert "resuming from" in p.stderr and "(step 10)" in p.stderr
     _, da = ckpt.load_latest(a)
@@ -235,8 +263,22 @@ def test_overwrite_does_not_keep_the_old_runs_checkpoints(tiny_dataset, tmp_path
 
 # ----------------------------------------------------------------------------- datagen killed
 
-BIG_SCENE = ["make-scene", "--preset", "sphere", "--size", "96", "--views", "150", "--val-views",
-             "0", "--test-views", "0", "--supersample", "2", "--quiet"]
+BIG_SCENE = [
+    "make-scene",
+    "--preset",
+    "sphere",
+    "--size",
+    "96",
+    "--views",
+    "150",
+    "--val-views",
+    "0",
+    "--test-views",
+    "0",
+    "--supersample",
+    "2",
+    "--quiet",
+]
 
 
 def _temps(parent: Path, name: str) -> list[Path]:
@@ -251,8 +293,12 @@ def test_datagen_killed_leaves_no_output(sig, tmp_path):
     proc = popen_cli("datagen", *BIG_SCENE, "--out", out)
     try:
         # inside the render loop: the temporary folder has its first views
-        _wait_for(lambda: any(t.joinpath("train").is_dir() for t in _temps(tmp_path, "scene")),
-                  120, "the temporary folder", proc)
+        _wait_for(
+            lambda: any(t.joinpath("train").is_dir() for t in _temps(tmp_path, "scene")),
+            120,
+            "the temporary folder",
+            proc,
+        )
         time.sleep(0.5)
         assert proc.poll() is None, "datagen finished before the signal: make BIG_SCENE bigger"
         proc.send_signal(sig)
@@ -274,9 +320,25 @@ def test_datagen_killed_leaves_no_output(sig, tmp_path):
         with pytest.raises(DatasetError):
             load_dataset(tmp_path)
     # the next run on the same --out succeeds and removes the stale temporary folder
-    p = run_cli("datagen", "make-scene", "--preset", "sphere", "--size", "16", "--views", "2",
-                "--val-views", "0", "--test-views", "0", "--supersample", "1", "--quiet",
-                "--out", out)
+    p = run_cli(
+        "datagen",
+        "make-scene",
+        "--preset",
+        "sphere",
+        "--size",
+        "16",
+        "--views",
+        "2",
+        "--val-views",
+        "0",
+        "--test-views",
+        "0",
+        "--supersample",
+        "1",
+        "--quiet",
+        "--out",
+        out,
+    )
     assert p.returncode == 0, p.stderr
     assert load_dataset(out).kind == "nerfkit"
     assert _temps(tmp_path, "scene") == []
@@ -295,8 +357,22 @@ def test_divergence_stops_with_one_line_and_keeps_the_checkpoint(tiny_dataset, t
     _train_in_process(_tiny_cfg(tiny_dataset, run, iters=5, ckpt_every=5))  # ckpt_0000005.pt
     good = ckpt.ckpt_dir(run) / "ckpt_0000005.pt"
     sha = _sha(good)
-    p = run_cli("nerf", "train", "--data", tiny_dataset, "--out", run, *TINY_TRAIN, "--resume",
-                "--iters", "50", "--ckpt-every", "10", "--lr", "1e30")
+    p = run_cli(
+        "nerf",
+        "train",
+        "--data",
+        tiny_dataset,
+        "--out",
+        run,
+        *TINY_TRAIN,
+        "--resume",
+        "--iters",
+        "50",
+        "--ckpt-every",
+        "10",
+        "--lr",
+        "1e30",
+    )
     line = assert_user_error(p, "error: step ", "last good checkpoint", str(ckpt.ckpt_dir(run)))
     step = int(line.split("step ", 1)[1].split(":")[0])
     assert 5 < step < 10, line  # diverged before the next checkpoint
@@ -309,8 +385,22 @@ def test_divergence_stops_with_one_line_and_keeps_the_checkpoint(tiny_dataset, t
 def test_divergence_does_not_leave_a_poisoned_newest_checkpoint(tiny_dataset, tmp_path):
     run = tmp_path / "run"
     _train_in_process(_tiny_cfg(tiny_dataset, run, iters=5, ckpt_every=5))
-    p = run_cli("nerf", "train", "--data", tiny_dataset, "--out", run, *TINY_TRAIN, "--resume",
-                "--iters", "50", "--ckpt-every", "1", "--lr", "1e30")
+    p = run_cli(
+        "nerf",
+        "train",
+        "--data",
+        tiny_dataset,
+        "--out",
+        run,
+        *TINY_TRAIN,
+        "--resume",
+        "--iters",
+        "50",
+        "--ckpt-every",
+        "1",
+        "--lr",
+        "1e30",
+    )
     line = assert_user_error(p, "error: step ")
     step = int(line.split("step ", 1)[1].split(":")[0])
     # the newest checkpoint must be older than the parameters that gave a non-finite loss

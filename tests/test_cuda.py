@@ -24,8 +24,19 @@ pytestmark = [
     pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device (bench/gpu_check.sh runs these on a GPU)"),
 ]
 
-TINY = dict(rays=256, n_coarse=16, n_fine=16, res_density=32, res_color=16, coarse_res_density=16,
-            coarse_res_color=8, occ_res=16, val_every=0, ckpt_every=10**6, threads=1)
+TINY = dict(
+    rays=256,
+    n_coarse=16,
+    n_fine=16,
+    res_density=32,
+    res_color=16,
+    coarse_res_density=16,
+    coarse_res_color=8,
+    occ_res=16,
+    val_every=0,
+    ckpt_every=10**6,
+    threads=1,
+)
 AABB = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
 
 
@@ -85,8 +96,25 @@ def test_train_step_gradients_cuda_match_cpu():
 @pytest.fixture(scope="module")
 def data16(tmp_path_factory):
     out = tmp_path_factory.mktemp("cuda") / "sphere16"
-    p = run_cli("datagen", "make-scene", "--preset", "sphere", "--size", "16", "--views", "8",
-                "--val-views", "1", "--test-views", "1", "--supersample", "1", "--quiet", "--out", out)
+    p = run_cli(
+        "datagen",
+        "make-scene",
+        "--preset",
+        "sphere",
+        "--size",
+        "16",
+        "--views",
+        "8",
+        "--val-views",
+        "1",
+        "--test-views",
+        "1",
+        "--supersample",
+        "1",
+        "--quiet",
+        "--out",
+        out,
+    )
     assert p.returncode == 0, p.stderr
     return out
 
@@ -100,8 +128,11 @@ def test_training_on_cuda_is_finite_and_stays_on_the_gpu(data16, tmp_path):
     def check(step, wall, model):
         seen.append(all(p.is_cuda for p in model.parameters()) and model.occupancy.density.is_cuda)
 
-    cfg = TrainConfig(**dict(TINY, iters=40, occ_warmup=8, occ_every=8, log_every=10, device="cuda"),
-                      data=str(data16), out=str(tmp_path / "run"))
+    cfg = TrainConfig(
+        **dict(TINY, iters=40, occ_warmup=8, occ_every=8, log_every=10, device="cuda"),
+        data=str(data16),
+        out=str(tmp_path / "run"),
+    )
     res = train(cfg, overwrite=True, progress=False, callback=check)
     assert res.step == 40 and math.isfinite(res.last_psnr) and all(seen)
     r = load_run(tmp_path / "run", device="cuda")
@@ -116,10 +147,33 @@ def test_torchrun_two_gpus_nccl(data16, tmp_path):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     run = tmp_path / "run"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr",
-           "127.0.0.1", "--master_port", str(port), "-m", "nerf", "train", "--data", str(data16),
-           "--out", str(run), "--device", "cuda", "--iters", "20", "--rays", "256", "--val-every", "0",
-           "--no-progress"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node",
+        "2",
+        "--master_addr",
+        "127.0.0.1",
+        "--master_port",
+        str(port),
+        "-m",
+        "nerf",
+        "train",
+        "--data",
+        str(data16),
+        "--out",
+        str(run),
+        "--device",
+        "cuda",
+        "--iters",
+        "20",
+        "--rays",
+        "256",
+        "--val-every",
+        "0",
+        "--no-progress",
+    ]
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=TIMEOUT, env=env(), cwd=ROOT)
     assert p.returncode == 0, p.stderr[-3000:]
     cfg = json.loads((run / "config.json").read_text())

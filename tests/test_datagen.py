@@ -11,11 +11,11 @@ import pytest
 from _datagen_util import MESH_DIR, project, rasterise_silhouette
 
 from datagen import scene
-from nerfkit.cameras import focal_from_fov, look_at_c2w
 from datagen.dataset import load_dataset
 from datagen.make_scene import MakeSceneConfig, make_scene
 from datagen.presets import build_preset
 from datagen.render import Intrinsics, MeshRenderer
+from nerfkit.cameras import focal_from_fov, look_at_c2w
 
 TEXTURED = ["spot/spot.obj", "bob/bob_tri.obj", "fuze.ply"]
 PLAIN = ["bunny.ply", "fandisk.obj", "teapot.stl"]
@@ -72,9 +72,7 @@ def test_straight_alpha_edges_keep_object_colour(tmp_path):
     c2w = look_at_c2w(np.array([[0.0, 0.0, 3.5]]))[0]
     views = {}
     for bg in ("white", "black"):
-        with MeshRenderer(
-            meshes, k, 0.5, 10.0, 3, ("rgb",), lights="flat", ambient=1.0, background=bg
-        ) as rd:
+        with MeshRenderer(meshes, k, 0.5, 10.0, 3, ("rgb",), lights="flat", ambient=1.0, background=bg) as rd:
             views[bg] = rd.render(c2w)["rgba"]
     a = views["white"][..., 3]
     edge = (a > 0.1) & (a < 0.9)
@@ -233,9 +231,7 @@ def test_loader_reads_generated_cameras(primitives_dataset):
 
 
 def _files(root: Path) -> dict[str, bytes]:
-    return {
-        str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
-    }
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 def test_same_seed_identical_files_different_seed_different_cameras(tmp_path):
@@ -286,9 +282,7 @@ def test_every_real_mesh_renders(tmp_path, name):
 
 def test_real_mesh_lit_render_is_shaded(tmp_path):
     out = make_scene(
-        _small(
-            tmp_path / "s", mesh=str(MESH_DIR / "teapot.stl"), views=1, val_views=0, test_views=0
-        ),
+        _small(tmp_path / "s", mesh=str(MESH_DIR / "teapot.stl"), views=1, val_views=0, test_views=0),
         progress=False,
     )
     img = load_dataset(out, splits=("train",)).splits["train"].images[0]
@@ -301,9 +295,7 @@ def test_glb_with_several_nodes_keeps_world_transforms(tmp_path):
 
     box = trimesh.creation.box(extents=(1, 1, 1))
     sc = trimesh.Scene()
-    sc.add_geometry(
-        box, node_name="left", transform=trimesh.transformations.translation_matrix((-3, 0, 0))
-    )
+    sc.add_geometry(box, node_name="left", transform=trimesh.transformations.translation_matrix((-3, 0, 0)))
     sc.add_geometry(
         box,
         node_name="right",

@@ -39,9 +39,7 @@ def test_original_blender_folder(tmp_path):
                     "transform_matrix": _pose(i),
                 }
             )
-        (tmp_path / f"transforms_{split}.json").write_text(
-            json.dumps({"camera_angle_x": angle, "frames": frames})
-        )
+        (tmp_path / f"transforms_{split}.json").write_text(json.dumps({"camera_angle_x": angle, "frames": frames}))
     ds = load_dataset(tmp_path)
     assert ds.kind == "blender"
     tr = ds.splits["train"]

@@ -97,8 +97,8 @@ def _centroids(img: np.ndarray, near: np.ndarray, r: int = 4) -> np.ndarray:
     out = []
     for u, v in near:
         i0, j0 = int(v) - r, int(u) - r
-        win = img[i0:i0 + 2 * r + 1, j0:j0 + 2 * r + 1]
-        y, x = np.mgrid[i0:i0 + 2 * r + 1, j0:j0 + 2 * r + 1] + 0.5
+        win = img[i0 : i0 + 2 * r + 1, j0 : j0 + 2 * r + 1]
+        y, x = np.mgrid[i0 : i0 + 2 * r + 1, j0 : j0 + 2 * r + 1] + 0.5
         out.append([(win * x).sum() / win.sum(), (win * y).sum() / win.sum()])
     return np.array(out)
 
@@ -139,8 +139,7 @@ def _ngp_cube(side: float) -> tuple[np.ndarray, np.ndarray]:
     [
         ({}, NGP_SCALE, np.full(3, 0.5), 1.0),  # instant-ngp's defaults
         ({"aabb_scale": 4}, NGP_SCALE, np.full(3, 0.5), 4.0),  # the fox
-        ({"aabb_scale": 2, "scale": 0.5, "offset": [0.5, 0.25, 0.75]}, 0.5,
-         np.array([0.5, 0.25, 0.75]), 2.0),
+        ({"aabb_scale": 2, "scale": 0.5, "offset": [0.5, 0.25, 0.75]}, 0.5, np.array([0.5, 0.25, 0.75]), 2.0),
         ({"scale": 0.25, "offset": 0.4}, 0.25, np.full(3, 0.4), 1.0),
     ],
 )
@@ -174,8 +173,7 @@ def test_downscale_scales_images_and_intrinsics(tmp_path):
     full = load_dataset(tmp_path).splits["train"]
     half = load_dataset(tmp_path, downscale=2).splits["train"]
     assert half.images.shape == (1, H // 2, W // 2, 4)
-    assert np.allclose([half.fx[0], half.fy[0], half.cx[0], half.cy[0]],
-                       [FX / 2, FY / 2, CX / 2, CY / 2])
+    assert np.allclose([half.fx[0], half.fy[0], half.cx[0], half.cy[0]], [FX / 2, FY / 2, CX / 2, CY / 2])
     assert np.allclose(half.images.mean(), full.images.mean(), atol=1e-3)  # area average
     # each dot is where the scaled camera projects it
     got = _centroids(half.images[0, ..., 0], ideal / 2, r=2)

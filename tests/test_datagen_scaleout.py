@@ -17,6 +17,7 @@ import pytest
 from _badinput_util import ROOT, assert_user_error, env, popen_cli, run_cli, snapshot
 
 from datagen.dataset import load_dataset
+from nerfkit.errors import DatasetError
 
 MESHES = Path(__file__).parent / "data" / "meshes"
 HAVE_RAY = importlib.util.find_spec("ray") is not None
@@ -28,9 +29,28 @@ def _files(root: Path) -> dict:
 
 
 def test_workers_2_writes_the_bytes_of_workers_1(tmp_path):
-    args = ["make-scene", "--preset", "primitives", "--size", "24", "--views", "10", "--val-views", "2",
-            "--test-views", "2", "--supersample", "2", "--outputs", "rgb,depth,normal", "--path", "orbit",
-            "--path-views", "3", "--quiet"]
+    args = [
+        "make-scene",
+        "--preset",
+        "primitives",
+        "--size",
+        "24",
+        "--views",
+        "10",
+        "--val-views",
+        "2",
+        "--test-views",
+        "2",
+        "--supersample",
+        "2",
+        "--outputs",
+        "rgb,depth,normal",
+        "--path",
+        "orbit",
+        "--path-views",
+        "3",
+        "--quiet",
+    ]
     for w in (1, 2):
         p = run_cli("datagen", *args, "--workers", w, "--out", tmp_path / f"w{w}")
         assert p.returncode == 0, p.stderr
@@ -53,8 +73,14 @@ def test_make_scenes_without_ray_says_how_to_install(tmp_path):
     (tmp_path / "m.jsonl").write_text(json.dumps({"name": "a", "preset": "sphere"}) + "\n")
     e = env()
     e["PYTHONPATH"] = str(tmp_path / "noray") + os.pathsep + e["PYTHONPATH"]
-    p = subprocess.run([sys.executable, "-m", "datagen", "make-scenes", "--manifest", tmp_path / "m.jsonl",
-                        "--out", tmp_path / "out"], capture_output=True, text=True, env=e, cwd=ROOT, timeout=120)
+    p = subprocess.run(
+        [sys.executable, "-m", "datagen", "make-scenes", "--manifest", tmp_path / "m.jsonl", "--out", tmp_path / "out"],
+        capture_output=True,
+        text=True,
+        env=e,
+        cwd=ROOT,
+        timeout=120,
+    )
     assert_user_error(p, "needs Ray", 'pip install -e ".[cluster]"')
     assert p.stderr.count("error:") == 1, p.stderr
     assert not (tmp_path / "out").exists()
@@ -70,16 +96,18 @@ def _manifest(path: Path, lines: list) -> Path:
 def test_manifest_bad_lines_fail_alone_and_complete_scenes_are_skipped(tmp_path):
     (tmp_path / "meshes").mkdir()
     (tmp_path / "meshes" / "teapot.stl").write_bytes((MESHES / "teapot.stl").read_bytes())
-    man = _manifest(tmp_path / "scenes.jsonl", [
-        {"name": "sphere", "preset": "sphere", **SMALL},
-        {"name": "teapot", "mesh": "meshes/teapot.stl", **SMALL, "seed": 3},  # relative to the manifest
-        {"name": "zero", "preset": "sphere", **SMALL, "views": 0},
-        {"name": "nomesh", "mesh": "meshes/missing.obj", **SMALL},
-        "{not json",
-    ])
+    man = _manifest(
+        tmp_path / "scenes.jsonl",
+        [
+            {"name": "sphere", "preset": "sphere", **SMALL},
+            {"name": "teapot", "mesh": "meshes/teapot.stl", **SMALL, "seed": 3},  # relative to the manifest
+            {"name": "zero", "preset": "sphere", **SMALL, "views": 0},
+            {"name": "nomesh", "mesh": "meshes/missing.obj", **SMALL},
+            "{not json",
+        ],
+    )
     out = tmp_path / "out"
-    p = run_cli("datagen", "make-scenes", "--manifest", man, "--out", out, "--workers", "2", "--quiet",
-                timeout=300)
+    p = run_cli("datagen", "make-scenes", "--manifest", man, "--out", out, "--workers", "2", "--quiet", timeout=300)
     assert_user_error(p, "3 of 5 scenes failed")
     err = p.stderr
     assert f"error: {man}:3: views: must be positive, got 0" in err
@@ -105,12 +133,20 @@ def test_manifest_bad_lines_fail_alone_and_complete_scenes_are_skipped(tmp_path)
 @pytest.mark.ray
 @pytest.mark.skipif(not HAVE_RAY, reason='Ray is not installed (pip install -e ".[cluster]")')
 def test_killed_task_is_retried_and_leaves_nothing_half_written(tmp_path):
-    slow = {"name": "slow", "preset": "sphere", "views": 400, "val_views": 0, "test_views": 0,
-            "size": 32, "supersample": 2}
+    slow = {
+        "name": "slow",
+        "preset": "sphere",
+        "views": 400,
+        "val_views": 0,
+        "test_views": 0,
+        "size": 32,
+        "supersample": 2,
+    }
     man = _manifest(tmp_path / "m.jsonl", [slow, {"name": "quick", "preset": "sphere", **SMALL}])
     out = tmp_path / "out"
-    proc = popen_cli("datagen", "make-scenes", "--manifest", man, "--out", out, "--workers", "2",
-                     "--max-retries", "2", "--quiet")
+    proc = popen_cli(
+        "datagen", "make-scenes", "--manifest", man, "--out", out, "--workers", "2", "--max-retries", "2", "--quiet"
+    )
     killed = None
     deadline = time.time() + 240
     try:
@@ -120,7 +156,7 @@ def test_killed_task_is_retried_and_leaves_nothing_half_written(tmp_path):
                     killed = int(tmp.name.rsplit("-", 1)[1])
                     os.kill(killed, signal.SIGKILL)
                     # what is on disk now is not a dataset the loader accepts
-                    with pytest.raises(Exception):
+                    with pytest.raises(DatasetError):
                         load_dataset(out / "slow")
                     break
             time.sleep(0.05)

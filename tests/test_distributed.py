@@ -23,13 +23,38 @@ from nerf import distributed
 from nerf.checkpoint import list_checkpoints, read_checkpoint
 
 SCENE = [
-    "--preset", "sphere", "--size", "16", "--views", "8", "--val-views", "1", "--test-views", "1",
-    "--supersample", "1", "--quiet",
+    "--preset",
+    "sphere",
+    "--size",
+    "16",
+    "--views",
+    "8",
+    "--val-views",
+    "1",
+    "--test-views",
+    "1",
+    "--supersample",
+    "1",
+    "--quiet",
 ]
 TINY = dict(
-    iters=8, rays=128, n_coarse=8, n_fine=8, res_density=16, res_color=8, coarse_res_density=8,
-    coarse_res_color=4, occ_res=8, occ_warmup=2, occ_every=2, val_every=4, val_views=1,
-    ckpt_every=4, log_every=1, threads=1, device="cpu",
+    iters=8,
+    rays=128,
+    n_coarse=8,
+    n_fine=8,
+    res_density=16,
+    res_color=8,
+    coarse_res_density=8,
+    coarse_res_color=4,
+    occ_res=8,
+    occ_warmup=2,
+    occ_every=2,
+    val_every=4,
+    val_views=1,
+    ckpt_every=4,
+    log_every=1,
+    threads=1,
+    device="cpu",
 )
 TINY_FLAGS = [a for k, v in TINY.items() for a in ("--" + k.replace("_", "-"), str(v))] + ["--no-progress"]
 
@@ -49,6 +74,7 @@ def _free_port() -> int:
 
 
 # ----------------------------------------------------------------------------- the matched draw
+
 
 def _patch_matched_draw(rank: int, world: int) -> None:
     """Make a 2-rank run draw what a 1-rank run draws (a test hook, outside the library).
@@ -92,6 +118,7 @@ def _forbid_writes_under(run: Path) -> None:
         def wrapped(self, *a, **k):
             assert not inside(self), f"rank > 0 wrote {self}"
             return fn(self, *a, **k)
+
         return wrapped
 
     for name in ("write_text", "write_bytes", "mkdir", "unlink", "touch"):
@@ -103,8 +130,9 @@ def _forbid_writes_under(run: Path) -> None:
         return real_open(file, mode, *a, **k)
 
     train_mod.open = guarded_open  # the module's global shadows the builtin
-    shutil.rmtree = lambda p, *a, **k: (_ for _ in ()).throw(AssertionError(f"rank > 0 removed {p}")) \
-        if inside(p) else real_rmtree(p, *a, **k)
+    shutil.rmtree = lambda p, *a, **k: (
+        (_ for _ in ()).throw(AssertionError(f"rank > 0 removed {p}")) if inside(p) else real_rmtree(p, *a, **k)
+    )
 
     def no_save(*a, **k):
         raise AssertionError("rank > 0 wrote a checkpoint")
@@ -114,8 +142,14 @@ def _forbid_writes_under(run: Path) -> None:
 
 
 def _rank_main(rank: int, world: int, port: int, cfg_kw: dict, out_dir: str) -> None:
-    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank),
-                      LOCAL_WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    os.environ.update(
+        RANK=str(rank),
+        WORLD_SIZE=str(world),
+        LOCAL_RANK=str(rank),
+        LOCAL_WORLD_SIZE=str(world),
+        MASTER_ADDR="127.0.0.1",
+        MASTER_PORT=str(port),
+    )
     from nerf.config import TrainConfig
     from nerf.train import train
 
@@ -123,10 +157,15 @@ def _rank_main(rank: int, world: int, port: int, cfg_kw: dict, out_dir: str) -> 
     if rank > 0:
         _forbid_writes_under(Path(cfg_kw["out"]))
     seen = {}
-    res = train(TrainConfig(**cfg_kw), overwrite=True, progress=False,
-                callback=lambda step, wall, model: seen.update(model=model))
-    torch.save({"state": seen["model"].state_dict(), "step": res.step, "psnr": res.last_psnr},
-               Path(out_dir) / f"rank{rank}.pt")
+    res = train(
+        TrainConfig(**cfg_kw),
+        overwrite=True,
+        progress=False,
+        callback=lambda step, wall, model: seen.update(model=model),
+    )
+    torch.save(
+        {"state": seen["model"].state_dict(), "step": res.step, "psnr": res.last_psnr}, Path(out_dir) / f"rank{rank}.pt"
+    )
     distributed.cleanup()
 
 
@@ -167,9 +206,22 @@ def test_two_ranks_match_one_rank_and_only_rank0_writes(data16, tmp_path):
 
 # ----------------------------------------------------------------------------- torchrun CLI
 
+
 def _torchrun(n: int, *args) -> subprocess.CompletedProcess:
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", str(n),
-           "--master_addr", "127.0.0.1", "--master_port", str(_free_port()), "-m", "nerf", *map(str, args)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node",
+        str(n),
+        "--master_addr",
+        "127.0.0.1",
+        "--master_port",
+        str(_free_port()),
+        "-m",
+        "nerf",
+        *map(str, args),
+    ]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=TIMEOUT, env=env(), cwd=ROOT)
 
 
@@ -208,8 +260,23 @@ def test_torchrun_cli_resume_across_world_sizes(data16, tmp_path):
 def test_torchrun_minutes_stops_every_rank_at_the_same_step(data16, tmp_path):
     """Rank 0's clock decides; ranks that stopped at different steps would hang in a collective."""
     run = tmp_path / "run"
-    p = _torchrun(2, "train", "--data", data16, "--out", run, *TINY_FLAGS, "--iters", "100000",
-                  "--minutes", "0.02", "--ckpt-every", "100000", "--val-every", "0")
+    p = _torchrun(
+        2,
+        "train",
+        "--data",
+        data16,
+        "--out",
+        run,
+        *TINY_FLAGS,
+        "--iters",
+        "100000",
+        "--minutes",
+        "0.02",
+        "--ckpt-every",
+        "100000",
+        "--val-every",
+        "0",
+    )
     assert p.returncode == 0, p.stderr[-3000:]
     last = _metrics(run)[-1]["step"]
     assert 0 < last < 100000

@@ -88,10 +88,15 @@ def test_depth_points_back_projects_plane():
     c2w = np.eye(4, dtype=np.float32)
     c2w[2, 3] = 3.0
     f = Frames(
-        images=np.zeros((1, h, w, 4), np.float32), c2w=c2w[None],
-        fx=np.array([10.0], np.float32), fy=np.array([10.0], np.float32),
-        cx=np.array([5.0], np.float32), cy=np.array([4.0], np.float32),
-        depth=np.full((1, h, w), 2.0, np.float32), names=["r_0"], json_path=Path("t.json"),
+        images=np.zeros((1, h, w, 4), np.float32),
+        c2w=c2w[None],
+        fx=np.array([10.0], np.float32),
+        fy=np.array([10.0], np.float32),
+        cx=np.array([5.0], np.float32),
+        cy=np.array([4.0], np.float32),
+        depth=np.full((1, h, w), 2.0, np.float32),
+        names=["r_0"],
+        json_path=Path("t.json"),
     )
     f.depth[0, 0, :] = 0  # no hit: left out
     p = depth_points(f, stride=1)
@@ -102,15 +107,23 @@ def test_depth_points_back_projects_plane():
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "eval", *args], cwd=REPO, capture_output=True,
-                          text=True, timeout=120)
+    return subprocess.run([sys.executable, "-m", "eval", *args], cwd=REPO, capture_output=True, text=True, timeout=120)
 
 
 def test_geometry_cli(tmp_path):
     _sphere(1.0).export(tmp_path / "pred.ply")
     _sphere(1.1).export(tmp_path / "gt.ply")
-    p = _cli("geometry", "--mesh", str(tmp_path / "pred.ply"), "--gt", str(tmp_path / "gt.ply"),
-             "--n-points", "5000", "--out", str(tmp_path / "o"))
+    p = _cli(
+        "geometry",
+        "--mesh",
+        str(tmp_path / "pred.ply"),
+        "--gt",
+        str(tmp_path / "gt.ply"),
+        "--n-points",
+        "5000",
+        "--out",
+        str(tmp_path / "o"),
+    )
     assert p.returncode == 0, p.stderr
     res = json.loads((tmp_path / "o" / "geometry.json").read_text())
     assert res["chamfer_l1"] == pytest.approx(0.1, abs=0.01)
@@ -136,9 +149,30 @@ def sphere_run(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("e2e")
     data, run = root / "data", root / "run"
-    p = subprocess.run([sys.executable, "-m", "datagen", "make-scene", "--preset", "sphere",
-                        "--out", str(data), "--views", "4", "--val-views", "1", "--test-views",
-                        "2", "--size", "16", "--quiet"], cwd=REPO, capture_output=True, text=True)
+    p = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "datagen",
+            "make-scene",
+            "--preset",
+            "sphere",
+            "--out",
+            str(data),
+            "--views",
+            "4",
+            "--val-views",
+            "1",
+            "--test-views",
+            "2",
+            "--size",
+            "16",
+            "--quiet",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
     assert p.returncode == 0, p.stderr
     ds = load_dataset(data, load_depth=False)
     gt = trimesh.load(ds.mesh_path, force="mesh")
@@ -156,10 +190,16 @@ def sphere_run(tmp_path_factory):
         g.copy_(torch.from_numpy(np.where(dist < radius, 8.0, -10.0)).float()[None, None])
     run.mkdir()
     (run / "config.json").write_text(json.dumps(config_to_dict(cfg)))
-    save_checkpoint(run, 7, {
-        "model": model.state_dict(), "wall_time": 1.5, "config": config_to_dict(cfg),
-        "scene": {"aabb": np.asarray(ds.aabb).tolist(), "near": ds.near, "far": ds.far},
-    })
+    save_checkpoint(
+        run,
+        7,
+        {
+            "model": model.state_dict(),
+            "wall_time": 1.5,
+            "config": config_to_dict(cfg),
+            "scene": {"aabb": np.asarray(ds.aabb).tolist(), "near": ds.near, "far": ds.far},
+        },
+    )
     return run, data, radius, centre
 
 

@@ -10,7 +10,6 @@ import pytest
 import torch
 from torch import nn
 
-from nerfkit.errors import UserError
 from eval.mesh import (
     clean_mesh,
     color_vertices,
@@ -20,6 +19,7 @@ from eval.mesh import (
     extract_mesh,
     marching_cubes_grid,
 )
+from nerfkit.errors import UserError
 
 AABB = np.array([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
 CENTRE = (0.2, -0.1, 0.15)
@@ -151,9 +151,7 @@ class FakeOccupancy:
 def test_occupancy_skips_empty_cells_same_surface():
     f_full, f_occ = SphereField(), SphereField()
     full = extract_mesh(f_full.density, AABB, res=48, level=500.0, progress=False)
-    occ = extract_mesh(
-        f_occ.density, AABB, res=48, level=500.0, occupancy=FakeOccupancy(AABB), progress=False
-    )
+    occ = extract_mesh(f_occ.density, AABB, res=48, level=500.0, occupancy=FakeOccupancy(AABB), progress=False)
     assert f_full.calls == 48**3
     assert f_occ.calls < 0.5 * 48**3
     assert len(occ.faces) == len(full.faces)
@@ -162,8 +160,7 @@ def test_occupancy_skips_empty_cells_same_surface():
     empty = FakeOccupancy(AABB)
     empty.binary = torch.zeros_like(empty.binary)
     with pytest.raises(UserError, match="no surface"):
-        extract_mesh(SphereField().density, AABB, res=24, level=500.0, occupancy=empty,
-                     progress=False)
+        extract_mesh(SphereField().density, AABB, res=24, level=500.0, occupancy=empty, progress=False)
 
 
 def test_density_grid_chunks_agree():
@@ -266,9 +263,17 @@ def _one_camera_frames(size=16, dist=4.0):
     c2w[2, 3] = dist  # at +z looking down -z at the origin (OpenGL)
     f = size * 2.0
     images = np.ones((1, size, size, 4), np.float32)  # every pixel of the centre crop hits
-    return Frames(images=images, c2w=c2w[None], fx=np.array([f], np.float32),
-                  fy=np.array([f], np.float32), cx=np.array([size / 2], np.float32),
-                  cy=np.array([size / 2], np.float32), depth=None, names=["r_0"], json_path=None)
+    return Frames(
+        images=images,
+        c2w=c2w[None],
+        fx=np.array([f], np.float32),
+        fy=np.array([f], np.float32),
+        cx=np.array([size / 2], np.float32),
+        cy=np.array([size / 2], np.float32),
+        depth=None,
+        names=["r_0"],
+        json_path=None,
+    )
 
 
 class _Box(nn.Module):

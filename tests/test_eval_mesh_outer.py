@@ -10,9 +10,9 @@ import pytest
 import torch
 
 from datagen.cameras import fibonacci_directions
-from nerfkit.cameras import look_at_c2w
 from eval.mesh import clean_mesh, decimate, extract_mesh, fill_interior
 from eval.tsdf import fuse_depth_maps
+from nerfkit.cameras import look_at_c2w
 
 AABB = np.array([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
 
@@ -80,8 +80,13 @@ def test_decimate_to_target_faces_keeps_the_shape():
 
 
 def test_clean_drops_small_components_only():
-    two = lambda x: 1e3 * (torch.sigmoid((0.5 - x.norm(dim=-1)) / 0.01)  # noqa: E731
-                           + torch.sigmoid((0.06 - (x - torch.tensor([0.8, 0.8, 0.8])).norm(dim=-1)) / 0.01))
+    two = lambda x: (
+        1e3
+        * (
+            torch.sigmoid((0.5 - x.norm(dim=-1)) / 0.01)  # noqa: E731
+            + torch.sigmoid((0.06 - (x - torch.tensor([0.8, 0.8, 0.8])).norm(dim=-1)) / 0.01)
+        )
+    )
     m = extract_mesh(two, AABB, res=96, level=500.0, progress=False)
     assert len(m.split(only_watertight=False)) == 2
     c = clean_mesh(m, min_component_fraction=0.05)

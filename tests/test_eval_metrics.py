@@ -107,8 +107,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "eval", *args], cwd=REPO, capture_output=True,
-                          text=True, timeout=120)
+    return subprocess.run([sys.executable, "-m", "eval", *args], cwd=REPO, capture_output=True, text=True, timeout=120)
 
 
 def _write(path, a):
@@ -135,8 +134,7 @@ def folders(tmp_path):
 
 
 def test_psnr_cli_folders(folders):
-    p = _cli("psnr", "--pred", str(folders / "pred"), "--gt", str(folders / "gt"),
-             "--out", str(folders / "o"))
+    p = _cli("psnr", "--pred", str(folders / "pred"), "--gt", str(folders / "gt"), "--out", str(folders / "o"))
     assert p.returncode == 0, p.stderr
     res = json.loads((folders / "o" / "metrics.json").read_text())
     views = {v["name"]: v for v in res["views"]}
@@ -147,8 +145,17 @@ def test_psnr_cli_folders(folders):
     assert res["mean"]["psnr"] == pytest.approx((100 + expected) / 2, abs=1e-6)
     assert "a.png" in p.stdout and "mean" in p.stdout
     # on black, the transparent GT pixels become 0 while pred has 255 (or 230): PSNR drops
-    q = _cli("psnr", "--pred", str(folders / "pred"), "--gt", str(folders / "gt"),
-             "--background", "black", "--out", str(folders / "k"))
+    q = _cli(
+        "psnr",
+        "--pred",
+        str(folders / "pred"),
+        "--gt",
+        str(folders / "gt"),
+        "--background",
+        "black",
+        "--out",
+        str(folders / "k"),
+    )
     assert q.returncode == 0, q.stderr
     blk = json.loads((folders / "k" / "metrics.json").read_text())
     assert blk["mean"]["psnr"] < 10
@@ -192,6 +199,4 @@ def test_psnr_cli_bad_inputs(args, needle):
 
 def test_psnr_cli_unreadable_image(folders):
     (folders / "pred" / "b.png").write_bytes(b"not a png")
-    assert "b.png" in _one_error_line(
-        _cli("psnr", "--pred", str(folders / "pred"), "--gt", str(folders / "gt"))
-    )
+    assert "b.png" in _one_error_line(_cli("psnr", "--pred", str(folders / "pred"), "--gt", str(folders / "gt")))

@@ -38,11 +38,30 @@ def full_run(root: Path) -> Path:
         run = Path(root) / "report_run"
         train(tiny_config(data, run, iters=20, log_every=2, val_every=10), overwrite=True, progress=False)
         assert eval_main(["psnr", "--run", str(run)]) == 0
-        assert eval_main(["mesh", "--run", str(run), "--out", str(run / "mesh.ply"), "--res", "48",
-                          "--method", "mc"]) == 0  # a 20-step run is not yet opaque enough for tsdf
+        assert (
+            eval_main(["mesh", "--run", str(run), "--out", str(run / "mesh.ply"), "--res", "48", "--method", "mc"]) == 0
+        )  # a 20-step run is not yet opaque enough for tsdf
         assert eval_main(["geometry", "--run", str(run), "--n-points", "5000"]) == 0
-        assert nerf_main(["render", "--run", str(run), "--path", "spiral", "--out", str(run / "spiral"),
-                          "--frames", "4", "--size", "24", "--device", "cpu"]) == 0
+        assert (
+            nerf_main(
+                [
+                    "render",
+                    "--run",
+                    str(run),
+                    "--path",
+                    "spiral",
+                    "--out",
+                    str(run / "spiral"),
+                    "--frames",
+                    "4",
+                    "--size",
+                    "24",
+                    "--device",
+                    "cpu",
+                ]
+            )
+            == 0
+        )
         _CACHE[key] = run
     return _CACHE[key]
 
@@ -111,11 +130,13 @@ def test_report_of_a_bare_run_lists_the_commands(bare_run):
     missing = re.findall(r'data-missing="([^"]*)"', html)
     assert len(missing) == 5, missing  # checkpoint, eval, spiral, geometry, mesh
     r = str(bare_run)
-    for cmd in (f"python -m eval psnr --run {r} --split test",
-                f"python -m nerf render --run {r} --path spiral --out {r}/spiral",
-                f"python -m eval geometry --run {r}",
-                f"python -m eval mesh --run {r} --out {r}/mesh.ply",
-                "python -m nerf train --data"):
+    for cmd in (
+        f"python -m eval psnr --run {r} --split test",
+        f"python -m nerf render --run {r} --path spiral --out {r}/spiral",
+        f"python -m eval geometry --run {r}",
+        f"python -m eval mesh --run {r} --out {r}/mesh.ply",
+        "python -m nerf train --data",
+    ):
         assert cmd in html, cmd
     assert 'alt="training curves"' in html  # what the run has is still shown
     assert _scene_data(html)["mesh"] is None  # the cameras alone are drawn
@@ -153,8 +174,9 @@ def _bad_mesh(tmp):
     return tmp / "src", ["mesh.ply", "cannot"]
 
 
-@pytest.mark.parametrize("case", [_plain, _missing_dir, _bad_eval_json, _bad_metrics_line, _bad_mesh],
-                         ids=lambda f: f.__name__.strip("_"))
+@pytest.mark.parametrize(
+    "case", [_plain, _missing_dir, _bad_eval_json, _bad_metrics_line, _bad_mesh], ids=lambda f: f.__name__.strip("_")
+)
 def test_report_bad_input_fails_cleanly(case, report_run, tmp_path):
     """One ``error:`` line naming the path, exit 2, nothing written (same contract as
     ``test_bad_input.py``)."""
@@ -207,13 +229,15 @@ def test_numeric_keys_are_generic():
 def _check_page(driver, page: Path, expect_canvas: bool) -> dict:
     driver.get(page.resolve().as_uri())
     if expect_canvas:
-        ready = wait_for(lambda: driver.execute_script(
-            "var c = document.getElementById('view3d-canvas'); return c && c.getAttribute('data-ready');"),
-            timeout=60)
+        ready = wait_for(
+            lambda: driver.execute_script(
+                "var c = document.getElementById('view3d-canvas'); return c && c.getAttribute('data-ready');"
+            ),
+            timeout=60,
+        )
         status = driver.find_element("id", "view3d-status").text
         assert ready, f"3D view not ready: {status}"
-    imgs = driver.execute_script(
-        "return Array.from(document.images).map(i => [i.alt, i.complete, i.naturalWidth]);")
+    imgs = driver.execute_script("return Array.from(document.images).map(i => [i.alt, i.complete, i.naturalWidth]);")
     assert imgs and all(ok and w > 0 for _, ok, w in imgs), imgs
     errors = console_errors(driver)
     assert not errors, errors
@@ -238,13 +262,16 @@ def test_report_in_chromium(report_page, tmp_path):
         col = d.execute_script(
             "var t = document.querySelector('table.views'); var ths = t.tHead.rows[0].cells;"
             "for (var i = 0; i < ths.length; i++) if (ths[i].textContent.trim().startsWith('psnr')"
-            " && ths[i].textContent.trim().length <= 6) return i; return -1;")
+            " && ths[i].textContent.trim().length <= 6) return i; return -1;"
+        )
         assert col > 0
 
         def psnrs():
             return d.execute_script(
                 f"return Array.from(document.querySelector('table.views').tBodies[0].rows)"
-                f".map(r => parseFloat(r.cells[{col}].getAttribute('data-value')));")
+                f".map(r => parseFloat(r.cells[{col}].getAttribute('data-value')));"
+            )
+
         assert psnrs() == sorted(psnrs())
         d.find_elements("css selector", "table.views th")[col].click()
         assert psnrs() == sorted(psnrs(), reverse=True)
@@ -254,8 +281,10 @@ def test_report_in_chromium(report_page, tmp_path):
         ActionChains(d).move_to_element(canvas).click_and_hold().move_by_offset(120, 40).release().perform()
         after = canvas.screenshot_as_png
         assert after != before
-    print(f"report in chromium: canvas {size[0]}x{size[1]} px, std {std:.1f}, "
-          f"{n_colors} colours, {time.monotonic() - t0:.1f} s")
+    print(
+        f"report in chromium: canvas {size[0]}x{size[1]} px, std {std:.1f}, "
+        f"{n_colors} colours, {time.monotonic() - t0:.1f} s"
+    )
 
 
 @needs_browser

@@ -117,8 +117,11 @@ def test_median_depth_matches_naive_twin():
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_median_depth_finite_at_extremes(dtype):
     edges = torch.sort(torch.rand(5, 9, dtype=dtype) * 1e4, dim=-1)[0]
-    for sigma in (torch.full((5, 8), 1e30, dtype=dtype), torch.zeros(5, 8, dtype=dtype),
-                  torch.full((5, 8), float("inf"), dtype=dtype)):
+    for sigma in (
+        torch.full((5, 8), 1e30, dtype=dtype),
+        torch.zeros(5, 8, dtype=dtype),
+        torch.full((5, 8), float("inf"), dtype=dtype),
+    ):
         d = median_depth(sigma, edges)
         assert torch.isfinite(d).all()
         assert ((d == 0) | ((d >= edges[:, 0]) & (d <= edges[:, -1]))).all()

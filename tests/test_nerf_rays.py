@@ -65,9 +65,7 @@ def test_centre_ray_looks_down_minus_z(dtype, seed):
     rot, trans = random_rotation(rng), rng.uniform(-10, 10, 3)
     c2w = make_c2w(rot, trans, dtype)
     cx, cy = 31.5, 17.0
-    o, d = camera_rays(
-        c2w, 40.0, 55.0, cx, cy, torch.tensor(cx, dtype=dtype), torch.tensor(cy, dtype=dtype)
-    )
+    o, d = camera_rays(c2w, 40.0, 55.0, cx, cy, torch.tensor(cx, dtype=dtype), torch.tensor(cy, dtype=dtype))
     tol = 1e-12 if dtype == torch.float64 else 1e-5
     np.testing.assert_allclose(d.double().numpy(), -rot[:, 2], atol=tol)
     np.testing.assert_allclose(o.double().numpy(), trans, atol=tol * 10)
@@ -98,9 +96,7 @@ def test_camera_rays_invert_the_pinhole_model(dtype, seed):
     v = rng.uniform(0, height, n)
     t = rng.uniform(0.1, 50.0, n)
     c2w_b = c2w.to(dtype) if seed % 3 else c2w[:3, :4].to(dtype)  # (4, 4) or (3, 4)
-    o, d = camera_rays(
-        c2w_b, fx, fy, cx, cy, torch.as_tensor(u, dtype=dtype), torch.as_tensor(v, dtype=dtype)
-    )
+    o, d = camera_rays(c2w_b, fx, fy, cx, cy, torch.as_tensor(u, dtype=dtype), torch.as_tensor(v, dtype=dtype))
     assert o.shape == d.shape == (n, 3) and o.dtype == d.dtype == dtype
     pts = o.double().numpy() + t[:, None] * d.double().numpy()
     pu, pv, z = project(c2w.numpy(), fx, fy, cx, cy, pts)
@@ -115,9 +111,7 @@ def test_camera_rays_batched_cameras(dtype):
     """Per-ray c2w (n, 4, 4) and per-ray intrinsics broadcast like the training loop uses them."""
     rng = np.random.default_rng(0)
     n = 16
-    c2ws = torch.stack(
-        [make_c2w(random_rotation(rng), rng.uniform(-5, 5, 3), dtype) for _ in range(n)]
-    )
+    c2ws = torch.stack([make_c2w(random_rotation(rng), rng.uniform(-5, 5, 3), dtype) for _ in range(n)])
     K = torch.as_tensor(rng.uniform([50, 50, 10, 10], [200, 200, 30, 30], (n, 4)), dtype=dtype)
     u = torch.as_tensor(rng.uniform(0, 40, n), dtype=dtype)
     v = torch.as_tensor(rng.uniform(0, 40, n), dtype=dtype)
@@ -210,9 +204,7 @@ def test_axis_parallel_rays(dtype, sign):
     t_near, t_far, hit = ray_aabb(o, d, aabb)
     assert torch.isfinite(t_near).all() and torch.isfinite(t_far).all()
     assert hit.tolist() == [True, True, True, False, True]
-    torch.testing.assert_close(
-        t_near, torch.tensor([3.5, 3.5, 0.0, t_near[3].item(), 0.0], dtype=dtype)
-    )
+    torch.testing.assert_close(t_near, torch.tensor([3.5, 3.5, 0.0, t_near[3].item(), 0.0], dtype=dtype))
     torch.testing.assert_close(t_far[[0, 1, 2, 4]], torch.tensor([4.5, 4.5, 1.3, 2.0], dtype=dtype))
     assert t_near[3] == t_far[3]
 
@@ -251,16 +243,11 @@ def test_origins_on_faces_and_inside(dtype):
     torch.testing.assert_close(t_far, torch.tensor([r[3] for r in rows], dtype=dtype))
     # origins strictly inside, any direction: the interval starts at near = 0
     g = torch.Generator().manual_seed(0)
-    o_in = aabb[0] + (aabb[1] - aabb[0]) * torch.rand(64, 3, generator=g, dtype=torch.float64).to(
-        dtype
-    )
+    o_in = aabb[0] + (aabb[1] - aabb[0]) * torch.rand(64, 3, generator=g, dtype=torch.float64).to(dtype)
     d_in = torch.randn(64, 3, generator=g, dtype=torch.float64).to(dtype)
     t_near, t_far, hit = ray_aabb(o_in, d_in, aabb)
     assert hit.all() and torch.all(t_near == 0) and torch.all(t_far > 0)
-    assert torch.all(
-        (o_in + t_far[:, None] * d_in - aabb.mean(0)).abs()
-        <= (aabb[1] - aabb[0]) / 2 * (1 + 1e-5) + 1e-6
-    )
+    assert torch.all((o_in + t_far[:, None] * d_in - aabb.mean(0)).abs() <= (aabb[1] - aabb[0]) / 2 * (1 + 1e-5) + 1e-6)
 
 
 @pytest.mark.parametrize("dtype", DTYPES)

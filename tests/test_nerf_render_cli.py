@@ -60,8 +60,9 @@ def test_render_test_split(run_dir, tmp_path, capsys):
 
 def test_render_spiral(run_dir, tmp_path, capsys):
     out = tmp_path / "spiral"
-    rc, stdout, err = _render(capsys, "--run", run_dir, "--path", "spiral", "--frames", "4", "--out", out,
-                              "--size", "24", "--device", "cpu")
+    rc, stdout, err = _render(
+        capsys, "--run", run_dir, "--path", "spiral", "--frames", "4", "--out", out, "--size", "24", "--device", "cpu"
+    )
     assert rc == 0, err
     names = sorted(p.name for p in out.iterdir())
     assert names == sorted([f"{i:03d}{s}.png" for i in range(4) for s in ("", "_depth")] + ["video.gif"])

@@ -79,11 +79,7 @@ def _check_render(sigma_np, deltas_np, dtype):
     loss = (w * coef).sum() + trans.sum() + alpha.sum() + out["rgb"].sum() + out["opacity"].sum()
     loss = loss + (out["depth"] / (1 + t_mid[:, -1])).sum()
     loss.backward()
-    assert (
-        torch.isfinite(sigma.grad).all()
-        and torch.isfinite(deltas.grad).all()
-        and torch.isfinite(rgb.grad).all()
-    )
+    assert torch.isfinite(sigma.grad).all() and torch.isfinite(deltas.grad).all() and torch.isfinite(rgb.grad).all()
     return w.detach()
 
 
@@ -124,9 +120,7 @@ pdf_weight = st.one_of(
     st.floats(0.0, 1e30, allow_nan=False),
     st.floats(0.0, 1.0, allow_nan=False),
 )
-bin_width = st.one_of(
-    st.sampled_from([0.0, 0.0, 1e-6, 1.0]), st.floats(0.0, 100.0, allow_nan=False)
-)
+bin_width = st.one_of(st.sampled_from([0.0, 0.0, 1e-6, 1.0]), st.floats(0.0, 100.0, allow_nan=False))
 
 
 @st.composite
@@ -141,9 +135,7 @@ def pdf_cases(draw):
         w = np.zeros(n)
         w[draw(st.integers(0, n - 1))] = draw(st.sampled_from([1.0, 1e30, 1e-30]))
     elif kind == "spikes":
-        w = np.array(
-            draw(st.lists(st.sampled_from([0.0, 1e30, 1e-30, 1.0]), min_size=n, max_size=n))
-        )
+        w = np.array(draw(st.lists(st.sampled_from([0.0, 1e30, 1e-30, 1.0]), min_size=n, max_size=n)))
     else:
         w = np.array(draw(st.lists(pdf_weight, min_size=n, max_size=n)))
     widths = np.array(draw(st.lists(bin_width, min_size=n, max_size=n))).reshape(n_rays, n_bins)
@@ -161,9 +153,7 @@ def _sampling_properties(case):
         edges = torch.as_tensor(edges_np).to(dtype)
         edges = torch.cummax(edges, -1).values  # keep them sorted after rounding to float32
         w = torch.as_tensor(w_np).to(dtype)
-        t = sample_pdf(
-            edges, w, n_samples, deterministic, generator=torch.Generator().manual_seed(seed)
-        )
+        t = sample_pdf(edges, w, n_samples, deterministic, generator=torch.Generator().manual_seed(seed))
         assert t.shape == (edges.shape[0], n_samples) and t.dtype == dtype
         assert torch.isfinite(t).all()
         assert torch.all(t[:, 1:] >= t[:, :-1]), (edges, t)
@@ -286,9 +276,7 @@ def _ray_properties(case):
         c2w[:3, :3], c2w[:3, 3] = rot, case["origin"]
         # a face / corner origin has the same float64 numbers as lo / hi there: equal after rounding
         c2w_t = torch.as_tensor(c2w).to(dtype)
-        o, d = camera_rays(
-            c2w_t, fx, fy, cx, cy, torch.as_tensor(u).to(dtype), torch.as_tensor(v).to(dtype)
-        )
+        o, d = camera_rays(c2w_t, fx, fy, cx, cy, torch.as_tensor(u).to(dtype), torch.as_tensor(v).to(dtype))
         if case["rot_kind"] == "axis":
             assert int((d[0] == 0).sum()) == 2  # the centre ray is axis-parallel
         t_near, t_far, hit = ray_aabb(o, d, aabb)
@@ -307,9 +295,7 @@ def _ray_properties(case):
                 assert not hit[i] or float(t_far[i] - t_near[i]) <= tol, (i, o64[i], d64[i])
             elif ref[1] - ref[0] > 2 * tol:
                 assert hit[i], (i, o64[i], d64[i], ref)
-                assert (
-                    abs(float(t_near[i]) - ref[0]) <= tol and abs(float(t_far[i]) - ref[1]) <= tol
-                ), (i, ref)
+                assert abs(float(t_near[i]) - ref[0]) <= tol and abs(float(t_far[i]) - ref[1]) <= tol, (i, ref)
         # certain misses: outside the box beyond a face plane and not moving towards it
         away = ((o64 > hi_t) & (d64 >= 0)) | ((o64 < lo_t) & (d64 <= 0))
         assert not hit[torch.as_tensor(away.any(-1))].any()

@@ -89,8 +89,9 @@ def test_view_of_a_non_run_is_one_line_error(tmp_path):
 
     (tmp_path / "plain").mkdir()
     before = snapshot(tmp_path)
-    assert_user_error(run_cli("nerf", "view", "--run", tmp_path / "plain", "--port", "0"),
-                      "plain/config.json", "not a run directory")
+    assert_user_error(
+        run_cli("nerf", "view", "--run", tmp_path / "plain", "--port", "0"), "plain/config.json", "not a run directory"
+    )
     assert not diff_snapshots(before, snapshot(tmp_path))
 
 
@@ -115,8 +116,22 @@ def _listening(port: int) -> list[str]:
 def test_viewer_in_chromium(report_run, tmp_path):
     pytest.importorskip("viser")
     t0 = time.monotonic()
-    p = popen_cli("nerf", "view", "--run", report_run, "--port", "0", "--device", "cpu",
-                  "--render-res", "48", "--preview-res", "16", "--still-after", "0.2")
+    p = popen_cli(
+        "nerf",
+        "view",
+        "--run",
+        report_run,
+        "--port",
+        "0",
+        "--device",
+        "cpu",
+        "--render-res",
+        "48",
+        "--preview-res",
+        "16",
+        "--still-after",
+        "0.2",
+    )
     err_lines: list[str] = []
     out_lines: list[str] = []
     threading.Thread(target=lambda: err_lines.extend(iter(p.stderr.readline, "")), daemon=True).start()
@@ -130,14 +145,14 @@ def test_viewer_in_chromium(report_run, tmp_path):
         assert _listening(port) == ["0100007F"], _listening(port)  # 127.0.0.1 only
         with chrome() as d:
             d.get(url)
-            assert wait_for(lambda: "Connected" in d.find_element("tag name", "body").text, 60), \
-                d.find_element("tag name", "body").text[:500]
+            assert wait_for(lambda: "Connected" in d.find_element("tag name", "body").text, 60), d.find_element(
+                "tag name", "body"
+            ).text[:500]
             assert wait_for(lambda: any("connected" in ln for ln in err_lines), 30)
             rendered = wait_for(lambda: any("rendered 48x" in ln for ln in err_lines), 90)
             assert rendered, "".join(err_lines)
             time.sleep(1.0)  # let the background image reach the canvas
-            canvas = max(d.find_elements("tag name", "canvas"),
-                         key=lambda c: c.size["width"] * c.size["height"])
+            canvas = max(d.find_elements("tag name", "canvas"), key=lambda c: c.size["width"] * c.size["height"])
             png = canvas.screenshot_as_png
             (tmp_path / "viewer.png").write_bytes(png)
             size, std, n_colors = png_stats(png)
@@ -146,8 +161,10 @@ def test_viewer_in_chromium(report_run, tmp_path):
         assert p.wait(timeout=30) == 0, "".join(err_lines)
         assert wait_for(lambda: any("viewer stopped" in ln for ln in out_lines), 5), out_lines
         assert "Traceback" not in "".join(err_lines), "".join(err_lines)
-        print(f"viewer in chromium: canvas {size[0]}x{size[1]} px, std {std:.1f}, {n_colors} colours, "
-              f"{time.monotonic() - t0:.1f} s")
+        print(
+            f"viewer in chromium: canvas {size[0]}x{size[1]} px, std {std:.1f}, {n_colors} colours, "
+            f"{time.monotonic() - t0:.1f} s"
+        )
     finally:
         if p.poll() is None:
             p.kill()

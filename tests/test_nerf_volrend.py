@@ -56,9 +56,7 @@ def test_weights_match_nerfacc(dtype, seed):
     torch.testing.assert_close(trans, trans_ref, atol=1e-6, rtol=0)
     torch.testing.assert_close(trans, trans_ref2, atol=1e-6, rtol=0)
     torch.testing.assert_close(alpha, alpha_ref, atol=1e-6, rtol=0)
-    torch.testing.assert_close(
-        render_transmittance(sigma, t_ends - t_starts), trans_ref, atol=1e-6, rtol=0
-    )
+    torch.testing.assert_close(render_transmittance(sigma, t_ends - t_starts), trans_ref, atol=1e-6, rtol=0)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -97,9 +95,7 @@ def test_weight_gradients_match_nerfacc(seed):
 def test_gradcheck_render_and_composite():
     g = torch.Generator().manual_seed(3)
     n_rays, n_samples = 3, 6
-    sigma = (
-        0.5 + 1.5 * torch.rand(n_rays, n_samples, generator=g, dtype=torch.float64)
-    ).requires_grad_(True)
+    sigma = (0.5 + 1.5 * torch.rand(n_rays, n_samples, generator=g, dtype=torch.float64)).requires_grad_(True)
     rgb = torch.rand(n_rays, n_samples, 3, generator=g, dtype=torch.float64).requires_grad_(True)
     deltas = 0.1 + 0.2 * torch.rand(n_rays, n_samples, generator=g, dtype=torch.float64)
     t_mid = 1.0 + torch.cumsum(deltas, dim=-1) - 0.5 * deltas
@@ -136,9 +132,7 @@ def test_step_density_gives_known_depth_colour_opacity(dtype, step_sigma, depth)
     t_mid = 0.5 * (edges[:, 1:] + edges[:, :-1])
     sigma = torch.where(t_mid >= depth, torch.full_like(t_mid, step_sigma), torch.zeros_like(t_mid))
     colour = torch.tensor([0.1, 0.7, 0.3], dtype=dtype)
-    rgb = torch.where(
-        (t_mid >= depth)[..., None], colour, torch.tensor([1.0, 0.0, 1.0], dtype=dtype)
-    )
+    rgb = torch.where((t_mid >= depth)[..., None], colour, torch.tensor([1.0, 0.0, 1.0], dtype=dtype))
     w, trans, _ = render_weights(sigma, edges[:, 1:] - edges[:, :-1])
     out = composite(w, rgb, t_mid, background=torch.ones(3, dtype=dtype))
     bin_width = (far - near) / n
@@ -163,9 +157,7 @@ def test_constant_density_closed_form(dtype, sigma_val, n_samples):
     expected = 1.0 - math.exp(-sigma_val * (far - near))
     tol = 1e-12 if dtype == torch.float64 else 2e-6
     assert abs(out["opacity"].item() - expected) < tol
-    torch.testing.assert_close(
-        out["rgb"], torch.full((1, 3), expected, dtype=dtype), atol=tol, rtol=0
-    )
+    torch.testing.assert_close(out["rgb"], torch.full((1, 3), expected, dtype=dtype), atol=tol, rtol=0)
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
@@ -216,20 +208,14 @@ def test_two_shells_transmittance():
     w, trans, _ = render_weights(sigma, deltas)
     expected_w = [0.0, 1 - math.exp(-a), 0.0, math.exp(-a) * (1 - math.exp(-b)), 0.0]
     expected_t = [1.0, 1.0, math.exp(-a), math.exp(-a), math.exp(-a - b)]
-    torch.testing.assert_close(
-        w[0], torch.tensor(expected_w, dtype=torch.float64), atol=1e-14, rtol=0
-    )
-    torch.testing.assert_close(
-        trans[0], torch.tensor(expected_t, dtype=torch.float64), atol=1e-14, rtol=0
-    )
+    torch.testing.assert_close(w[0], torch.tensor(expected_w, dtype=torch.float64), atol=1e-14, rtol=0)
+    torch.testing.assert_close(trans[0], torch.tensor(expected_t, dtype=torch.float64), atol=1e-14, rtol=0)
 
 
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_optical_thickness_clamps(dtype):
     sigma = torch.tensor([0.0, math.inf, math.inf, 1e30, 2.0, -1.0, 5.0], dtype=dtype)
-    deltas = torch.tensor(
-        [1e30, 0.0, 1.0, 1e10, 0.5, 1.0, -1.0], dtype=dtype
-    )  # intervals in [0, inf)
+    deltas = torch.tensor([1e30, 0.0, 1.0, 1e10, 0.5, 1.0, -1.0], dtype=dtype)  # intervals in [0, inf)
     tau = optical_thickness(sigma, deltas)
     expected = torch.tensor([0.0, 0.0, MAX_TAU, MAX_TAU, 1.0, 0.0, 0.0], dtype=dtype)
     assert torch.equal(tau, expected)
@@ -270,16 +256,12 @@ def test_thin_layer_after_thick_layer_sum_of_weights(dtype):
     (An exclusive sum computed as ``cumsum(tau) - tau`` loses the small tau to rounding next to a
     large one, which makes T rise again and the weights sum above 1.)
     """
-    sigma = torch.tensor(
-        [[3e-4, 0.0, 1e4], [1e-9, 1e-9, 5e3], [0.1, 0.0, MAX_TAU * 10]], dtype=dtype
-    )
+    sigma = torch.tensor([[3e-4, 0.0, 1e4], [1e-9, 1e-9, 5e3], [0.1, 0.0, MAX_TAU * 10]], dtype=dtype)
     deltas = torch.ones_like(sigma)
     w, trans, _ = render_weights(sigma, deltas)
     assert torch.all(trans[:, 1:] <= trans[:, :-1])
     assert torch.all(w.sum(-1) <= 1 + 1e-6)
-    torch.testing.assert_close(
-        trans[:, 2], torch.exp(-(sigma[:, 0] + sigma[:, 1])), atol=1e-7, rtol=0
-    )
+    torch.testing.assert_close(trans[:, 2], torch.exp(-(sigma[:, 0] + sigma[:, 1])), atol=1e-7, rtol=0)
     torch.testing.assert_close(render_transmittance(sigma, deltas), trans, atol=0, rtol=0)
 
 
@@ -301,6 +283,4 @@ def test_composite_depth_and_background_per_ray(dtype):
     torch.testing.assert_close(out["depth"], depth)
     torch.testing.assert_close(out["rgb"], rgb_ref)
     # depth is an expected value of t: inside the sampled range where the opacity is not tiny
-    assert torch.all(out["depth"][2:] >= t_mid[2:, 0]) and torch.all(
-        out["depth"][2:] <= t_mid[2:, -1]
-    )
+    assert torch.all(out["depth"][2:] >= t_mid[2:, 0]) and torch.all(out["depth"][2:] <= t_mid[2:, -1])

@@ -33,10 +33,30 @@ SCALES = (1e-3, 1.0, 1e3)
 
 def _make_scene(mesh_path: Path, out: Path) -> None:
     subprocess.run(
-        [sys.executable, "-m", "datagen", "make-scene", "--mesh", str(mesh_path), "--out", str(out),
-         "--size", "32", "--views", "16", "--val-views", "2", "--test-views", "2",
-         "--supersample", "2", "--quiet"],
-        check=True, capture_output=True, timeout=120,
+        [
+            sys.executable,
+            "-m",
+            "datagen",
+            "make-scene",
+            "--mesh",
+            str(mesh_path),
+            "--out",
+            str(out),
+            "--size",
+            "32",
+            "--views",
+            "16",
+            "--val-views",
+            "2",
+            "--test-views",
+            "2",
+            "--supersample",
+            "2",
+            "--quiet",
+        ],
+        check=True,
+        capture_output=True,
+        timeout=120,
     )
 
 
@@ -87,9 +107,22 @@ def _scaled_copy(src: Path, dst: Path, s: float) -> Path:
 
 
 def _fit_psnr(data: Path, out: Path) -> float:
-    cfg = TrainConfig(data=str(data), out=str(out), iters=60, rays=512, n_coarse=24, n_fine=24,
-                      res_density=32, res_color=16, coarse_res_density=16, coarse_res_color=8,
-                      val_every=0, ckpt_every=10**6, occ_res=16, threads=1)
+    cfg = TrainConfig(
+        data=str(data),
+        out=str(out),
+        iters=60,
+        rays=512,
+        n_coarse=24,
+        n_fine=24,
+        res_density=32,
+        res_color=16,
+        coarse_res_density=16,
+        coarse_res_color=8,
+        val_every=0,
+        ckpt_every=10**6,
+        occ_res=16,
+        threads=1,
+    )
     res = train(cfg, overwrite=True, progress=False)
     from nerf.checkpoint import load_run
 
@@ -99,7 +132,9 @@ def _fit_psnr(data: Path, out: Path) -> float:
     mses = []
     for i in range(fr.n):
         gt = composite_on(torch.from_numpy(fr.images[i]), bg)
-        img = render_image(run.model, torch.from_numpy(fr.c2w[i]), fr.intrinsics(i), fr.width, fr.height, run.config, bg)
+        img = render_image(
+            run.model, torch.from_numpy(fr.c2w[i]), fr.intrinsics(i), fr.width, fr.height, run.config, bg
+        )
         assert torch.isfinite(img["rgb"]).all() and torch.isfinite(img["depth"]).all()
         mses.append(float(((img["rgb"] - gt) ** 2).mean()))
     return 10 * math.log10(1 / np.mean(mses))
