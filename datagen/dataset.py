@@ -203,14 +203,14 @@ def read_image(path: Path, where: str) -> np.ndarray:
 def _pil_rgba(im) -> np.ndarray:
     """A loaded PIL image (any mode but F) as float32 RGBA (h, w, 4) in [0, 1]."""
     if im.mode in ("I;16", "I;16B", "I;16L", "I"):
-        a = np.asarray(im, dtype=np.float64)
-        peak = 65535.0 if im.mode.startswith("I;16") or a.max() > 255 else 255.0
-        g = (a / peak).astype(np.float32)
+        grey = np.asarray(im, dtype=np.float64)
+        peak = 65535.0 if im.mode.startswith("I;16") or grey.max() > 255 else 255.0
+        g = (grey / peak).astype(np.float32)
         return np.stack([g, g, g, np.ones_like(g)], -1)
     if im.mode not in ("RGBA", "RGB", "L", "LA"):  # palette and the rest
         im = im.convert("RGBA")
-    a = np.asarray(im)
-    a = a.astype(np.float32) / (65535.0 if a.dtype == np.uint16 else 255.0)
+    raw = np.asarray(im)
+    a = raw.astype(np.float32) / (65535.0 if raw.dtype == np.uint16 else 255.0)
     if a.ndim == 2:
         a = a[..., None]
     one = np.ones_like(a[..., :1])
@@ -352,7 +352,7 @@ def _read_frames(root: Path, json_path: Path, meta: dict, frames: list, load_dep
         names.append(fr["file_path"])
         if load_depth and "depth_path" in fr:
             depths.append(downscale_image(_read_depth(root, fr, (h, w), where), downscale, True))
-    if not images:
+    if not images or size is None:
         raise DatasetError(f"{json_path}: frames: empty list")
     # pixel-edge coordinates scale with the image: x_small = x * (w_small / w)
     sx, sy = images[0].shape[1] / size[1], images[0].shape[0] / size[0]
@@ -516,14 +516,11 @@ def _read_ngp_splits(root: Path, splits, load_depth: bool, downscale: int):
     held = [f for i, f in enumerate(frames) if i % 8 == 0 and len(frames) > 1]
     train = [f for i, f in enumerate(frames) if not (i % 8 == 0 and len(frames) > 1)]
     parts = {"train": train, "val": held, "test": held}
-    out = {}
+    out: dict[str, Frames] = {}
     for s in splits:
         if parts.get(s):
-            out[s] = (
-                out.get("val")
-                if s == "test" and "val" in out
-                else _read_frames(root, jp, meta, parts[s], load_depth, downscale)
-            )
+            same = s == "test" and "val" in out  # the same held-out frames: read them once
+            out[s] = out["val"] if same else _read_frames(root, jp, meta, parts[s], load_depth, downscale)
     if not out:
         raise DatasetError(f"{root}: none of the splits {splits} found")
     return out, meta, str(jp)

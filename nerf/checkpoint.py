@@ -47,6 +47,13 @@ def list_checkpoints(run: Path) -> list[Path]:
     return [p for _, p in sorted(found, reverse=True)]
 
 
+def _step_of(path: Path) -> int:
+    """The step of a file that :func:`list_checkpoints` returned."""
+    m = _NAME.match(path.name)
+    assert m is not None, path
+    return int(m.group(1))
+
+
 def save_checkpoint(run: Path, step: int, state: dict, keep: int = 3) -> Path:
     """Atomically write ``state`` as the checkpoint of ``step``; prune to the newest ``keep``."""
     d = ckpt_dir(run)
@@ -63,7 +70,7 @@ def save_checkpoint(run: Path, step: int, state: dict, keep: int = 3) -> Path:
     # the checkpoint just written is the newest: a higher step is a stray or a leftover of the run
     # that --overwrite replaced (load_latest would pick it); then keep the newest ``keep``
     names = list_checkpoints(run)
-    newer = [q for q in names if int(_NAME.match(q.name).group(1)) > step]
+    newer = [q for q in names if _step_of(q) > step]
     older = [q for q in names if q not in newer]
     for old in newer + older[max(1, keep) :]:
         old.unlink(missing_ok=True)

@@ -68,7 +68,7 @@ class TrainConfig:
     chunk: int = _f(8192, "rays per chunk when rendering full images")
     log_every: int = _f(25, "write a metrics.jsonl line every N steps")
     max_val_size: int = _f(0, "render validation images at most this wide (0 = full size)")
-    downscale: int = _f(1, "load every image N times smaller (area average; intrinsics scaled): e.g. 4 for instant-ngp's 1080x1920 fox")
+    downscale: int = _f(1, "load every image N times smaller (area average; intrinsics scaled to match)")
 
 
 PRESETS: dict[str, dict] = {

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import torch
@@ -56,7 +57,7 @@ def render_run(
     from nerf.train import resolve_device
 
     run = load_run_checked(run_dir, "--run", resolve_device(device))
-    dev = run.model.aabb.device
+    dev = cast(torch.Tensor, run.model.aabb).device
     if path in ("test", "val", "train"):
         ds = run.dataset(splits=(path,))
         if path not in ds.splits:
@@ -85,10 +86,9 @@ def render_run(
     bg = run.eval_background
     for i, (c2w, K, w, h) in enumerate(tqdm(cams, desc="render", unit="view")):
         r = render_image(run.model, torch.as_tensor(c2w, device=dev), K, w, h, run.config, bg)
+        near, far = float(cast(torch.Tensor, run.model.near)), float(cast(torch.Tensor, run.model.far))
         rgb = (r["rgb"].clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
-        dep = colorize_depth(
-            r["depth"].cpu().numpy(), r["opacity"].cpu().numpy(), float(run.model.near), float(run.model.far)
-        )
+        dep = colorize_depth(r["depth"].cpu().numpy(), r["opacity"].cpu().numpy(), near, far)
         iio.imwrite(out / f"{i:03d}.png", rgb)
         iio.imwrite(out / f"{i:03d}_depth.png", dep)
         frames.append(np.concatenate([rgb, dep], axis=1))

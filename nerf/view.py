@@ -32,6 +32,7 @@ import numpy as np
 
 from nerfkit.config import config_field
 from nerfkit.errors import UserError
+from nerfkit.image import background_rgb, composite
 from nerfkit.mesh import load_mesh
 
 log = logging.getLogger("nerf.view")
@@ -90,11 +91,11 @@ def _thumb(rgba: np.ndarray, longest: int) -> np.ndarray:
     """(h, w, 4) float RGBA -> (h', w', 3) uint8 on white, longest side ``longest``."""
     from PIL import Image
 
-    rgb = rgba[..., :3] * rgba[..., 3:4] + (1 - rgba[..., 3:4])
+    rgb = composite(rgba, background_rgb("white"))
     im = Image.fromarray(np.round(np.clip(rgb, 0, 1) * 255).astype(np.uint8))
     s = longest / max(im.size)
     if s < 1:
-        im = im.resize((max(1, round(im.size[0] * s)), max(1, round(im.size[1] * s))), Image.BILINEAR)
+        im = im.resize((max(1, round(im.size[0] * s)), max(1, round(im.size[1] * s))), Image.Resampling.BILINEAR)
     return np.asarray(im)
 
 
@@ -178,7 +179,7 @@ def _load(cfg: ViewConfig):
         from nerf.train import resolve_device
 
         run = load_run_checked(cfg.run, "--run", resolve_device(cfg.device))
-    data_dir = Path(cfg.data) if cfg.data else Path(run.data_dir)
+    data_dir = Path(cfg.data) if cfg.data or run is None else Path(run.data_dir)
     ds = run.dataset(data_dir=data_dir) if run else load_dataset(data_dir, ("train",), False)
     mesh_path = Path(cfg.run) / "mesh.ply" if cfg.run else None
     pred_mesh = load_mesh(mesh_path) if mesh_path is not None and mesh_path.is_file() else None
