@@ -96,32 +96,20 @@ def run_job(scene: str, data: Path, name: str, overrides: dict, minutes: float, 
     import torch
 
     from datagen.dataset import load_dataset
-    from eval.geometry import compare_meshes, load_mesh
-    from eval.mesh import MeshConfig, mesh_from_run
     from eval.psnr import PsnrConfig, eval_run
     from nerf.checkpoint import load_run
     from nerf.config import TrainConfig
     from nerf.train import train, validate
+    from nerfkit.mesh import load_mesh
 
     torch.set_num_threads(args.threads)
     slug = name.split(" ")[0]
     run_dir = BENCH / ".cache" / "geometry" / "runs" / f"{scene}-{slug}-{minutes:g}min"
-    cfg = dataclasses.replace(
-        TrainConfig(),
-        data=str(data),
-        out=str(run_dir),
-        minutes=minutes,
-        iters=10**6,
-        seed=args.seed,
-        threads=args.threads,
-        val_every=0,
-        ckpt_every=10**6,
-        **overrides,
-    )
+    fixed = dict(iters=10**6, seed=args.seed, threads=args.threads, val_every=0, ckpt_every=10**6)
+    cfg = TrainConfig(data=str(data), out=str(run_dir), minutes=minutes, **fixed, **overrides)
     test = load_dataset(data, splits=("test",), load_depth=False).splits["test"]
     at = {"psnr": None, "step": None}
     cpu0 = os.times()
-
     every_view = dataclasses.replace(cfg, val_views=test.n)
 
     def callback(step, wall, model):
@@ -134,6 +122,28 @@ def run_job(scene: str, data: Path, name: str, overrides: dict, minutes: float, 
 
     t0 = time.perf_counter()
     result = train(cfg, progress=False, overwrite=True, callback=callback)
+    rec = _train_record(scene, name, minutes, result, cpu0, t0, at, args, overrides, run_dir)
+    ev = eval_run(PsnrConfig(run=str(run_dir), split="test", save_images=False))
+    mean = ev["mean"]
+    for k in ("psnr", "ssim", "psnr_masked", "depth_mae_rel", "depth_median_mae_rel"):
+        rec[k] = mean.get(k)
+    run = load_run(run_dir)
+    gt = load_mesh(load_dataset(data, splits=("train",), load_depth=False).mesh_path)
+    for method in ("mc", "tsdf"):
+        rec[method] = mesh_record(run, gt, method, args.n_points)
+    print(
+        f"[geometry] {scene}/{name}: {rec['steps']} steps, PSNR {rec['psnr']:.2f} "
+        f"(@{args.psnr_at:g}s {rec[f'psnr@{args.psnr_at:g}s'] or float('nan'):.2f}), depth median "
+        f"{100 * rec['depth_median_mae_rel']:.2f}% / expected {100 * rec['depth_mae_rel']:.2f}%, "
+        f"F@1% mc {rec['mc']['F@1%']:.3f} tsdf {rec['tsdf']['F@1%']:.3f}",
+        file=sys.stderr,
+        flush=True,
+    )
+    return rec
+
+
+def _train_record(scene, name, minutes, result, cpu0, t0, at, args, overrides, run_dir) -> dict:
+    """The training columns of a row: steps, speed, CPU use, the PSNR at --psnr-at."""
     cpu1 = os.times()
     rec = {
         "scene": scene,
@@ -149,39 +159,31 @@ def run_job(scene: str, data: Path, name: str, overrides: dict, minutes: float, 
     metrics = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
     spr = [m["samples_per_ray"] for m in metrics if "samples_per_ray" in m]
     rec["samples_per_ray"] = sum(spr[-20:]) / max(1, len(spr[-20:]))
-    ev = eval_run(PsnrConfig(run=str(run_dir), split="test", save_images=False))
-    mean = ev["mean"]
-    for k in ("psnr", "ssim", "psnr_masked", "depth_mae_rel", "depth_median_mae_rel"):
-        rec[k] = mean.get(k)
-    run = load_run(run_dir)
-    gt = load_mesh(load_dataset(data, splits=("train",), load_depth=False).mesh_path)
-    for method in ("mc", "tsdf"):
-        t1 = time.perf_counter()
-        mesh = mesh_from_run(run, MeshConfig(run=str(run_dir), method=method, progress=False))
-        t_mesh = time.perf_counter() - t1
-        g = compare_meshes(mesh, gt, n_points=args.n_points)
-        f = {round(t["tau_fraction_of_diagonal"], 4): t["fscore"] for t in g["thresholds"]}
-        rec[method] = {
-            "F@0.5%": f.get(0.005),
-            "F@1%": g["fscore"],
-            "F@2%": f.get(0.02),
-            "precision": g["precision"],
-            "recall": g["recall"],
-            "chamfer_l1": g["chamfer_l1"],
-            "vertices": len(mesh.vertices),
-            "faces": len(mesh.faces),
-            "extract_s": t_mesh,
-            "thresholds": g["thresholds"],
-        }
-    print(
-        f"[geometry] {scene}/{name}: {rec['steps']} steps, PSNR {rec['psnr']:.2f} "
-        f"(@{args.psnr_at:g}s {rec[f'psnr@{args.psnr_at:g}s'] or float('nan'):.2f}), depth median "
-        f"{100 * rec['depth_median_mae_rel']:.2f}% / expected {100 * rec['depth_mae_rel']:.2f}%, "
-        f"F@1% mc {rec['mc']['F@1%']:.3f} tsdf {rec['tsdf']['F@1%']:.3f}",
-        file=sys.stderr,
-        flush=True,
-    )
     return rec
+
+
+def mesh_record(run, gt, method: str, n_points: int) -> dict:
+    """Extract the run's mesh with ``method`` (eval mesh's defaults) and score it against ``gt``."""
+    from eval.geometry import compare_meshes
+    from eval.mesh import MeshConfig, mesh_from_run
+
+    t1 = time.perf_counter()
+    mesh = mesh_from_run(run, MeshConfig(run=str(run.run_dir), method=method, progress=False))
+    t_mesh = time.perf_counter() - t1
+    g = compare_meshes(mesh, gt, n_points=n_points)
+    f = {round(t["tau_fraction_of_diagonal"], 4): t["fscore"] for t in g["thresholds"]}
+    return {
+        "F@0.5%": f.get(0.005),
+        "F@1%": g["fscore"],
+        "F@2%": f.get(0.02),
+        "precision": g["precision"],
+        "recall": g["recall"],
+        "chamfer_l1": g["chamfer_l1"],
+        "vertices": len(mesh.vertices),
+        "faces": len(mesh.faces),
+        "extract_s": t_mesh,
+        "thresholds": g["thresholds"],
+    }
 
 
 def _fmt(x, spec=".3f", scale=1.0):
@@ -295,10 +297,14 @@ def main(argv=None) -> None:
         if s and abl
         for a in abl
     ]
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    write_results(Path(args.out), rows, ablations, args, argv, time.perf_counter() - t_all)
+
+
+def write_results(out: Path, rows: list, ablations: list, args, argv, elapsed_s: float) -> None:
+    """results.json, results.md and geometry.png of the default rows and the ablations."""
     import torch
 
+    out.mkdir(parents=True, exist_ok=True)
     meta = {
         "command": "python bench/bench_geometry.py " + " ".join(sys.argv[1:] if argv is None else argv),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
@@ -306,7 +312,7 @@ def main(argv=None) -> None:
         "cpus": os.cpu_count(),
         "torch": torch.__version__,
         "threads": args.threads,
-        "elapsed_min": (time.perf_counter() - t_all) / 60.0,
+        "elapsed_min": elapsed_s / 60.0,
     }
     (out / "results.json").write_text(json.dumps({"meta": meta, "default": rows, "ablations": ablations}, indent=1))
     key = f"psnr@{args.psnr_at:g}s"

@@ -166,6 +166,15 @@ def plot(summary_rows: list[dict], results: list[dict], path: Path) -> None:
 
 
 def markdown(summary: dict, args, cmd: str, elapsed: float) -> str:
+    """results.md: the run's facts and PSNR table, then kornia, dense, throughput, mesh, failures."""
+    md = _md_psnr(summary, args, cmd, elapsed)
+    md += _md_kornia(summary, args) + _md_dense(summary) + _md_probe(summary) + _md_mesh(summary)
+    md += _md_failed(summary)
+    return "\n".join(md) + "\n"
+
+
+def _md_psnr(summary: dict, args, cmd: str, elapsed: float) -> list[str]:
+    """The header (date, CPU, command, scenes) and the PSNR-against-time table."""
     import torch
 
     times = summary["times"]
@@ -215,10 +224,16 @@ def markdown(summary: dict, args, cmd: str, elapsed: float) -> str:
         _table(head, rows),
         "",
     ]
+    return md
+
+
+def _md_kornia(summary: dict, args) -> list[str]:
+    """default against kornia.nerf at the largest report time within the budget."""
+    md: list[str] = []
     # kornia vs default
     kk = []
     by = {(r["scene"], r["config"]): r for r in summary["rows"]}
-    tk = str(max(t for t in times if t <= args.budget))
+    tk = str(max(t for t in summary["times"] if t <= args.budget))
     for (s, c), r in by.items():
         if c == "kornia" and (s, "default") in by:
             d = by[(s, "default")]
@@ -249,6 +264,12 @@ def markdown(summary: dict, args, cmd: str, elapsed: float) -> str:
             ),
             "",
         ]
+    return md
+
+
+def _md_dense(summary: dict) -> list[str]:
+    """Dense marching against default at equal iterations."""
+    md: list[str] = []
     if summary["dense"]:
         md += [
             "## Dense marching at equal iterations\n",
@@ -289,6 +310,12 @@ def markdown(summary: dict, args, cmd: str, elapsed: float) -> str:
             ),
             "",
         ]
+    return md
+
+
+def _md_probe(summary: dict) -> list[str]:
+    """Train-step throughput against the bare field."""
+    md: list[str] = []
     pr = [r for r in summary["rows"] if r["probe"]]
     if pr:
         md += [
@@ -314,6 +341,12 @@ def markdown(summary: dict, args, cmd: str, elapsed: float) -> str:
             ),
             "",
         ]
+    return md
+
+
+def _md_mesh(summary: dict) -> list[str]:
+    """Mesh extraction of the default config."""
+    md: list[str] = []
     mr = [(r["scene"], k, v) for r in summary["rows"] if r["mesh"] for k, v in r["mesh"].items()]
     if mr:
         md += [
@@ -334,13 +367,19 @@ def markdown(summary: dict, args, cmd: str, elapsed: float) -> str:
             ),
             "",
         ]
+    return md
+
+
+def _md_failed(summary: dict) -> list[str]:
+    """The jobs that failed, one line each."""
+    md: list[str] = []
     if summary["failed"]:
         md += (
             ["## Failed jobs\n"]
             + [f"- {f['kind']} {f['scene']} {f['config']}: {f['error']}" for f in summary["failed"]]
             + [""]
         )
-    return "\n".join(md) + "\n"
+    return md
 
 
 def write_all(results: list[dict], args, out: Path, cmd: str, elapsed: float) -> None:

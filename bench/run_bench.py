@@ -344,7 +344,6 @@ def _eval_point(render, es, job: dict, state: dict, tp: float, wall: float, step
 
 def job_train(job: dict) -> dict:
     """Train one configuration for ``budget`` seconds; evaluate at the time points (clock stopped)."""
-    import numpy as np
     import torch
 
     from datagen.dataset import load_dataset
@@ -369,39 +368,18 @@ def job_train(job: dict) -> dict:
     state = {"i": 0, "extra": True, "last_wall": 0.0}
     metrics_path = run / "metrics.jsonl"
 
-    def recent_samples(k: int = 20) -> float:
-        lines = metrics_path.read_text().splitlines()[-k:]
-        vals = [json.loads(x)["samples_per_ray"] for x in lines if "samples_per_ray" in x]
-        return float(np.mean(vals)) if vals else float("nan")
-
     def callback(step, wall, model):
         step_walls.append(wall - state["last_wall"])
         state["last_wall"] = wall
         for tp in _due_points(state, points, budget, wall):
             rss.paused = True
             rec = _eval_point(lambda e: render_ours(model, cfg, e, job["chunk"]), es, job, state, tp, wall, step)
-            dt = rec["eval_s"]
-            p_view = rec["psnr"]
             if name in GRID_CONFIGS and job.get("probe", True):
-                # throughput probe, side by side with the steps just taken
-                spr = recent_samples()
-                n = int(round(spr * cfg.rays))
-                t_bare = bare_field_rate(model, cfg, n)
-                t_step = float(np.mean(step_walls[-32:]))  # two occupancy-update periods
-                probes.append(
-                    {
-                        "t": tp,
-                        "step": step,
-                        "samples_per_step": n,
-                        "step_s": t_step,
-                        "bare_s": t_bare,
-                        "ratio": t_bare / t_step,
-                    }
-                )
+                probes.append({"t": tp, "step": step, **_probe(model, cfg, metrics_path, step_walls)})
             series.append(rec)
             print(
-                f"[{job['scene']}/{name}] t={tp:g}s wall={wall:.1f} step={step} psnr={p_view:.2f} "
-                f"evals/ray={rec['evals_per_ray']:.1f} (eval {dt:.1f}s)",
+                f"[{job['scene']}/{name}] t={tp:g}s wall={wall:.1f} step={step} psnr={rec['psnr']:.2f} "
+                f"evals/ray={rec['evals_per_ray']:.1f} (eval {rec['eval_s']:.1f}s)",
                 file=sys.stderr,
                 flush=True,
             )
@@ -412,15 +390,8 @@ def job_train(job: dict) -> dict:
         result = train(cfg, progress=False, overwrite=True, callback=callback)
         res["train_elapsed_s"] = time.perf_counter() - t_start
     res["rss_baseline_mb"], res["rss_peak_train_mb"] = rss.baseline, rss.peak
-    res["steps"], res["wall"] = result.step, result.wall_time
-    recs = [json.loads(x) for x in metrics_path.read_text().splitlines()]
-    spr = [r["samples_per_ray"] for r in recs if "samples_per_ray" in r]
-    res["train_evals_per_ray"] = float(np.mean(spr)) if spr else None
-    res["train_evals_per_ray_last"] = float(np.mean(spr[-50:])) if spr else None
-    res["samples_per_s"] = float(np.sum(spr) * cfg.rays / result.wall_time) if spr else None
-    res["steps_per_s"] = result.step / result.wall_time
+    res.update(_train_stats(metrics_path, cfg.rays, result, step_walls))
     res["series"], res["probes"] = series, probes
-    res["step_s_median"] = float(np.median(step_walls)) if step_walls else None
     # final evaluation on every test view (a pixel subset of them where that would be too slow)
     from nerf.checkpoint import load_run
 
@@ -431,6 +402,39 @@ def job_train(job: dict) -> dict:
         res["mesh"] = mesh_metrics(loaded, ds, job["mesh_res"])
     res["maxrss_mb"] = maxrss_mb()
     return res
+
+
+def _samples_per_ray(metrics_path: Path) -> list[float]:
+    recs = [json.loads(x) for x in metrics_path.read_text().splitlines()]
+    return [r["samples_per_ray"] for r in recs if "samples_per_ray" in r]
+
+
+def _probe(model, cfg, metrics_path: Path, step_walls: list[float]) -> dict:
+    """Throughput probe, side by side with the steps just taken: the bare field on as many
+    points as the last 20 steps evaluated, against the mean of the last 32 step times."""
+    import numpy as np
+
+    spr = _samples_per_ray(metrics_path)[-20:]
+    n = int(round((float(np.mean(spr)) if spr else float("nan")) * cfg.rays))
+    t_bare = bare_field_rate(model, cfg, n)
+    t_step = float(np.mean(step_walls[-32:]))  # two occupancy-update periods
+    return {"samples_per_step": n, "step_s": t_step, "bare_s": t_bare, "ratio": t_bare / t_step}
+
+
+def _train_stats(metrics_path: Path, rays: int, result, step_walls: list[float]) -> dict:
+    """Steps, evaluations per ray and throughput of a finished training run."""
+    import numpy as np
+
+    spr = _samples_per_ray(metrics_path)
+    return {
+        "steps": result.step,
+        "wall": result.wall_time,
+        "train_evals_per_ray": float(np.mean(spr)) if spr else None,
+        "train_evals_per_ray_last": float(np.mean(spr[-50:])) if spr else None,
+        "samples_per_s": float(np.sum(spr) * rays / result.wall_time) if spr else None,
+        "steps_per_s": result.step / result.wall_time,
+        "step_s_median": float(np.median(step_walls)) if step_walls else None,
+    }
 
 
 def _final_eval(job, test, es, series, render) -> dict:
@@ -475,14 +479,9 @@ def _job_kornia(job, ds, es, res) -> dict:
         seed=job["seed"],
     )
     res["config"] = {
-        "num_ray_points": job["kornia_points"],
-        "batch_size": job["kornia_batch"],
-        "lr": job["kornia_lr"],
-        "num_img_rays": job["kornia_img_rays"],
-        "ndc": False,
-        "irregular_ray_sampling": True,
-        "near": ds.near,
-        "far": ds.far,
+        **dict(num_ray_points=job["kornia_points"], batch_size=job["kornia_batch"], lr=job["kornia_lr"]),
+        **dict(num_img_rays=job["kornia_img_rays"], ndc=False, irregular_ray_sampling=True),
+        **dict(near=ds.near, far=ds.far),
     }
     test_cams = kb.to_kornia_cameras(test.c2w, test.fx, test.fy, test.cx, test.cy, test.width, test.height)
     budget = job["budget"]

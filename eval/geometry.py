@@ -119,55 +119,60 @@ def compare_meshes(
     pp, pn = sample_surface(pred, n_points, seed)
     gp, gn = sample_surface(gt, n_points, seed)
     mt = match_points(pp, pn, gp, gn)
-    d_pg, d_gp, dot_pg, dot_gp = mt["d_pg"], mt["d_gp"], mt["dot_pg"], mt["dot_gp"]
-    keep_p = np.ones(len(pp), bool)
-    keep_g = np.ones(len(gp), bool)
+    keep_p, keep_g = np.ones(len(pp), bool), np.ones(len(gp), bool)
     if gt_visible_points is not None:
-        from scipy.spatial import cKDTree
-
-        vis = np.asarray(gt_visible_points, np.float64).reshape(-1, 3)
-        if len(vis) == 0:
-            raise UserError("visible-only: no observed surface points (depth maps are empty)")
         rad = tau if visible_radius is None else float(visible_radius)
-        dv, _ = cKDTree(vis).query(gp, workers=-1, distance_upper_bound=rad)
-        keep_g = np.isfinite(dv)
-        keep_p = keep_g[mt["i_pg"]]
-        if not keep_g.any():
-            raise UserError("visible-only: no GT surface lies near the observed depth points")
-    dpg, dgp = d_pg[keep_p], d_gp[keep_g]
+        keep_p, keep_g = visible_samples(gp, mt["i_pg"], gt_visible_points, rad)
+    out = surface_scores(mt, keep_p, keep_g, tau, taus, diag)
+    out.update(n_points=int(n_points), seed=int(seed), visible_only=gt_visible_points is not None)
+    if return_samples:
+        out["samples"] = (pp[keep_p], mt["d_pg"][keep_p])
+    return out
+
+
+def visible_samples(gt_pts, i_pg, visible_points, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Which samples count when only the observed GT surface does.
+
+    A GT sample counts when an observed point (``visible_points (m, 3)``) lies within
+    ``radius``; a predicted sample counts when its nearest GT sample (``i_pg``) does.
+    Returns ``keep_pred (n_pred,)``, ``keep_gt (n_gt,)`` bool. ValueError when nothing counts.
+    """
+    from scipy.spatial import cKDTree
+
+    vis = np.asarray(visible_points, np.float64).reshape(-1, 3)
+    if len(vis) == 0:
+        raise ValueError("no observed surface points (the depth maps are empty)")
+    dv, _ = cKDTree(vis).query(gt_pts, workers=-1, distance_upper_bound=radius)
+    keep_g = np.isfinite(dv)
+    if not keep_g.any():
+        raise ValueError("no GT surface lies near the observed depth points")
+    return keep_g[i_pg], keep_g
+
+
+def surface_scores(mt: dict, keep_p, keep_g, tau: float, taus, diag: float) -> dict:
+    """Accuracy, completeness, Chamfer, normal consistency and F-scores of matched samples
+    (:func:`match_points`) restricted to ``keep_p`` / ``keep_g``."""
+    dpg, dgp = mt["d_pg"][keep_p], mt["d_gp"][keep_g]
     acc = float(dpg.mean()) if len(dpg) else float("nan")
     comp = float(dgp.mean())
     p, r, f = _prf(dpg, dgp, tau)
-    out = {
+    nc_p = float(mt["dot_pg"][keep_p].mean()) if keep_p.any() else 0.0
+    keys = ("tau", "tau_fraction_of_diagonal", "precision", "recall", "fscore")
+    return {
         "accuracy": acc,
         "completeness": comp,
         "chamfer_l1": 0.5 * (acc + comp),
         "chamfer_l2": 0.5 * (float(np.mean(dpg**2)) if len(dpg) else float("nan")) + 0.5 * float(np.mean(dgp**2)),
-        "normal_consistency": 0.5 * (float(dot_pg[keep_p].mean()) if keep_p.any() else 0.0)
-        + 0.5 * float(dot_gp[keep_g].mean()),
+        "normal_consistency": 0.5 * nc_p + 0.5 * float(mt["dot_gp"][keep_g].mean()),
         "tau": tau,
         "precision": p,
         "recall": r,
         "fscore": f,
-        "thresholds": [
-            dict(
-                zip(
-                    ("tau", "tau_fraction_of_diagonal", "precision", "recall", "fscore"),
-                    (float(t), float(t) / diag, *_prf(dpg, dgp, float(t))),
-                )
-            )
-            for t in taus
-        ],
+        "thresholds": [dict(zip(keys, (float(t), float(t) / diag, *_prf(dpg, dgp, float(t))))) for t in taus],
         "gt_diagonal": diag,
-        "n_points": int(n_points),
         "n_pred_used": int(keep_p.sum()),
         "n_gt_used": int(keep_g.sum()),
-        "seed": int(seed),
-        "visible_only": gt_visible_points is not None,
     }
-    if return_samples:
-        out["samples"] = (pp[keep_p], dpg)
-    return out
 
 
 def depth_points(frames, stride: int = 4) -> np.ndarray:
@@ -185,7 +190,7 @@ def depth_points(frames, stride: int = 4) -> np.ndarray:
     (m, 3) float64 world points.
     """
     if frames.depth is None:
-        raise UserError(f"{frames.json_path}: visible-only needs depth maps; this split has none")
+        raise ValueError(f"{frames.json_path}: no depth maps in this split (they are needed)")
     out = []
     h, w = frames.depth.shape[1:]
     jj, ii = np.meshgrid(np.arange(0, h, stride), np.arange(0, w, stride), indexing="ij")
@@ -231,37 +236,11 @@ def render_comparison(pred, gt, pred_dist: np.ndarray, path: str | Path, vmax: f
     import trimesh
     from matplotlib import colormaps
 
-    from datagen.render import Intrinsics, MeshRenderer
-    from nerfkit.cameras import camera_radius, focal_from_fov, look_at_c2w
-
-    centre = 0.5 * (gt.bounds[0] + gt.bounds[1])
-    radius = 0.5 * float(np.linalg.norm(gt.bounds[1] - gt.bounds[0]))
-    fov = 40.0
-    dist = camera_radius(radius, fov, fill=0.95)
-    f = focal_from_fov(size, fov)
-    k = Intrinsics(width=size, height=size, fx=f, fy=f, cx=size / 2, cy=size / 2)
-    eyes = []
-    for az, el in PICTURE_VIEWS:
-        a, e = np.radians(az), np.radians(el)
-        eyes.append(centre + dist * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)]))
-    c2w = look_at_c2w(np.array(eyes), centre)
     colored = trimesh.Trimesh(np.asarray(pred.vertices), np.asarray(pred.faces), process=False)
     rgb = colormaps["viridis"](np.clip(np.asarray(pred_dist, np.float64) / vmax, 0, 1))
     colored.visual.vertex_colors = np.round(rgb * 255).astype(np.uint8)
     plain = trimesh.Trimesh(np.asarray(gt.vertices), np.asarray(gt.faces), process=False)
-    rows = []
-    for mesh in (colored, plain):
-        with MeshRenderer(
-            [mesh],
-            k,
-            znear=max(dist - 2 * radius, 1e-3),
-            zfar=dist + 2 * radius,
-            supersample=2,
-            outputs=("rgb",),
-            background="white",
-            smooth=len(mesh.faces) < 200_000,
-        ) as r:
-            rows.append(np.concatenate([r.render(c)["rgba"][..., :3] for c in c2w], 1))
+    rows = _render_picture_rows((colored, plain), gt.bounds, size)
     fig, ax = plt.subplots(figsize=(3 * size / 100 + 1.2, 2 * size / 100 + 0.4), dpi=100, constrained_layout=True)
     im = ax.imshow(np.clip(np.concatenate(rows, 0), 0, 1), extent=None)
     ax.set_axis_off()
@@ -274,6 +253,37 @@ def render_comparison(pred, gt, pred_dist: np.ndarray, path: str | Path, vmax: f
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+def _render_picture_rows(meshes, bounds, size: int) -> list[np.ndarray]:
+    """Each mesh from the ``PICTURE_VIEWS`` around the sphere of ``bounds``: one (size, 3 size, 3)
+    row per mesh, rendered with datagen's pyrender renderer."""
+    from datagen.render import Intrinsics, MeshRenderer
+    from nerfkit.cameras import camera_radius, focal_from_fov, look_at_c2w
+
+    centre = 0.5 * (bounds[0] + bounds[1])
+    radius = 0.5 * float(np.linalg.norm(bounds[1] - bounds[0]))
+    fov = 40.0
+    dist = camera_radius(radius, fov, fill=0.95)
+    f = focal_from_fov(size, fov)
+    k = Intrinsics(width=size, height=size, fx=f, fy=f, cx=size / 2, cy=size / 2)
+    a, e = np.radians(np.array(PICTURE_VIEWS)).T
+    dirs = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], -1)
+    c2w = look_at_c2w(centre + dist * dirs, centre)
+    rows = []
+    for mesh in meshes:
+        with MeshRenderer(
+            [mesh],
+            k,
+            znear=max(dist - 2 * radius, 1e-3),
+            zfar=dist + 2 * radius,
+            supersample=2,
+            outputs=("rgb",),
+            background="white",
+            smooth=len(mesh.faces) < 200_000,
+        ) as r:
+            rows.append(np.concatenate([r.render(c)["rgba"][..., :3] for c in c2w], 1))
+    return rows
 
 
 def vertex_distances(mesh, points: np.ndarray) -> np.ndarray:
@@ -309,10 +319,43 @@ class GeometryConfig:
 
 def eval_geometry(cfg: GeometryConfig) -> dict:
     """Run ``eval geometry``: resolve meshes, compare, write ``geometry.json`` and ``geometry.png``."""
+    from nerfkit.cli import flag_errors
+
     if bool(cfg.mesh) == bool(cfg.run):
         raise UserError("give exactly one of --mesh MESH or --run RUN")
     if cfg.n_points < 1:
         raise UserError(f"--n-points: must be >= 1, got {cfg.n_points}")
+    mesh_path, gt_path, out_dir, ds = _resolve_inputs(cfg)
+    pred, gt = load_mesh(mesh_path), load_mesh(gt_path)
+    diag = float(np.linalg.norm(gt.bounds[1] - gt.bounds[0]))
+    with flag_errors("--visible-only"):
+        vis = depth_points(ds.splits["train"], cfg.depth_stride) if cfg.visible_only else None
+        res = compare_meshes(
+            pred,
+            gt,
+            n_points=cfg.n_points,
+            taus=[f * diag for f in cfg.tau_fractions],
+            seed=cfg.seed,
+            tau=cfg.tau_fraction * diag,
+            gt_visible_points=vis,
+        )
+    res.update(pred_mesh=str(mesh_path), gt_mesh=str(gt_path))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "geometry.json").write_text(json.dumps(jsonable(res), indent=2))
+    gt_pts, _ = sample_surface(gt, cfg.n_points, cfg.seed)
+    render_comparison(pred, gt, vertex_distances(pred, gt_pts), out_dir / "geometry.png", vmax=2 * res["tau"])
+    print(
+        f"accuracy {res['accuracy']:.5f}  completeness {res['completeness']:.5f}  "
+        f"chamfer-L1 {res['chamfer_l1']:.5f}  F@{res['tau']:.4g} {res['fscore']:.4f}  "
+        f"normal consistency {res['normal_consistency']:.4f}"
+    )
+    print(f"wrote {out_dir / 'geometry.json'} and {out_dir / 'geometry.png'}")
+    return res
+
+
+def _resolve_inputs(cfg: GeometryConfig):
+    """The predicted mesh (extracted from the run where it has none), the GT mesh, the output
+    folder and the dataset (None where neither --data nor --run names one or none is needed)."""
     data_dir = Path(cfg.data) if cfg.data else None
     if cfg.run:
         run_dir = Path(cfg.run)
@@ -344,29 +387,4 @@ def eval_geometry(cfg: GeometryConfig) -> dict:
         raise UserError("--gt: required (no dataset with a mesh_path to take it from)")
     if cfg.visible_only and ds is None:
         raise UserError("--visible-only: needs the dataset (--data DIR or --run RUN)")
-    pred, gt = load_mesh(mesh_path), load_mesh(gt_path)
-    diag = float(np.linalg.norm(gt.bounds[1] - gt.bounds[0]))
-    vis = depth_points(ds.splits["train"], cfg.depth_stride) if cfg.visible_only else None
-    res = compare_meshes(
-        pred,
-        gt,
-        n_points=cfg.n_points,
-        taus=[f * diag for f in cfg.tau_fractions],
-        seed=cfg.seed,
-        tau=cfg.tau_fraction * diag,
-        gt_visible_points=vis,
-        return_samples=True,
-    )
-    res.pop("samples")
-    res.update(pred_mesh=str(mesh_path), gt_mesh=str(gt_path))
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "geometry.json").write_text(json.dumps(jsonable(res), indent=2))
-    gt_pts, _ = sample_surface(gt, cfg.n_points, cfg.seed)
-    render_comparison(pred, gt, vertex_distances(pred, gt_pts), out_dir / "geometry.png", vmax=2 * res["tau"])
-    print(
-        f"accuracy {res['accuracy']:.5f}  completeness {res['completeness']:.5f}  "
-        f"chamfer-L1 {res['chamfer_l1']:.5f}  F@{res['tau']:.4g} {res['fscore']:.4f}  "
-        f"normal consistency {res['normal_consistency']:.4f}"
-    )
-    print(f"wrote {out_dir / 'geometry.json'} and {out_dir / 'geometry.png'}")
-    return res
+    return mesh_path, gt_path, out_dir, ds
