@@ -95,84 +95,39 @@ TRAIN = {}  # --train-steps, --train-rays
 
 
 def train_runs(tmp: Path, quick: bool) -> dict:
+    """nerf train on 1 process against torchrun on 2: speed and test PSNR, then the matched draw."""
     data = tmp / "prim64"
-    sh(
-        PY,
-        "-m",
-        "datagen",
-        "make-scene",
-        "--preset",
-        "primitives",
-        "--size",
-        "64",
-        "--views",
-        "60",
-        "--val-views",
-        "2",
-        "--test-views",
-        "10",
-        "--quiet",
-        "--out",
-        data,
-    )
+    scene = "--preset primitives --size 64 --views 60 --val-views 2 --test-views 10 --quiet"
+    sh(PY, "-m", "datagen", "make-scene", *scene.split(), "--out", data)
     steps, rays = (100, 2048) if quick else (300, 4096)
     steps, rays = TRAIN.get("steps") or steps, TRAIN.get("rays") or rays
-    common = [
-        "--data",
-        data,
-        "--iters",
-        steps,
-        "--rays",
-        rays,
-        "--val-every",
-        0,
-        "--ckpt-every",
-        10**6,
-        "--log-every",
-        25,
-        "--device",
-        "cpu",
-        "--no-progress",
-        "--overwrite",
-    ]
     res = {"steps": steps, "rays": rays, "scene": "primitives 64 px, 60 train / 10 test views"}
     for n in (1, 2):
-        run = tmp / f"train{n}"
-        t0 = time.perf_counter()
-        if n == 1:
-            sh(PY, "-m", "nerf", "train", "--out", run, *common, "--threads", 2)
-        else:
-            sh(
-                PY,
-                "-m",
-                "torch.distributed.run",
-                "--nproc_per_node",
-                2,
-                "--master_addr",
-                "127.0.0.1",
-                "--master_port",
-                free_port(),
-                "-m",
-                "nerf",
-                "train",
-                "--out",
-                run,
-                *common,
-                "--threads",
-                1,
-            )
-        launch = time.perf_counter() - t0
-        rows = [json.loads(ln) for ln in (run / "metrics.jsonl").read_text().splitlines()]
-        last = [r for r in rows if "loss" in r][-1]
-        sh(PY, "-m", "eval", "psnr", "--run", run, "--split", "test", "--save-images", "false")
-        psnr = json.loads((run / "eval_test" / "metrics.json").read_text())["mean"]["psnr"]
-        res[n] = {
-            "train_s": last["time"],
-            "steps_s": last["step"] / last["time"],
-            "test_psnr": psnr,
-            "command_s": launch,
-        }
-    # the matched draw: 2 ranks against 1, parameters and losses
+        res[n] = _timed_train(tmp / f"train{n}", data, n, steps, rays)
+    res["matched"] = _matched_draw(tmp, data, quick)
+    return res
+
+
+def _timed_train(run: Path, data: Path, n: int, steps: int, rays: int) -> dict:
+    """``nerf train`` on ``n`` processes (1: two threads; 2: torchrun, one thread each)."""
+    common = ["--data", data, "--iters", steps, "--rays", rays, "--val-every", 0, "--ckpt-every", 10**6]
+    common += ["--log-every", 25, "--device", "cpu", "--no-progress", "--overwrite"]
+    t0 = time.perf_counter()
+    if n == 1:
+        sh(PY, "-m", "nerf", "train", "--out", run, *common, "--threads", 2)
+    else:
+        launch = ["-m", "torch.distributed.run", "--nproc_per_node", 2, "--master_addr", "127.0.0.1"]
+        sh(PY, *launch, "--master_port", free_port(), "-m", "nerf", "train", "--out", run, *common, "--threads", 1)
+    launch_s = time.perf_counter() - t0
+    rows = [json.loads(ln) for ln in (run / "metrics.jsonl").read_text().splitlines()]
+    last = [r for r in rows if "loss" in r][-1]
+    sh(PY, "-m", "eval", "psnr", "--run", run, "--split", "test", "--save-images", "false")
+    psnr = json.loads((run / "eval_test" / "metrics.json").read_text())["mean"]["psnr"]
+    return {"train_s": last["time"], "steps_s": last["step"] / last["time"], "test_psnr": psnr, "command_s": launch_s}
+
+
+def _matched_draw(tmp: Path, data: Path, quick: bool) -> dict:
+    """The matched draw: 2 ranks against 1, parameters and losses."""
     sys.path.insert(0, str(ROOT / "tests"))
     import torch
     import torch.multiprocessing as mp
@@ -180,19 +135,8 @@ def train_runs(tmp: Path, quick: bool) -> dict:
 
     k, mrays = (10, 1024) if quick else (50, 2048)
     # a fixed background: random background colours are drawn per rank from the local batch
-    kw = dict(
-        data=str(data),
-        iters=k,
-        rays=mrays,
-        val_every=0,
-        ckpt_every=10**6,
-        log_every=1,
-        random_background=False,
-        threads=1,
-        device="cpu",
-        occ_warmup=4,
-        occ_every=4,
-    )
+    kw = dict(data=str(data), iters=k, rays=mrays, val_every=0, ckpt_every=10**6, log_every=1)
+    kw.update(random_background=False, threads=1, device="cpu", occ_warmup=4, occ_every=4)
     outs = {}
     for n in (1, 2):
         d = tmp / f"matched{n}"
@@ -207,7 +151,7 @@ def train_runs(tmp: Path, quick: bool) -> dict:
     l1 = [json.loads(x)["loss"] for x in (tmp / "mrun1" / "metrics.jsonl").read_text().splitlines()]
     l2 = [json.loads(x)["loss"] for x in (tmp / "mrun2" / "metrics.jsonl").read_text().splitlines()]
     rel = max(abs(a - b) / abs(a) for a, b in zip(l1, l2))
-    res["matched"] = {
+    return {
         "steps": k,
         "rays": mrays,
         "max_param_diff": diff,
@@ -215,7 +159,6 @@ def train_runs(tmp: Path, quick: bool) -> dict:
         "final_loss_1": l1[-1],
         "final_loss_2": l2[-1],
     }
-    return res
 
 
 # ----------------------------------------------------------------------------- 2. datagen workers
@@ -277,27 +220,8 @@ def ray_scenes(tmp: Path, quick: bool) -> dict:
     t0 = time.perf_counter()
     for line in man.read_text().splitlines():
         c = json.loads(line)
-        sh(
-            PY,
-            "-m",
-            "datagen",
-            "make-scene",
-            "--mesh",
-            c["mesh"],
-            "--up",
-            c["up"],
-            "--views",
-            views,
-            "--val-views",
-            10,
-            "--test-views",
-            10,
-            "--size",
-            128,
-            "--quiet",
-            "--out",
-            tmp / "seq" / c["name"],
-        )
+        scene = ["--mesh", c["mesh"], "--up", c["up"], "--views", views, "--val-views", 10, "--test-views", 10]
+        sh(PY, "-m", "datagen", "make-scene", *scene, "--size", 128, "--quiet", "--out", tmp / "seq" / c["name"])
     res["sequential_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     sh(PY, "-m", "datagen", "make-scenes", "--manifest", man, "--out", tmp / "ray", "--workers", 2, "--quiet")

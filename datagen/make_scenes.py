@@ -100,9 +100,6 @@ def parse_manifest(path: Path, out: Path, overwrite: bool) -> list[SceneJob]:
     -------
     One :class:`SceneJob` per non-blank line, in order.
     """
-    from datagen.make_scene import MakeSceneConfig, validate
-    from nerfkit.config import config_from_dict
-
     try:
         text = Path(path).read_text()
     except FileNotFoundError:
@@ -114,45 +111,53 @@ def parse_manifest(path: Path, out: Path, overwrite: bool) -> list[SceneJob]:
     for lineno, line in enumerate(text.splitlines(), 1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
-        source = f"{path}:{lineno}"
-        job = SceneJob(name=f"line {lineno}", source=source)
+        job = SceneJob(name=f"line {lineno}", source=f"{path}:{lineno}")
         jobs.append(job)
-        try:
-            values = json.loads(line)
-        except json.JSONDecodeError as e:
-            job.error = f"{source}: not valid JSON ({e.msg} at column {e.colno})"
-            continue
-        if not isinstance(values, dict):
-            job.error = f"{source}: expected a JSON object, got {type(values).__name__}"
-            continue
-        name = values.pop("name", None)
-        if not isinstance(name, str) or not _NAME.match(name):
-            job.error = f"{source}: name: expected a folder name (letters, digits, _.+-), got {name!r}"
-            continue
-        job.name = name
-        if name in seen:
-            job.error = f"{source}: name: {name!r} appears on an earlier line"
-            continue
-        seen.add(name)
-        here = [k for k in values if k.replace("-", "_") in _SET_HERE]
-        if here:
-            job.error = f"{source}: {here[0]}: set by make-scenes (OUT/<name>, --overwrite), not per line"
-            continue
-        mesh = values.get("mesh")
-        if isinstance(mesh, str) and not Path(mesh).is_absolute():
-            values["mesh"] = str((Path(path).parent / mesh).resolve())
-        try:
-            cfg = config_from_dict(MakeSceneConfig, values, source)
-            cfg = dataclasses.replace(cfg, out=str(Path(out).resolve() / name), overwrite=overwrite)
-            validate(cfg)
-        except UserError as e:
-            job.error = str(e) if str(e).startswith(source) else _field_error(source, e)
-            continue
-        if cfg.mesh is not None and not Path(cfg.mesh).is_file():
-            job.error = f"{source}: mesh: {cfg.mesh}: file not found"
-            continue
-        job.config = cfg
+        _read_line(job, line, Path(path), Path(out), overwrite, seen)
     return jobs
+
+
+def _read_line(job: SceneJob, line: str, path: Path, out: Path, overwrite: bool, seen: set[str]) -> None:
+    """Fill ``job`` from one manifest line: its name and config, or its one-line error."""
+    from datagen.make_scene import MakeSceneConfig, validate
+    from nerfkit.config import config_from_dict
+
+    source = job.source
+    try:
+        values = json.loads(line)
+    except json.JSONDecodeError as e:
+        job.error = f"{source}: not valid JSON ({e.msg} at column {e.colno})"
+        return
+    if not isinstance(values, dict):
+        job.error = f"{source}: expected a JSON object, got {type(values).__name__}"
+        return
+    name = values.pop("name", None)
+    if not isinstance(name, str) or not _NAME.match(name):
+        job.error = f"{source}: name: expected a folder name (letters, digits, _.+-), got {name!r}"
+        return
+    job.name = name
+    if name in seen:
+        job.error = f"{source}: name: {name!r} appears on an earlier line"
+        return
+    seen.add(name)
+    here = [k for k in values if k.replace("-", "_") in _SET_HERE]
+    if here:
+        job.error = f"{source}: {here[0]}: set by make-scenes (OUT/<name>, --overwrite), not per line"
+        return
+    mesh = values.get("mesh")
+    if isinstance(mesh, str) and not Path(mesh).is_absolute():
+        values["mesh"] = str((path.parent / mesh).resolve())
+    try:
+        cfg = config_from_dict(MakeSceneConfig, values, source)
+        cfg = dataclasses.replace(cfg, out=str(out.resolve() / name), overwrite=overwrite)
+        validate(cfg)
+    except UserError as e:
+        job.error = str(e) if str(e).startswith(source) else _field_error(source, e)
+        return
+    if cfg.mesh is not None and not Path(cfg.mesh).is_file():
+        job.error = f"{source}: mesh: {cfg.mesh}: file not found"
+        return
+    job.config = cfg
 
 
 def _make_one(cfg) -> dict:
@@ -228,8 +233,6 @@ def make_scenes(cfg: MakeScenesConfig, progress: bool = True) -> list[SceneJob]:
         No ``--manifest``, an unreadable manifest, bad ``--workers``/``--max-retries``, Ray not
         installed (with how to install it), or Ray that cannot start.
     """
-    from tqdm import tqdm
-
     if not cfg.manifest:
         raise UserError("--manifest: required")
     if cfg.workers < 0:
@@ -254,37 +257,44 @@ def make_scenes(cfg: MakeScenesConfig, progress: bool = True) -> list[SceneJob]:
     out.mkdir(parents=True, exist_ok=True)
     started = _start_ray(ray, cfg)
     try:
-        task = ray.remote(num_cpus=1, max_retries=cfg.max_retries)(_make_one)
-        pending = {task.remote(job.config): job for job in todo}
-        bar = tqdm(
-            total=len(jobs),
-            initial=len(jobs) - len(todo),
-            desc="scenes",
-            unit="scene",
-            file=sys.stderr,
-            disable=not progress,
-            dynamic_ncols=True,
-        )
-        with bar:
-            while pending:
-                done, _ = ray.wait(list(pending), num_returns=1)
-                for ref in done:
-                    job = pending.pop(ref)
-                    try:
-                        stats = ray.get(ref)
-                        job.status = "ok"
-                        job.detail = (
-                            "complete (finished by an earlier attempt)"
-                            if stats.get("already")
-                            else f"{stats['views']} views in {stats['total_s']:.1f} s"
-                        )
-                    except Exception as e:  # noqa: BLE001 - a scene fails alone
-                        job.status, job.error = "failed", _task_error(ray, job, e)
-                    bar.update(1)
+        _run_tasks(ray, cfg, todo, len(jobs), progress)
     finally:
         if started:
             ray.shutdown()
     return jobs
+
+
+def _run_tasks(ray, cfg: MakeScenesConfig, todo: list[SceneJob], n_jobs: int, progress: bool) -> None:
+    """One Ray task per job of ``todo``; each job's status and detail (or error) as it ends."""
+    from tqdm import tqdm
+
+    task = ray.remote(num_cpus=1, max_retries=cfg.max_retries)(_make_one)
+    pending = {task.remote(job.config): job for job in todo}
+    bar = tqdm(
+        total=n_jobs,
+        initial=n_jobs - len(todo),
+        desc="scenes",
+        unit="scene",
+        file=sys.stderr,
+        disable=not progress,
+        dynamic_ncols=True,
+    )
+    with bar:
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                job = pending.pop(ref)
+                try:
+                    stats = ray.get(ref)
+                    job.status = "ok"
+                    job.detail = (
+                        "complete (finished by an earlier attempt)"
+                        if stats.get("already")
+                        else f"{stats['views']} views in {stats['total_s']:.1f} s"
+                    )
+                except Exception as e:  # noqa: BLE001 - a scene fails alone
+                    job.status, job.error = "failed", _task_error(ray, job, e)
+                bar.update(1)
 
 
 def summary(jobs: list[SceneJob]) -> list[str]:

@@ -108,23 +108,28 @@ def _primitive(mesh, for_normals: bool, smooth: bool = True):
             **mat,
         )
         return pyrender.Primitive(**kw, material=material)
+    colors = _linear_colours(vis, len(positions))
+    if np.allclose(colors, colors[:1]):
+        material = pyrender.MetallicRoughnessMaterial(baseColorFactor=[*colors[0].tolist(), 1.0], **mat)
+    else:
+        kw["color_0"] = np.concatenate([colors, np.ones((len(colors), 1))], 1).astype(np.float32)
+        material = pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], **mat)
+    return pyrender.Primitive(**kw, material=material)
+
+
+def _linear_colours(vis, n: int) -> np.ndarray:
+    """(n, 3) linear RGB per vertex of an untextured mesh: its vertex or face colours, its
+    material's diffuse colour, or the neutral grey."""
     colors = None
     if vis.kind in ("vertex", "face"):
         colors = np.asarray(vis.vertex_colors, np.float64)[:, :4] / 255.0
     elif vis.kind == "texture":  # a material without an image: its diffuse colour
         diffuse = getattr(vis.material, "diffuse", None)
         if diffuse is not None:
-            colors = np.tile(np.asarray(diffuse, np.float64)[:4] / 255.0, (len(positions), 1))
+            colors = np.tile(np.asarray(diffuse, np.float64)[:4] / 255.0, (n, 1))
     if colors is None:
-        colors = np.tile(np.asarray(NEUTRAL_GREY, np.float64) / 255.0, (len(positions), 1))
-    linear = srgb_to_linear(colors[:, :3])
-    if np.allclose(linear, linear[:1]):
-        factor = [*linear[0].tolist(), 1.0]
-        material = pyrender.MetallicRoughnessMaterial(baseColorFactor=factor, **mat)
-    else:
-        kw["color_0"] = np.concatenate([linear, np.ones((len(linear), 1))], 1).astype(np.float32)
-        material = pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], **mat)
-    return pyrender.Primitive(**kw, material=material)
+        colors = np.tile(np.asarray(NEUTRAL_GREY, np.float64) / 255.0, (n, 1))
+    return srgb_to_linear(colors[:, :3])
 
 
 def build_scene(meshes: list, lights: str, ambient: float, for_normals: bool = False, smooth: bool = True):

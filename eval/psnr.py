@@ -197,7 +197,6 @@ def eval_run(cfg: PsnrConfig) -> dict:
     import torch
 
     from nerf.checkpoint import load_run_checked
-    from nerf.renderer import render_image
 
     run = load_run_checked(cfg.run)
 
@@ -212,24 +211,13 @@ def eval_run(cfg: PsnrConfig) -> dict:
     bg = bg_t.numpy()
     diag = scene_diagonal(ds)
     n = frames.n if cfg.max_views <= 0 else min(frames.n, cfg.max_views)
-    rows = []
     from tqdm import tqdm
 
+    rows = []
     for i in tqdm(range(n), desc=f"render {cfg.split}", leave=False):
-        out = render_image(
-            run.model,
-            torch.from_numpy(np.asarray(frames.c2w[i], np.float32)),
-            frames.intrinsics(i),
-            frames.width,
-            frames.height,
-            run.config,
-            bg_t,
-            chunk=cfg.chunk,
-        )
-        pred = np.clip(out["rgb"].cpu().numpy().astype(np.float64), 0, 1)
-        pdepth = out["depth"].cpu().numpy()
+        out = _render_view(run, frames, i, bg_t, cfg.chunk)
         gdepth = frames.depth[i] if frames.depth is not None else None
-        r = view_metrics(pred, frames.images[i], bg, pdepth, gdepth, diag, out["depth_median"].cpu().numpy())
+        r = view_metrics(out["rgb"], frames.images[i], bg, out["depth"], gdepth, diag, out["depth_median"])
         for k in ("depth_mae", "depth_median_mae"):
             if k in r:
                 r[k + "_source"] = r[k] * ds.scale_to_source
@@ -239,14 +227,8 @@ def eval_run(cfg: PsnrConfig) -> dict:
         if cfg.save_images:
             hits = gdepth[gdepth > 0] if gdepth is not None else np.zeros(0)
             rng = (float(hits.min()), float(hits.max())) if hits.size else (ds.near, ds.far)
-            comparison_png(
-                out_dir / f"{name}.png",
-                composite(frames.images[i], bg),
-                pred,
-                out["depth_median"].cpu().numpy(),
-                out["opacity"].cpu().numpy(),
-                rng,
-            )
+            gt_rgb = composite(frames.images[i], bg)
+            comparison_png(out_dir / f"{name}.png", gt_rgb, out["rgb"], out["depth_median"], out["opacity"], rng)
     mean = _mean([r for _, r in rows])
     result = {
         "mean": mean,
@@ -266,6 +248,21 @@ def eval_run(cfg: PsnrConfig) -> dict:
     _print_table(rows, mean)
     print(f"wrote {out_dir / 'metrics.json'}")
     return result
+
+
+def _render_view(run, frames, i: int, background, chunk: int) -> dict[str, np.ndarray]:
+    """View ``i`` of ``frames`` rendered by the run: ``rgb (h, w, 3)`` float64 in [0, 1], and
+    ``depth``, ``depth_median``, ``opacity`` (h, w)."""
+    import torch
+
+    from nerf.renderer import render_image
+
+    c2w = torch.from_numpy(np.asarray(frames.c2w[i], np.float32))
+    out = render_image(
+        run.model, c2w, frames.intrinsics(i), frames.width, frames.height, run.config, background, chunk=chunk
+    )
+    rgb = np.clip(out["rgb"].cpu().numpy().astype(np.float64), 0, 1)
+    return {"rgb": rgb, **{k: out[k].cpu().numpy() for k in ("depth", "depth_median", "opacity")}}
 
 
 def eval_psnr(cfg: PsnrConfig) -> dict:

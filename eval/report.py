@@ -154,34 +154,40 @@ def decimate_vertex_clustering(
         return v.astype(np.float32), f, colors
     lo = v.min(0)
     ext = float(np.max(v.max(0) - lo)) or 1.0
-
-    def cluster(cell: float):
-        q = np.floor((v - lo) / cell).astype(np.int64)
-        n = int(q.max()) + 2
-        key = (q[:, 0] * n + q[:, 1]) * n + q[:, 2]
-        _, inv = np.unique(key, return_inverse=True)
-        ff = inv.reshape(-1)[f]
-        ok = (ff[:, 0] != ff[:, 1]) & (ff[:, 1] != ff[:, 2]) & (ff[:, 0] != ff[:, 2])
-        ff = ff[ok]
-        srt = np.sort(ff, 1)
-        if len(inv) and int(inv.max()) < 2**21:  # pack the sorted corners into one int64 key
-            _, first = np.unique((srt[:, 0] << 42) | (srt[:, 1] << 21) | srt[:, 2], return_index=True)
-        else:
-            _, first = np.unique(srt, axis=0, return_index=True)
-        return inv.reshape(-1), ff[np.sort(first)]
-
     small, big = ext / 4096, ext / 2
-    best = cluster(big)
+    best = _cluster(v, f, lo, big)
     for _ in range(18):
         mid = math.sqrt(small * big)
-        inv, ff = cluster(mid)
+        inv, ff = _cluster(v, f, lo, mid)
         if len(ff) <= max_faces:
             big, best = mid, (inv, ff)
         else:
             small = mid
         if big / small < 1.03:
             break
-    inv, ff = best
+    return _merge_clusters(v, colors, *best)
+
+
+def _cluster(v: np.ndarray, f: np.ndarray, lo: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
+    """Cluster index of each vertex (cells of side ``cell`` from ``lo``) and the faces between
+    three different clusters, each once, in their first order."""
+    q = np.floor((v - lo) / cell).astype(np.int64)
+    n = int(q.max()) + 2
+    key = (q[:, 0] * n + q[:, 1]) * n + q[:, 2]
+    _, inv = np.unique(key, return_inverse=True)
+    ff = inv.reshape(-1)[f]
+    ok = (ff[:, 0] != ff[:, 1]) & (ff[:, 1] != ff[:, 2]) & (ff[:, 0] != ff[:, 2])
+    ff = ff[ok]
+    srt = np.sort(ff, 1)
+    if len(inv) and int(inv.max()) < 2**21:  # pack the sorted corners into one int64 key
+        _, first = np.unique((srt[:, 0] << 42) | (srt[:, 1] << 21) | srt[:, 2], return_index=True)
+    else:
+        _, first = np.unique(srt, axis=0, return_index=True)
+    return inv.reshape(-1), ff[np.sort(first)]
+
+
+def _merge_clusters(v: np.ndarray, colors, inv: np.ndarray, ff: np.ndarray):
+    """Each used cluster becomes one vertex at the mean position (and colour) of its vertices."""
     k = int(inv.max()) + 1
     cnt = np.bincount(inv, minlength=k).astype(np.float64)[:, None]
     pos = np.stack([np.bincount(inv, v[:, d], k) for d in range(3)], 1) / cnt
@@ -757,22 +763,27 @@ def _asset(name: str) -> str:
     return text
 
 
+def _scene_versions(run: Path, data) -> dict | None:
+    """The ``versions`` of the run's dataset's scene.json (None where there is none)."""
+    if not isinstance(data, str) or not data:
+        return None
+    sj = Path(data) / "scene.json"
+    if not Path(data).is_absolute() and (run / data / "scene.json").is_file():
+        sj = run / data / "scene.json"
+    if not sj.is_file():
+        return None
+    try:
+        s = json.loads(sj.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    return s.get("versions") if isinstance(s, dict) else None
+
+
 def build_html(run: Path, cfg: dict, rcfg: ReportConfig) -> str:
     """The whole page as one string (see the module docstring)."""
     from tqdm import tqdm
 
-    scene_versions = None
-    data = cfg.get("data")
-    if isinstance(data, str) and data:
-        sj = Path(data) / "scene.json"
-        if not Path(data).is_absolute() and (run / data / "scene.json").is_file():
-            sj = run / data / "scene.json"
-        if sj.is_file():
-            try:
-                s = json.loads(sj.read_text())
-                scene_versions = s.get("versions") if isinstance(s, dict) else None
-            except (json.JSONDecodeError, UnicodeDecodeError):
-                scene_versions = None
+    scene_versions = _scene_versions(run, cfg.get("data"))
     steps = ["views", "training", "spiral", "geometry", "3d", "config"]
     out: dict[str, str] = {}
     bar = tqdm(steps, desc="report", leave=False, disable=not rcfg.progress)
@@ -799,17 +810,8 @@ def build_html(run: Path, cfg: dict, rcfg: ReportConfig) -> str:
             f"<script>{_VIEW_JS}</script>"
         )
     title = f"nerfkit report: {run.resolve().name}"
-    nav = " ".join(
-        f'<a href="#{a}">{t}</a>'
-        for a, t in (
-            ("training", "training"),
-            ("views", "views"),
-            ("spiral", "spiral"),
-            ("geometry", "geometry"),
-            ("view3d", "3D view"),
-            ("config", "config"),
-        )
-    )
+    anchors = ("training", "views", "spiral", "geometry", "view3d", "config")
+    nav = " ".join(f'<a href="#{a}">{"3D view" if a == "view3d" else a}</a>' for a in anchors)
     return (
         "<!doctype html><html lang='en'><head><meta charset='utf-8'>"
         "<meta name='viewport' content='width=device-width, initial-scale=1'>"

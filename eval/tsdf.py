@@ -58,52 +58,69 @@ def fuse_depth_maps(
     trimesh.Trimesh
         The zero level set, with vertex colours when ``colors`` is given; may be empty.
     """
-    import open3d as o3d
-    import trimesh
     from tqdm import tqdm
 
     depths = np.asarray(depths, np.float32)
     n, h, w = depths.shape
+    vol = _tsdf_volume(aabb, res, trunc_voxels, colors is not None)
+    dmax = float(depths.max()) * 1.01 + 1.0 if depth_max is None else float(depth_max)
+    for i in tqdm(range(n), desc="tsdf fusion", unit="view", disable=not progress, leave=False):
+        col = None if colors is None else colors[i]
+        _integrate(vol, depths[i], col, np.asarray(c2w[i], np.float64), intrinsics[i], dmax)
+    return _extract(vol, colors is not None)
+
+
+def _tsdf_volume(aabb, res: int, trunc_voxels: float, with_color: bool):
+    """Open3D's ``UniformTSDFVolume`` over the cube of edge ``max(aabb[1] - aabb[0])``."""
+    import open3d as o3d
+
     aabb = np.asarray(aabb, np.float64)
     length = float(np.max(aabb[1] - aabb[0]))
     if not (length > 0 and int(res) >= 2):
         raise ValueError(f"need a non-empty aabb and res >= 2, got {aabb.tolist()} and {res}")
     voxel = length / int(res)
-    color_type = (
-        o3d.pipelines.integration.TSDFVolumeColorType.RGB8
-        if colors is not None
-        else o3d.pipelines.integration.TSDFVolumeColorType.NoColor
-    )
+    types = o3d.pipelines.integration.TSDFVolumeColorType
     # (ScalableTSDFVolume of open3d 0.20 extracts nothing from the same input; the uniform one works)
-    vol = o3d.pipelines.integration.UniformTSDFVolume(
+    return o3d.pipelines.integration.UniformTSDFVolume(
         length=length,
         resolution=int(res),
         sdf_trunc=float(trunc_voxels) * voxel,
-        color_type=color_type,
+        color_type=types.RGB8 if with_color else types.NoColor,
         origin=aabb[0].reshape(3, 1),
     )
-    dmax = float(depths.max()) * 1.01 + 1.0 if depth_max is None else float(depth_max)
-    for i in tqdm(range(n), desc="tsdf fusion", unit="view", disable=not progress, leave=False):
-        fx, fy, cx, cy = (float(x) for x in intrinsics[i])
-        cam = o3d.camera.PinholeCameraIntrinsic(w, h, fx, fy, cx - 0.5, cy - 0.5)
-        extrinsic = np.linalg.inv(np.asarray(c2w[i], np.float64) @ GL_TO_CV)
-        if colors is not None:
-            col = np.ascontiguousarray(np.clip(np.round(colors[i] * 255.0), 0, 255).astype(np.uint8))
-        else:
-            col = np.zeros((h, w, 3), np.uint8)
-        rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
-            o3d.geometry.Image(col),
-            o3d.geometry.Image(np.ascontiguousarray(depths[i])),
-            depth_scale=1.0,
-            depth_trunc=dmax,
-            convert_rgb_to_intensity=False,
-        )
-        vol.integrate(rgbd, cam, extrinsic)
+
+
+def _integrate(vol, depth: np.ndarray, color, c2w: np.ndarray, intrinsics, depth_max: float) -> None:
+    """Fuse one z-depth map (h, w) (and its colour (h, w, 3) in [0, 1], or None)."""
+    import open3d as o3d
+
+    h, w = depth.shape
+    fx, fy, cx, cy = (float(x) for x in intrinsics)
+    cam = o3d.camera.PinholeCameraIntrinsic(w, h, fx, fy, cx - 0.5, cy - 0.5)
+    extrinsic = np.linalg.inv(c2w @ GL_TO_CV)
+    if color is not None:
+        col = np.ascontiguousarray(np.clip(np.round(color * 255.0), 0, 255).astype(np.uint8))
+    else:
+        col = np.zeros((h, w, 3), np.uint8)
+    rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
+        o3d.geometry.Image(col),
+        o3d.geometry.Image(np.ascontiguousarray(depth)),
+        depth_scale=1.0,
+        depth_trunc=depth_max,
+        convert_rgb_to_intensity=False,
+    )
+    vol.integrate(rgbd, cam, extrinsic)
+
+
+def _extract(vol, with_color: bool):
+    """The volume's zero level set as a trimesh (vertex colours when fused with colour)."""
+    import trimesh
+
     om = vol.extract_triangle_mesh()
     v = np.asarray(om.vertices)
     f = np.asarray(om.triangles)
     mesh = trimesh.Trimesh(v, f, process=False)
-    if colors is not None and om.has_vertex_colors() and len(v):
+    if with_color and om.has_vertex_colors() and len(v):
         c = np.asarray(om.vertex_colors)
         mesh.visual.vertex_colors = np.concatenate(
             [np.round(np.clip(c, 0, 1) * 255), np.full((len(c), 1), 255)], 1
