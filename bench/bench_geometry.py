@@ -57,36 +57,10 @@ ABLATIONS = {
 
 def make_scene(name: str, args) -> Path:
     """The scene's dataset under bench/.cache/geometry/, made by ``python -m datagen`` once."""
-    import subprocess
+    from scene_cache import make_dataset
 
     out = BENCH / ".cache" / "geometry" / f"{name}-{args.size}px-{args.views}v-{args.test_views}t-s{args.seed}"
-    if (out / "scene.json").is_file():
-        return out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    cmd = [
-        sys.executable,
-        "-m",
-        "datagen",
-        "make-scene",
-        *SCENES[name],
-        "--out",
-        str(out),
-        "--size",
-        str(args.size),
-        "--views",
-        str(args.views),
-        "--test-views",
-        str(args.test_views),
-        "--val-views",
-        "1",
-        "--seed",
-        str(args.seed),
-        "--quiet",
-        "--overwrite",
-        "true",
-    ]
-    subprocess.run(cmd, cwd=ROOT, check=True)
-    return out
+    return make_dataset(SCENES[name], out, args)
 
 
 def run_job(scene: str, data: Path, name: str, overrides: dict, minutes: float, args) -> dict:

@@ -87,36 +87,9 @@ def scene_dir(name: str, args) -> Path:
 
 
 def make_scene(name: str, args) -> Path:
-    out = scene_dir(name, args)
-    if (out / "transforms_test.json").is_file() and (out / "mesh.ply").is_file():
-        return out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    cmd = [
-        sys.executable,
-        "-m",
-        "datagen",
-        "make-scene",
-        *SCENES[name],
-        "--out",
-        str(out),
-        "--size",
-        str(args.size),
-        "--views",
-        str(args.views),
-        "--test-views",
-        str(args.test_views),
-        "--val-views",
-        "1",
-        "--seed",
-        str(args.seed),
-        "--quiet",
-        "--overwrite",
-        "true",
-    ]
-    t0 = time.perf_counter()
-    subprocess.run(cmd, cwd=ROOT, check=True)
-    print(f"[bench] scene {name}: {out.name} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
-    return out
+    from scene_cache import make_dataset
+
+    return make_dataset(SCENES[name], scene_dir(name, args), args)
 
 
 def maxrss_mb() -> float:

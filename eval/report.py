@@ -76,18 +76,13 @@ def check_run_dir(run_dir: str | Path) -> tuple[Path, dict]:
     The report reads files only (no checkpoint is needed), so a run that has just started, with
     a config and nothing else, is a run.
     """
+    from nerf.checkpoint import read_run_json
+    from nerfkit.cli import flag_errors
+
     if not str(run_dir):
         raise UserError("--run: required (a run directory)")
-    p = Path(run_dir)
-    if not p.is_dir():
-        raise UserError(f"{p}: run directory does not exist")
-    cfg_path = p / "config.json"
-    if not cfg_path.is_file():
-        raise UserError(f"{cfg_path}: missing (not a run directory)")
-    cfg = _read_json(cfg_path)
-    if not isinstance(cfg, dict):
-        raise UserError(f"{cfg_path}: expected a JSON object of config fields")
-    return p, cfg
+    with flag_errors("--run"):
+        return Path(run_dir), read_run_json(run_dir)
 
 
 def read_metrics_jsonl(path: Path) -> list[dict]:

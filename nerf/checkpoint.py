@@ -175,11 +175,11 @@ def background_color(name: str, device="cpu") -> torch.Tensor:
     return torch.tensor(background_rgb(name), device=device)
 
 
-def read_run_config(run_dir: str | Path) -> TrainConfig:
-    """A run's ``config.json`` as a TrainConfig.
+def read_run_json(run_dir: str | Path) -> dict:
+    """A run's ``config.json`` as it is written (a run that has just started has only that).
 
     Raises ``FileNotFoundError`` (no such folder, or no config.json: not a run) and
-    ``ValueError`` (not valid JSON, or fields that do not fit), each naming the file.
+    ``ValueError`` (not valid JSON, or not an object), each naming the file.
     """
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -188,10 +188,17 @@ def read_run_config(run_dir: str | Path) -> TrainConfig:
     if not cfg_path.is_file():
         raise FileNotFoundError(f"{cfg_path}: missing (not a run directory)")
     try:
-        saved_cfg = json.loads(cfg_path.read_text())
+        saved = json.loads(cfg_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"{cfg_path}: not valid JSON ({e})") from None
-    return config_from_dict(saved_cfg, str(cfg_path))
+    if not isinstance(saved, dict):
+        raise ValueError(f"{cfg_path}: expected a JSON object of config fields")
+    return saved
+
+
+def read_run_config(run_dir: str | Path) -> TrainConfig:
+    """A run's ``config.json`` as a TrainConfig (see :func:`read_run_json` for the errors)."""
+    return config_from_dict(read_run_json(run_dir), str(Path(run_dir) / "config.json"))
 
 
 def load_run(run_dir: str | Path, device="cpu") -> Run:

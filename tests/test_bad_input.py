@@ -22,27 +22,13 @@ from _badinput_util import (
     copy_tree,
     diff_snapshots,
     edit_json,
-    make_dataset,
     run_cli,
     snapshot,
-    train_run,
     write_png,
 )
 from PIL import Image
 
 TRAIN_JSON = "transforms_train.json"
-
-
-@pytest.fixture(scope="session")
-def tiny_dataset(tmp_path_factory):
-    return make_dataset(tmp_path_factory.mktemp("badinput") / "ds")
-
-
-@pytest.fixture(scope="session")
-def tiny_run(tiny_dataset, tmp_path_factory):
-    run = tmp_path_factory.mktemp("badinput_run") / "run"
-    train_run(tiny_dataset, run)
-    return run
 
 
 # ----------------------------------------------------------------------------- case builders
@@ -553,9 +539,9 @@ assert STRESS_CASES <= set(CASES)
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.stress) if n in STRESS_CASES else n for n in CASES])
-def test_bad_input_fails_cleanly(name, tiny_dataset, tiny_run, tmp_path):
-    copy_tree(tiny_dataset, tmp_path / "ds")
-    copy_tree(tiny_run, tmp_path / "src_run")
+def test_bad_input_fails_cleanly(name, cli_dataset, cli_run, tmp_path):
+    copy_tree(cli_dataset, tmp_path / "ds")
+    copy_tree(cli_run, tmp_path / "src_run")
     module, argv, needles = CASES[name](tmp_path)
     before = snapshot(tmp_path)
     proc = run_cli(module, *argv)
@@ -564,9 +550,9 @@ def test_bad_input_fails_cleanly(name, tiny_dataset, tiny_run, tmp_path):
     assert not changes, f"{module} {' '.join(map(str, argv))} changed files: {changes}"
 
 
-def test_debug_flag_shows_the_traceback(tiny_dataset, tmp_path):
+def test_debug_flag_shows_the_traceback(cli_dataset, tmp_path):
     """The counterpart of the contract: ``--debug`` is the only way to get a traceback."""
-    edit = copy_tree(tiny_dataset, tmp_path / "ds")
+    edit = copy_tree(cli_dataset, tmp_path / "ds")
     edit_json(edit / TRAIN_JSON, lambda m: m.pop("frames"))
     proc = run_cli("nerf", *_train(tmp_path), "--debug")
     assert proc.returncode == 2
@@ -595,11 +581,11 @@ PNG_MODES = [(m, bits, flt) for m in ("L", "LA", "RGB", "RGBA") for bits in (8, 
 @pytest.mark.parametrize(
     "mode,bits,filters", PNG_MODES, ids=[f"{m}{b}-f{''.join(map(str, f))}" for m, b, f in PNG_MODES]
 )
-def test_png_modes_are_converted(mode, bits, filters, tiny_dataset, tmp_path):
+def test_png_modes_are_converted(mode, bits, filters, cli_dataset, tmp_path):
     """Grey is replicated to RGB, a missing alpha is 1, 16-bit is divided by 65535 (not 255)."""
     from datagen.dataset import load_dataset
 
-    ds = copy_tree(tiny_dataset, tmp_path / "ds")
+    ds = copy_tree(cli_dataset, tmp_path / "ds")
     rng = np.random.default_rng(bits * 10 + len(mode))
     peak = 65535 if bits == 16 else 255
     c = {"L": 0, "LA": 2, "RGB": 3, "RGBA": 4}[mode]
@@ -612,11 +598,11 @@ def test_png_modes_are_converted(mode, bits, filters, tiny_dataset, tmp_path):
     np.testing.assert_allclose(got, _expected(px, mode, peak), rtol=0, atol=1e-6)
 
 
-def test_png16_grey_dark_is_divided_by_65535(tiny_dataset, tmp_path):
+def test_png16_grey_dark_is_divided_by_65535(cli_dataset, tmp_path):
     """A 16-bit grey image whose values all happen to be <= 255 is still 16-bit."""
     from datagen.dataset import load_dataset
 
-    ds = copy_tree(tiny_dataset, tmp_path / "ds")
+    ds = copy_tree(cli_dataset, tmp_path / "ds")
     px = np.random.default_rng(3).integers(0, 256, (32, 32)).astype(np.uint16)
     write_png(ds / "train" / "r_000.png", px, "L")
     got = load_dataset(ds, splits=("train",), load_depth=False).splits["train"].images[0]
@@ -624,10 +610,10 @@ def test_png16_grey_dark_is_divided_by_65535(tiny_dataset, tmp_path):
 
 
 @pytest.mark.parametrize("with_trns", [False, True])
-def test_png_palette_is_converted(with_trns, tiny_dataset, tmp_path):
+def test_png_palette_is_converted(with_trns, cli_dataset, tmp_path):
     from datagen.dataset import load_dataset
 
-    ds = copy_tree(tiny_dataset, tmp_path / "ds")
+    ds = copy_tree(cli_dataset, tmp_path / "ds")
     rng = np.random.default_rng(7)
     pal = rng.integers(0, 256, (16, 3)).astype(np.uint8)
     trns = rng.integers(0, 256, 16).astype(np.uint8) if with_trns else None

@@ -27,17 +27,11 @@ from _badinput_util import (
     TINY_TRAIN,
     assert_user_error,
     last_line,
-    make_dataset,
     popen_cli,
     run_cli,
 )
 
 from nerf import checkpoint as ckpt
-
-
-@pytest.fixture(scope="session")
-def tiny_dataset(tmp_path_factory):
-    return make_dataset(tmp_path_factory.mktemp("crash") / "ds")
 
 
 def _steps(run: Path) -> list[int]:
@@ -137,17 +131,17 @@ def _finish_with_strays(data: Path, run: Path, last: int) -> None:
     assert not list(d.glob(".ckpt_*.tmp*"))
 
 
-def test_kill9_during_checkpoints_fast(tiny_dataset, tmp_path):
+def test_kill9_during_checkpoints_fast(cli_dataset, tmp_path):
     run = tmp_path / "run"
-    last = _kill_loop(tiny_dataset, run, n_kills=2, seed=0)
-    _finish_with_strays(tiny_dataset, run, last)
+    last = _kill_loop(cli_dataset, run, n_kills=2, seed=0)
+    _finish_with_strays(cli_dataset, run, last)
 
 
 @pytest.mark.stress
-def test_kill9_during_checkpoints_many(tiny_dataset, tmp_path):
+def test_kill9_during_checkpoints_many(cli_dataset, tmp_path):
     run = tmp_path / "run"
-    last = _kill_loop(tiny_dataset, run, n_kills=7, seed=1234)
-    _finish_with_strays(tiny_dataset, run, last)
+    last = _kill_loop(cli_dataset, run, n_kills=7, seed=1234)
+    _finish_with_strays(cli_dataset, run, last)
 
 
 # ----------------------------------------------------------------------------- determinism
@@ -206,9 +200,9 @@ def _assert_same_tensors(a: dict, b: dict, what: str) -> None:
             assert a[k] == b[k], f"{what}: {k}"
 
 
-def test_same_seed_same_losses_and_weights(tiny_dataset, tmp_path):
+def test_same_seed_same_losses_and_weights(cli_dataset, tmp_path):
     for name in ("a", "b"):
-        _train_in_process(_tiny_cfg(tiny_dataset, tmp_path / name))
+        _train_in_process(_tiny_cfg(cli_dataset, tmp_path / name))
     la, lb = _losses(tmp_path / "a"), _losses(tmp_path / "b")
     assert len(la) == 12 and la == lb
     _, da = ckpt.load_latest(tmp_path / "a")
@@ -216,7 +210,7 @@ def test_same_seed_same_losses_and_weights(tiny_dataset, tmp_path):
     _assert_same_tensors(da["model"], db["model"], "model")
     _assert_same_tensors(da["optimizer"], db["optimizer"], "optimizer")
     # and a different seed does change them (the test can fail)
-    _train_in_process(_tiny_cfg(tiny_dataset, tmp_path / "c", seed=1))
+    _train_in_process(_tiny_cfg(cli_dataset, tmp_path / "c", seed=1))
     _, dc = ckpt.load_latest(tmp_path / "c")
     assert not torch.equal(da["model"]["fine.density_grid"], dc["model"]["fine.density_grid"])
 
@@ -231,14 +225,14 @@ def _train_in_process(cfg, **kw):
         torch.set_num_threads(n)
 
 
-def test_resumed_equals_uninterrupted(tiny_dataset, tmp_path):
+def test_resumed_equals_uninterrupted(cli_dataset, tmp_path):
     """A runs 20 steps; B runs 10 and is resumed to 20 through the CLI: bit-identical."""
     a, b = tmp_path / "a", tmp_path / "b"
     cfg = dict(ckpt_every=5, occ_every=4, occ_warmup=4, iters=20)
-    _train_in_process(_tiny_cfg(tiny_dataset, a, **cfg))
-    _train_in_process(_tiny_cfg(tiny_dataset, b, **{**cfg, "iters": 10}))
+    _train_in_process(_tiny_cfg(cli_dataset, a, **cfg))
+    _train_in_process(_tiny_cfg(cli_dataset, b, **{**cfg, "iters": 10}))
     # the CLI resumes with the run's own config.json; only --iters changes
-    p = run_cli("nerf", "train", "--data", tiny_dataset, "--out", b, "--resume", "--iters", "20", "--no-progress")
+    p = run_cli("nerf", "train", "--data", cli_dataset, "--out", b, "--resume", "--iters", "20", "--no-progress")
     assert p.returncode == 0, p.stderr[-3000:]
     assert "resuming from" in p.stderr and "(step 10)" in p.stderr
     _, da = ckpt.load_latest(a)
@@ -251,12 +245,12 @@ def test_resumed_equals_uninterrupted(tiny_dataset, tmp_path):
     assert {s: lb[s] for s in range(11, 21)} == {s: la[s] for s in range(11, 21)}
 
 
-def test_overwrite_does_not_keep_the_old_runs_checkpoints(tiny_dataset, tmp_path):
+def test_overwrite_does_not_keep_the_old_runs_checkpoints(cli_dataset, tmp_path):
     """``overwrite`` after a longer run: the newest checkpoint is the new run's, not the old."""
     run = tmp_path / "run"
-    _train_in_process(_tiny_cfg(tiny_dataset, run, iters=10, ckpt_every=5))
+    _train_in_process(_tiny_cfg(cli_dataset, run, iters=10, ckpt_every=5))
     assert _steps(run) == [5, 10]
-    _train_in_process(_tiny_cfg(tiny_dataset, run, iters=5, ckpt_every=5), overwrite=True)
+    _train_in_process(_tiny_cfg(cli_dataset, run, iters=5, ckpt_every=5), overwrite=True)
     assert _steps(run) == [5]
     assert ckpt.load_run(run).step == 5
 
@@ -352,16 +346,16 @@ def _sha(p: Path) -> str:
     return hashlib.sha1(p.read_bytes()).hexdigest()
 
 
-def test_divergence_stops_with_one_line_and_keeps_the_checkpoint(tiny_dataset, tmp_path):
+def test_divergence_stops_with_one_line_and_keeps_the_checkpoint(cli_dataset, tmp_path):
     run = tmp_path / "run"
-    _train_in_process(_tiny_cfg(tiny_dataset, run, iters=5, ckpt_every=5))  # ckpt_0000005.pt
+    _train_in_process(_tiny_cfg(cli_dataset, run, iters=5, ckpt_every=5))  # ckpt_0000005.pt
     good = ckpt.ckpt_dir(run) / "ckpt_0000005.pt"
     sha = _sha(good)
     p = run_cli(
         "nerf",
         "train",
         "--data",
-        tiny_dataset,
+        cli_dataset,
         "--out",
         run,
         *TINY_TRAIN,
@@ -382,14 +376,14 @@ def test_divergence_stops_with_one_line_and_keeps_the_checkpoint(tiny_dataset, t
 
 
 @pytest.mark.stress
-def test_divergence_does_not_leave_a_poisoned_newest_checkpoint(tiny_dataset, tmp_path):
+def test_divergence_does_not_leave_a_poisoned_newest_checkpoint(cli_dataset, tmp_path):
     run = tmp_path / "run"
-    _train_in_process(_tiny_cfg(tiny_dataset, run, iters=5, ckpt_every=5))
+    _train_in_process(_tiny_cfg(cli_dataset, run, iters=5, ckpt_every=5))
     p = run_cli(
         "nerf",
         "train",
         "--data",
-        tiny_dataset,
+        cli_dataset,
         "--out",
         run,
         *TINY_TRAIN,

@@ -3,8 +3,8 @@ mesh decimation and the frustums; and, in headless Chromium (marker ``browser``)
 loads from ``file://`` with no console error and no network request, that every image loads and
 that the 3D canvas is not blank.
 
-The tiny run (:func:`full_run`, 20 steps on the 32x32 sphere, then ``eval psnr``, ``eval mesh``,
-``eval geometry`` and a 4-frame spiral, all in-process) is shared with ``test_nerf_view.py``.
+The tiny run is ``report_run`` of ``conftest.py`` (20 steps on the 32x32 sphere, then ``eval psnr``,
+``eval mesh``, ``eval geometry`` and a 4-frame spiral), shared with ``test_nerf_view.py``.
 """
 
 from __future__ import annotations
@@ -19,56 +19,9 @@ import numpy as np
 import pytest
 from _badinput_util import assert_user_error, diff_snapshots, run_cli, snapshot
 from _browser_util import chrome, console_errors, needs_browser, png_stats, requested_urls, wait_for
-from test_nerf_train import tiny_config, tiny_dataset
 
 from eval.cli import main as eval_main
 from eval.report import decimate_vertex_clustering, frustum_segments, numeric_keys
-from nerf.cli import main as nerf_main
-
-_CACHE: dict[str, Path] = {}
-
-
-def full_run(root: Path) -> Path:
-    """A 20-step run with eval_test/, mesh.ply, geometry.json/.png and spiral/ (once per session)."""
-    key = str(root)
-    if key not in _CACHE:
-        from nerf.train import train
-
-        data = tiny_dataset(root)
-        run = Path(root) / "report_run"
-        train(tiny_config(data, run, iters=20, log_every=2, val_every=10), overwrite=True, progress=False)
-        assert eval_main(["psnr", "--run", str(run)]) == 0
-        assert (
-            eval_main(["mesh", "--run", str(run), "--out", str(run / "mesh.ply"), "--res", "48", "--method", "mc"]) == 0
-        )  # a 20-step run is not yet opaque enough for tsdf
-        assert eval_main(["geometry", "--run", str(run), "--n-points", "5000"]) == 0
-        assert (
-            nerf_main(
-                [
-                    "render",
-                    "--run",
-                    str(run),
-                    "--path",
-                    "spiral",
-                    "--out",
-                    str(run / "spiral"),
-                    "--frames",
-                    "4",
-                    "--size",
-                    "24",
-                    "--device",
-                    "cpu",
-                ]
-            )
-            == 0
-        )
-        _CACHE[key] = run
-    return _CACHE[key]
-
-
-@pytest.fixture(scope="session")
-def report_run(tmp_path_factory) -> Path:
-    return full_run(tmp_path_factory.getbasetemp())
 
 
 @pytest.fixture(scope="session")

@@ -1,27 +1,20 @@
 """``nerf render``: colour and depth PNGs per view and a GIF, for a dataset split and a spiral;
 a non-empty ``--out`` is refused with one ``error:`` line and exit status 2.
 
-Runs the real entry point (``nerf.cli.main``) in-process on the trained sphere run shared with
-``test_nerf_train.py``.
+Runs the real entry point (``nerf.cli.main``) in-process on the trained sphere run ``sphere_run``
+of ``conftest.py``.
 """
 
 from __future__ import annotations
 
 import imageio.v3 as iio
 import numpy as np
-import pytest
 import torch
-from test_nerf_train import trained_run
 
 from datagen.dataset import load_dataset
 from nerf.checkpoint import load_run
 from nerf.cli import main
-from nerf.train import composite_on, psnr_from_mse
-
-
-@pytest.fixture(scope="session")
-def run_dir(tmp_path_factory):
-    return trained_run(tmp_path_factory.getbasetemp())
+from nerfkit.image import composite, psnr_from_mse
 
 
 def _render(capsys, *args) -> tuple[int, str, str]:
@@ -30,11 +23,11 @@ def _render(capsys, *args) -> tuple[int, str, str]:
     return rc, cap.out, cap.err
 
 
-def test_render_test_split(run_dir, tmp_path, capsys):
+def test_render_test_split(sphere_run, tmp_path, capsys):
     out = tmp_path / "render"
-    rc, stdout, err = _render(capsys, "--run", run_dir, "--path", "test", "--out", out, "--device", "cpu")
+    rc, stdout, err = _render(capsys, "--run", sphere_run, "--path", "test", "--out", out, "--device", "cpu")
     assert rc == 0, err
-    fr = load_dataset(load_run(run_dir).data_dir, splits=("test",), load_depth=False).splits["test"]
+    fr = load_dataset(load_run(sphere_run).data_dir, splits=("test",), load_depth=False).splits["test"]
     assert fr.n == 2
     names = sorted(p.name for p in out.iterdir())
     expected = [f"{i:03d}{s}.png" for i in range(fr.n) for s in ("", "_depth")] + ["video.gif"]
@@ -45,7 +38,7 @@ def test_render_test_split(run_dir, tmp_path, capsys):
         assert rgb.shape == (fr.height, fr.width, 3) and rgb.dtype == np.uint8
         assert depth.shape == (fr.height, fr.width, 3) and depth.dtype == np.uint8
         # the colour image is a render of this test view (measured ~29 dB)
-        gt = composite_on(torch.from_numpy(fr.images[i]), torch.ones(3)).numpy()
+        gt = composite(torch.from_numpy(fr.images[i]), torch.ones(3)).numpy()
         psnr = psnr_from_mse(float(((rgb / 255.0 - gt) ** 2).mean()))
         assert psnr > 22.0, (i, psnr)
         # the depth map: white where the view sees only background, coloured on the sphere
@@ -58,10 +51,22 @@ def test_render_test_split(run_dir, tmp_path, capsys):
     assert "rendered 2 views" in stdout
 
 
-def test_render_spiral(run_dir, tmp_path, capsys):
+def test_render_spiral(sphere_run, tmp_path, capsys):
     out = tmp_path / "spiral"
     rc, stdout, err = _render(
-        capsys, "--run", run_dir, "--path", "spiral", "--frames", "4", "--out", out, "--size", "24", "--device", "cpu"
+        capsys,
+        "--run",
+        sphere_run,
+        "--path",
+        "spiral",
+        "--frames",
+        "4",
+        "--out",
+        out,
+        "--size",
+        "24",
+        "--device",
+        "cpu",
     )
     assert rc == 0, err
     names = sorted(p.name for p in out.iterdir())
@@ -77,12 +82,12 @@ def test_render_spiral(run_dir, tmp_path, capsys):
     assert gif.shape[:3] == (4, 24, 48)
 
 
-def test_render_refuses_a_non_empty_out(run_dir, tmp_path, capsys):
+def test_render_refuses_a_non_empty_out(sphere_run, tmp_path, capsys):
     out = tmp_path / "busy"
     out.mkdir()
     keep = out / "notes.txt"
     keep.write_text("mine")
-    rc, stdout, err = _render(capsys, "--run", run_dir, "--path", "test", "--out", out, "--device", "cpu")
+    rc, stdout, err = _render(capsys, "--run", sphere_run, "--path", "test", "--out", out, "--device", "cpu")
     assert rc == 2
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: "), err

@@ -1,5 +1,5 @@
 """``nerf view``: camera conventions, the one-line error without viser, and, in headless Chromium
-(marker ``browser``), a viewer of the tiny run of ``test_eval_report.py`` that listens on
+(marker ``browser``), a viewer of the tiny ``report_run`` of ``conftest.py`` that listens on
 127.0.0.1 only, whose page connects, renders the model and shows the scene; SIGINT stops it.
 """
 
@@ -16,14 +16,8 @@ import numpy as np
 import pytest
 from _badinput_util import popen_cli
 from _browser_util import chrome, needs_browser, png_stats, wait_for
-from test_eval_report import full_run
 
 from nerfkit.errors import UserError
-
-
-@pytest.fixture(scope="session")
-def report_run(tmp_path_factory):
-    return full_run(tmp_path_factory.getbasetemp())
 
 
 def test_camera_round_trip_and_axes():

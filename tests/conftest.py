@@ -1,0 +1,61 @@
+"""Fixtures shared by several test files: tiny datasets and runs, each built once per session.
+
+- ``cli_dataset``: the 32 px sphere of ``_badinput_util.TINY_SCENE``, made by the datagen CLI
+  in a subprocess (the bad-input and crash-safety tests).
+- ``cli_run``: 5 steps of ``nerf train`` on it, in a subprocess (``TINY_TRAIN``).
+- ``sphere_dataset`` / ``sphere_run``: the 32x32 sphere of ``test_nerf_train.py`` and its
+  200-step default-field run (the renderer, ``nerf render`` and report tests).
+- ``report_run``: 20 steps on that sphere, then ``eval psnr``, ``eval mesh``, ``eval geometry``
+  and a 4-frame spiral, all in-process (the report and viewer tests).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from _badinput_util import make_dataset, train_run
+
+# merge: tiny_dataset, tiny_config and trained_run live in test_nerf_train.py, which is being
+# rewritten on main; move them into this file (or a helper module) and drop this import.
+from test_nerf_train import tiny_config, tiny_dataset, trained_run
+
+
+@pytest.fixture(scope="session")
+def cli_dataset(tmp_path_factory) -> Path:
+    return make_dataset(tmp_path_factory.mktemp("cli") / "ds")
+
+
+@pytest.fixture(scope="session")
+def cli_run(cli_dataset, tmp_path_factory) -> Path:
+    run = tmp_path_factory.mktemp("cli_run") / "run"
+    train_run(cli_dataset, run)
+    return run
+
+
+@pytest.fixture(scope="session")
+def sphere_dataset(tmp_path_factory) -> Path:
+    return tiny_dataset(tmp_path_factory.getbasetemp())
+
+
+@pytest.fixture(scope="session")
+def sphere_run(tmp_path_factory) -> Path:
+    return trained_run(tmp_path_factory.getbasetemp())
+
+
+@pytest.fixture(scope="session")
+def report_run(sphere_dataset, tmp_path_factory) -> Path:
+    from eval.cli import main as eval_main
+    from nerf.cli import main as nerf_main
+    from nerf.train import train
+
+    run = tmp_path_factory.getbasetemp() / "report_run"
+    train(tiny_config(sphere_dataset, run, iters=20, log_every=2, val_every=10), overwrite=True, progress=False)
+    assert eval_main(["psnr", "--run", str(run)]) == 0
+    # a 20-step run is not yet opaque enough for tsdf
+    mesh = ["--out", str(run / "mesh.ply"), "--res", "48", "--method", "mc"]
+    assert eval_main(["mesh", "--run", str(run), *mesh]) == 0
+    assert eval_main(["geometry", "--run", str(run), "--n-points", "5000"]) == 0
+    spiral = ["--path", "spiral", "--out", str(run / "spiral"), "--frames", "4", "--size", "24"]
+    assert nerf_main(["render", "--run", str(run), *spiral, "--device", "cpu"]) == 0
+    return run
