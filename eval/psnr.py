@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -213,11 +214,13 @@ def eval_run(cfg: PsnrConfig) -> dict:
     n = frames.n if cfg.max_views <= 0 else min(frames.n, cfg.max_views)
     from tqdm import tqdm
 
+    masked = _has_mask(frames, n)
     rows = []
     for i in tqdm(range(n), desc=f"render {cfg.split}", leave=False):
         out = _render_view(run, frames, i, bg_t, cfg.chunk)
         gdepth = frames.depth[i] if frames.depth is not None else None
-        r = view_metrics(out["rgb"], frames.images[i], bg, out["depth"], gdepth, diag, out["depth_median"])
+        gt = frames.images[i] if masked else frames.images[i][..., :3]
+        r = view_metrics(out["rgb"], gt, bg, out["depth"], gdepth, diag, out["depth_median"])
         for k in ("depth_mae", "depth_median_mae"):
             if k in r:
                 r[k + "_source"] = r[k] * ds.scale_to_source
@@ -248,6 +251,15 @@ def eval_run(cfg: PsnrConfig) -> dict:
     _print_table(rows, mean)
     print(f"wrote {out_dir / 'metrics.json'}")
     return result
+
+
+def _has_mask(frames, n: int) -> bool:
+    """Whether the first ``n`` views have a foreground mask (some transparent pixel); a capture
+    (every pixel opaque) has none, and its masked PSNR is left out with one line saying so."""
+    if frames.images[:n, ..., 3].min() < 1.0:
+        return True
+    print(f"{frames.json_path}: no transparent pixels: masked PSNR off", file=sys.stderr)
+    return False
 
 
 def _render_view(run, frames, i: int, background, chunk: int) -> dict[str, np.ndarray]:

@@ -185,3 +185,13 @@ def test_downscale_must_be_a_whole_number(tmp_path, bad):
     _capture(tmp_path, _flat(2))
     with pytest.raises(DatasetError, match="downscale"):
         load_dataset(tmp_path, downscale=bad)
+
+
+def test_a_capture_has_no_mask_for_eval_psnr(tmp_path, capsys):
+    from eval.psnr import _has_mask
+
+    frames = load_dataset(_capture(tmp_path, _flat(3))).splits["train"]
+    assert not _has_mask(frames, frames.n)
+    assert "no transparent pixels: masked PSNR off" in capsys.readouterr().err
+    frames.images[0, 0, 0, 3] = 0.0  # one transparent pixel is a mask
+    assert _has_mask(frames, frames.n)
