@@ -367,9 +367,11 @@ def _resolve_inputs(cfg: GeometryConfig):
             data_dir = data_dir or Path(run.data_dir)
             if not mesh_path.is_file():
                 from eval.mesh import MeshConfig, mesh_from_run
+                from nerfkit.cli import flag_errors
                 from nerfkit.mesh import export_mesh
 
-                export_mesh(mesh_from_run(run, MeshConfig(run=str(run_dir), res=cfg.res)), mesh_path)
+                with flag_errors(f"--run {run_dir}"):
+                    export_mesh(mesh_from_run(run, MeshConfig(run=str(run_dir), res=cfg.res)), mesh_path)
         out_dir = Path(cfg.out) if cfg.out else run_dir
     else:
         mesh_path = Path(cfg.mesh)

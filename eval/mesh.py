@@ -33,7 +33,8 @@ NaN / Inf densities
     count; the extraction goes on.
 No surface
     An empty or constant grid, or a level outside the open interval (min, max) of the grid,
-    raises :class:`~nerfkit.errors.UserError` ``"no surface at level L: density range [a, b] ..."``.
+    raises ``ValueError("no surface at level L: density range [a, b] ...")``; ``eval mesh``
+    reports it as the one-line error of ``--run``.
 Orientation
     Faces are wound so that normals point from high density to low (outward for an object).
 """
@@ -348,18 +349,18 @@ def marching_cubes_grid(
         origin = origin - np.array(spacing)
     lo, hi = float(vol.min()), float(vol.max())
     if not (math.isfinite(level) and lo < level < hi):
-        raise UserError(
+        raise ValueError(
             f"no surface at level {level:.6g}: density range [{lo:.6g}, {hi:.6g}] "
-            "(pass --level inside the range, or check the field/box)"
+            "(pass a level inside the range, or check the field/box)"
         )
     if fill:
         vol = fill_interior(vol, level, close)
     try:
         verts, faces, _, _ = marching_cubes(vol, level=level, spacing=spacing, gradient_direction="ascent")
     except (ValueError, RuntimeError) as e:
-        raise UserError(f"no surface at level {level:.6g}: density range [{lo:.6g}, {hi:.6g}] ({e})") from None
+        raise ValueError(f"no surface at level {level:.6g}: density range [{lo:.6g}, {hi:.6g}] ({e})") from None
     if len(faces) == 0:
-        raise UserError(f"no surface at level {level:.6g}: density range [{lo:.6g}, {hi:.6g}]")
+        raise ValueError(f"no surface at level {level:.6g}: density range [{lo:.6g}, {hi:.6g}]")
     verts = verts.astype(np.float64) + origin
     return trimesh.Trimesh(verts, faces, process=False)
 
@@ -406,7 +407,7 @@ def extract_mesh(
 
     Raises
     ------
-    UserError
+    ValueError
         No crossing of ``level`` in the grid (message gives the density range).
     """
     aabb = _check_aabb(aabb)
@@ -453,7 +454,7 @@ def clean_mesh(
     if keep.all():
         return mesh
     if not keep.any():
-        raise UserError(f"cleaning removed every face (largest component has {int(counts.max())} of {nf} faces)")
+        raise ValueError(f"cleaning removed every face (largest component has {int(counts.max())} of {nf} faces)")
     out = trimesh.Trimesh(mesh.vertices, mesh.faces[keep], process=False)
     if mesh.visual.kind == "vertex":
         out.visual.vertex_colors = mesh.visual.vertex_colors
@@ -580,7 +581,7 @@ def _pick_field(model, network: str):
     if f is None:
         f = getattr(model, "coarse", None)
     if f is None:
-        raise UserError(f"model has no {network!r} field")
+        raise ValueError(f"model has no {network!r} field")
     return f
 
 
@@ -646,7 +647,7 @@ def _tsdf_from_run(run, cfg: MeshConfig):
 
     frames = _train_frames(run)
     if frames is None:
-        raise UserError(f"{run.data_dir}: --method tsdf needs the run's training views (dataset not found)")
+        raise FileNotFoundError(f"{run.data_dir}: tsdf needs the run's training views (dataset not found)")
     views = render_training_depths(run, frames, cfg.min_opacity, progress=cfg.progress)
     m = fuse_depth_maps(
         views["depths"],
@@ -658,7 +659,7 @@ def _tsdf_from_run(run, cfg: MeshConfig):
         progress=cfg.progress,
     )
     if len(m.faces) == 0:
-        raise UserError(f"{run.run_dir}: no surface: no training pixel reaches opacity {cfg.min_opacity}")
+        raise ValueError(f"no surface: no training pixel reaches opacity {cfg.min_opacity}")
     return m
 
 
@@ -677,10 +678,12 @@ def eval_mesh(cfg: MeshConfig) -> Path:
     if cfg.smooth < 0:
         raise UserError(f"--smooth: must be >= 0, got {cfg.smooth}")
     from nerf.checkpoint import load_run_checked
+    from nerfkit.cli import flag_errors
 
     run = load_run_checked(cfg.run)
     out = Path(cfg.out) if cfg.out else Path(cfg.run) / "mesh.ply"
-    m = mesh_from_run(run, cfg)
+    with flag_errors(f"--run {cfg.run}"):
+        m = mesh_from_run(run, cfg)
     if cfg.units == "source":
         ds = run.dataset()
         m.apply_transform(np.asarray(ds.world_to_source, dtype=np.float64))

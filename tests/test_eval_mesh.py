@@ -116,7 +116,7 @@ def test_nan_density_is_zero_with_warning():
     ],
 )
 def test_no_surface_is_user_error(fn, level):
-    with pytest.raises(UserError, match=r"no surface at level .*density range \["):
+    with pytest.raises(ValueError, match=r"no surface at level .*density range \["):
         extract_mesh(fn, AABB, res=16, level=level, pad=False, progress=False)
 
 
@@ -124,7 +124,7 @@ def test_level_at_max_is_user_error():
     grid = np.zeros((8, 8, 8), np.float32)
     grid[3:5, 3:5, 3:5] = 10.0
     axes = [np.linspace(0, 1, 8)] * 3
-    with pytest.raises(UserError, match=r"density range \[0, 10\]"):
+    with pytest.raises(ValueError, match=r"density range \[0, 10\]"):
         marching_cubes_grid(grid, axes, level=10.0)
     assert len(marching_cubes_grid(grid, axes, level=5.0).faces) > 0
 
@@ -159,7 +159,7 @@ def test_occupancy_skips_empty_cells_same_surface():
     # an occupancy grid that misses the ball (no dilation would reach it) gives no surface
     empty = FakeOccupancy(AABB)
     empty.binary = torch.zeros_like(empty.binary)
-    with pytest.raises(UserError, match="no surface"):
+    with pytest.raises(ValueError, match="no surface"):
         extract_mesh(SphereField().density, AABB, res=24, level=500.0, occupancy=empty, progress=False)
 
 
