@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from nerfkit.errors import DatasetError
+from nerfkit.image import to_rgba
 from nerfkit.png16 import PngError, png16_colour_type, read_png16
 
 SPLITS = ("train", "val", "test")
@@ -205,23 +206,11 @@ def _pil_rgba(im) -> np.ndarray:
     if im.mode in ("I;16", "I;16B", "I;16L", "I"):
         grey = np.asarray(im, dtype=np.float64)
         peak = 65535.0 if im.mode.startswith("I;16") or grey.max() > 255 else 255.0
-        g = (grey / peak).astype(np.float32)
-        return np.stack([g, g, g, np.ones_like(g)], -1)
+        return to_rgba((grey / peak).astype(np.float32))
     if im.mode not in ("RGBA", "RGB", "L", "LA"):  # palette and the rest
         im = im.convert("RGBA")
     raw = np.asarray(im)
-    a = raw.astype(np.float32) / (65535.0 if raw.dtype == np.uint16 else 255.0)
-    if a.ndim == 2:
-        a = a[..., None]
-    one = np.ones_like(a[..., :1])
-    c = a.shape[-1]
-    if c == 1:
-        return np.concatenate([a, a, a, one], -1)
-    if c == 2:
-        return np.concatenate([a[..., :1]] * 3 + [a[..., 1:]], -1)
-    if c == 3:
-        return np.concatenate([a, one], -1)
-    return a[..., :4]
+    return to_rgba(raw.astype(np.float32) / (65535.0 if raw.dtype == np.uint16 else 255.0))
 
 
 def _resolve_image(root: Path, file_path: str, where: str) -> Path:

@@ -27,6 +27,22 @@ def background_rgb(name: str) -> tuple[float, float, float]:
     return colour
 
 
+def to_rgba(a: np.ndarray) -> np.ndarray:
+    """(h, w, c) or (h, w) samples in [0, 1] as (h, w, 4) RGBA: grey is replicated to RGB, a
+    missing alpha is 1 (c = 1 grey, 2 grey + alpha, 3 RGB, 4 RGBA; more channels are cut)."""
+    if a.ndim == 2:
+        a = a[..., None]
+    one = np.ones_like(a[..., :1])
+    c = a.shape[-1]
+    if c == 1:
+        return np.concatenate([a, a, a, one], -1)
+    if c == 2:
+        return np.concatenate([a[..., :1]] * 3 + [a[..., 1:]], -1)
+    if c == 3:
+        return np.concatenate([a, one], -1)
+    return np.ascontiguousarray(a[..., :4])
+
+
 def composite(rgba, background):
     """RGBA with straight alpha over a background: ``rgb * a + bg * (1 - a)``.
 

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from nerfkit.image import to_rgba
+
 __all__ = ["PngError", "png16_colour_type", "read_png16"]
 
 
@@ -112,12 +114,4 @@ def read_png16(path: Path) -> np.ndarray:
         pos += n
         px = _unfilter(rows, bpp).reshape(ph, pw, ch, 2).astype(np.uint16)
         out[y0::dy, x0::dx] = (px[..., 0] << 8) | px[..., 1]
-    a = out.astype(np.float32) / 65535.0
-    one = np.ones_like(a[..., :1])
-    if ch == 1:
-        return np.concatenate([a, a, a, one], -1)
-    if ch == 2:
-        return np.concatenate([a[..., :1]] * 3 + [a[..., 1:]], -1)
-    if ch == 3:
-        return np.concatenate([a, one], -1)
-    return np.ascontiguousarray(a)
+    return to_rgba(out.astype(np.float32) / 65535.0)
