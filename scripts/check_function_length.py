@@ -20,7 +20,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_PATHS = ("nerfkit", "datagen", "nerf", "eval")
+DEFAULT_PATHS = ("nerfkit", "datagen", "nerf", "eval", "bench")
 
 
 def long_functions(path: Path, limit: int) -> list[tuple[str, int, int]]:
@@ -63,16 +63,17 @@ def main(argv: list[str] | None = None) -> int:
     for name in args.paths:
         q = Path(name) if Path(name).is_absolute() else ROOT / name
         files += sorted(q.rglob("*.py")) if q.is_dir() else [q]
-    too_long, allowed = [], set()
+    too_long, allowed, checked = [], set(), set()
     for f in files:
         rel = f.relative_to(ROOT).as_posix() if f.is_relative_to(ROOT) else str(f)
+        checked.add(rel)
         for name, line, n in long_functions(f, args.max):
             key = f"{rel}:{name}"
             if key in allow:
                 allowed.add(key)
             else:
                 too_long.append(f"{rel}:{line}: {name} is {n} lines (max {args.max})")
-    stale = sorted(allow - allowed)
+    stale = sorted(k for k in allow - allowed if k.split(":", 1)[0] in checked)  # of the files read
     for msg in too_long:
         print(msg)
     for key in stale:

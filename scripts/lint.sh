@@ -7,4 +7,4 @@ PY=${PY:-.venv/bin/python}
 $PY -m ruff check .
 $PY -m ruff format --check .
 $PY -m mypy
-$PY scripts/check_function_length.py --allow scripts/function_length_allow.txt nerfkit datagen nerf eval bench
+$PY scripts/check_function_length.py --allow scripts/function_length_allow.txt
