@@ -18,7 +18,6 @@ import argparse
 import dataclasses
 import hashlib
 import json
-import math
 import os
 import resource
 import subprocess
@@ -34,6 +33,9 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 if str(BENCH) not in sys.path:
     sys.path.insert(0, str(BENCH))
+
+import report  # noqa: E402 - bench/ is put on sys.path just above
+from report import REPORT_TIMES  # noqa: E402
 
 # ----------------------------------------------------------------------------- what is measured
 
@@ -61,10 +63,8 @@ CONFIGS: dict[str, tuple[str, dict]] = {
 ALIASES = {"+color-skip": "default"}
 GRID_CONFIGS = ("default", "grid-dense", "+occupancy", "+early-stop", "+bf16")
 
-REPORT_TIMES = (15.0, 30.0, 60.0, 120.0, 300.0)
 #: extra evaluation times (finer time-to-threshold), skipped for configs whose evaluation is slow
 EXTRA_TIMES = (5.0, 10.0, 20.0, 45.0, 90.0, 180.0, 240.0)
-THRESHOLDS = (25.0, 28.0, 30.0)
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -75,23 +75,21 @@ def _hash(obj) -> str:
 
 
 def scene_dir(name: str, args) -> Path:
-    spec = {"scene": SCENES[name], "size": args.size, "views": args.views, "test": args.test_views,
-            "val": 1, "seed": args.seed}
+    spec = {
+        "scene": SCENES[name],
+        "size": args.size,
+        "views": args.views,
+        "test": args.test_views,
+        "val": 1,
+        "seed": args.seed,
+    }
     return CACHE / "scenes" / f"{name}-{args.size}px-{args.views}v-{args.test_views}t-{_hash(spec)}"
 
 
 def make_scene(name: str, args) -> Path:
-    out = scene_dir(name, args)
-    if (out / "transforms_test.json").is_file() and (out / "mesh.ply").is_file():
-        return out
-    out.parent.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, "-m", "datagen", "make-scene", *SCENES[name], "--out", str(out),
-           "--size", str(args.size), "--views", str(args.views), "--test-views", str(args.test_views),
-           "--val-views", "1", "--seed", str(args.seed), "--quiet", "--overwrite", "true"]
-    t0 = time.perf_counter()
-    subprocess.run(cmd, cwd=ROOT, check=True)
-    print(f"[bench] scene {name}: {out.name} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
-    return out
+    from scene_cache import make_dataset
+
+    return make_dataset(SCENES[name], scene_dir(name, args), args)
 
 
 def maxrss_mb() -> float:
@@ -131,55 +129,6 @@ class RssSampler:
         self._t.join()
 
 
-def fix_mlp_shade():
-    """Work around nerf.renderer.shade treating NeRFField as a split (density/color) field.
-
-    ``shade`` tests ``hasattr(field, "color")``; ``NeRFField.color`` is its colour-head
-    ``nn.Sequential``, so the MLP presets crash with ``Sequential.forward() takes 2 positional
-    arguments but 3 were given``. Only installed when that bug is present; returns whether it was.
-    """
-    import torch
-
-    import nerf.renderer as R
-    from nerf.config import TrainConfig
-    from nerf.fields import NeRFField
-
-    f = NeRFField(torch.tensor([[-1.0] * 3, [1.0] * 3]), n_layers=2, hidden=8, hidden_dir=8, skips=())
-    cfg = TrainConfig()
-    n = 3
-    try:
-        R.shade(f, torch.zeros(1, n, 3), torch.tensor([[0.0, 0.0, 1.0]]), torch.ones(1, n, dtype=torch.bool),
-                torch.linspace(0, 1, n + 1)[None], torch.linspace(0, 1, n)[None], torch.ones(3), cfg, 0.0)
-        return False
-    except TypeError:
-        pass
-    orig = R.shade
-
-    def shade(field, pts, viewdirs, mask, edges, t_mid, background, cfg, early_stop):
-        if isinstance(field, NeRFField):
-            sigma, rgb = R.eval_field_masked(field, pts, viewdirs, mask, cfg)
-            w, _, _ = R.render_weights(sigma, edges[:, 1:] - edges[:, :-1])
-            return w, R.composite(w, rgb, t_mid, background), mask.sum(-1)
-        return orig(field, pts, viewdirs, mask, edges, t_mid, background, cfg, early_stop)
-
-    R.shade = shade
-    return True
-
-
-def time_to(series: list[dict], thr: float):
-    """Training seconds at which test PSNR first reaches ``thr`` (log-time interpolation)."""
-    prev = None
-    for p in series:
-        if p["psnr"] >= thr:
-            if prev is None:
-                return {"s": p["wall"], "bound": "<="}
-            lw0, lw1 = math.log(max(prev["wall"], 1e-3)), math.log(max(p["wall"], 1e-3))
-            f = (thr - prev["psnr"]) / max(p["psnr"] - prev["psnr"], 1e-9)
-            return {"s": math.exp(lw0 + f * (lw1 - lw0)), "bound": "="}
-        prev = p
-    return None
-
-
 # ----------------------------------------------------------------------------- evaluation sets
 
 
@@ -194,6 +143,7 @@ class EvalSet:
         import torch
 
         from nerf.checkpoint import background_color
+        from nerfkit.image import composite
 
         rng = np.random.default_rng(seed)
         h, w = frames.height, frames.width
@@ -208,7 +158,7 @@ class EvalSet:
         gts = []
         for k, vi in enumerate(self.views):
             rgba = torch.from_numpy(frames.images[vi][self.v[k], self.u[k]])
-            gts.append(rgba[:, :3] * rgba[:, 3:4] + bg * (1.0 - rgba[:, 3:4]))
+            gts.append(composite(rgba, bg))
         self.gt = torch.stack(gts)  # (n_views, n, 3)
         self.frames = frames
 
@@ -218,7 +168,7 @@ class EvalSet:
 
     def psnr(self, rgb):
         """rgb (n_views, n, 3) -> mean of per-view PSNR and PSNR of the pooled MSE."""
-        from eval.metrics import psnr_from_mse
+        from nerfkit.image import psnr_from_mse
 
         mse = ((rgb.clamp(0, 1) - self.gt) ** 2).mean(dim=(1, 2))
         per_view = [psnr_from_mse(float(m)) for m in mse]
@@ -255,8 +205,12 @@ def render_ours(model, cfg, es: EvalSet, chunk: int):
     with torch.no_grad():
         if es.full:  # whole images: exactly what render_image does
             f = es.frames
-            outs = [render_image(model, torch.from_numpy(f.c2w[vi]), f.intrinsics(vi), f.width, f.height, cfg, bg,
-                                 chunk=chunk) for vi in es.views]
+            outs = [
+                render_image(
+                    model, torch.from_numpy(f.c2w[vi]), f.intrinsics(vi), f.width, f.height, cfg, bg, chunk=chunk
+                )
+                for vi in es.views
+            ]
             rgb = torch.stack([o["rgb"].reshape(-1, 3) for o in outs])
             nev = torch.stack([o["n_evals"].reshape(-1) for o in outs])
         else:
@@ -289,9 +243,18 @@ def _train_cfg(name: str, data: Path, out: Path, job: dict):
     preset, over = CONFIGS[name]
     cfg = preset_config(preset)
     return dataclasses.replace(
-        cfg, **over, data=str(data), out=str(out), seed=job["seed"], threads=job["threads"],
-        minutes=job.get("budget", 0.0) / 60.0, iters=job.get("iters", 10**9), val_every=0,
-        ckpt_every=10**9, log_every=1, keep_ckpts=1,
+        cfg,
+        **over,
+        data=str(data),
+        out=str(out),
+        seed=job["seed"],
+        threads=job["threads"],
+        minutes=job.get("budget", 0.0) / 60.0,
+        iters=job.get("iters", 10**9),
+        val_every=0,
+        ckpt_every=10**9,
+        log_every=1,
+        keep_ckpts=1,
     )
 
 
@@ -341,20 +304,26 @@ def _eval_point(render, es, job: dict, state: dict, tp: float, wall: float, step
     dt = time.perf_counter() - t0
     if dt > job["max_extra_eval_s"]:
         state["extra"] = False
-    return {"t": tp, "wall": wall, "step": step, "psnr": p_view, "psnr_pooled": p_pool,
-            "evals_per_ray": float(nev.mean()), "eval_s": dt}
+    return {
+        "t": tp,
+        "wall": wall,
+        "step": step,
+        "psnr": p_view,
+        "psnr_pooled": p_pool,
+        "evals_per_ray": float(nev.mean()),
+        "eval_s": dt,
+    }
 
 
 def job_train(job: dict) -> dict:
     """Train one configuration for ``budget`` seconds; evaluate at the time points (clock stopped)."""
-    import numpy as np
     import torch
 
     from datagen.dataset import load_dataset
     from nerf.train import train
 
     torch.set_num_threads(job["threads"])
-    res = {"job": job, "mlp_shade_workaround": fix_mlp_shade()}
+    res = {"job": job}
     data = Path(job["data"])
     ds = load_dataset(data, splits=("train", "test"), load_depth=False)
     test = ds.splits["test"]
@@ -372,30 +341,21 @@ def job_train(job: dict) -> dict:
     state = {"i": 0, "extra": True, "last_wall": 0.0}
     metrics_path = run / "metrics.jsonl"
 
-    def recent_samples(k: int = 20) -> float:
-        lines = metrics_path.read_text().splitlines()[-k:]
-        vals = [json.loads(x)["samples_per_ray"] for x in lines if "samples_per_ray" in x]
-        return float(np.mean(vals)) if vals else float("nan")
-
     def callback(step, wall, model):
         step_walls.append(wall - state["last_wall"])
         state["last_wall"] = wall
         for tp in _due_points(state, points, budget, wall):
             rss.paused = True
             rec = _eval_point(lambda e: render_ours(model, cfg, e, job["chunk"]), es, job, state, tp, wall, step)
-            dt = rec["eval_s"]
-            p_view = rec["psnr"]
             if name in GRID_CONFIGS and job.get("probe", True):
-                # throughput probe, side by side with the steps just taken
-                spr = recent_samples()
-                n = int(round(spr * cfg.rays))
-                t_bare = bare_field_rate(model, cfg, n)
-                t_step = float(np.mean(step_walls[-32:]))  # two occupancy-update periods
-                probes.append({"t": tp, "step": step, "samples_per_step": n, "step_s": t_step, "bare_s": t_bare,
-                               "ratio": t_bare / t_step})
+                probes.append({"t": tp, "step": step, **_probe(model, cfg, metrics_path, step_walls)})
             series.append(rec)
-            print(f"[{job['scene']}/{name}] t={tp:g}s wall={wall:.1f} step={step} psnr={p_view:.2f} "
-                  f"evals/ray={rec['evals_per_ray']:.1f} (eval {dt:.1f}s)", file=sys.stderr, flush=True)
+            print(
+                f"[{job['scene']}/{name}] t={tp:g}s wall={wall:.1f} step={step} psnr={rec['psnr']:.2f} "
+                f"evals/ray={rec['evals_per_ray']:.1f} (eval {rec['eval_s']:.1f}s)",
+                file=sys.stderr,
+                flush=True,
+            )
             rss.paused = False
 
     with RssSampler() as rss:
@@ -403,15 +363,8 @@ def job_train(job: dict) -> dict:
         result = train(cfg, progress=False, overwrite=True, callback=callback)
         res["train_elapsed_s"] = time.perf_counter() - t_start
     res["rss_baseline_mb"], res["rss_peak_train_mb"] = rss.baseline, rss.peak
-    res["steps"], res["wall"] = result.step, result.wall_time
-    recs = [json.loads(x) for x in metrics_path.read_text().splitlines()]
-    spr = [r["samples_per_ray"] for r in recs if "samples_per_ray" in r]
-    res["train_evals_per_ray"] = float(np.mean(spr)) if spr else None
-    res["train_evals_per_ray_last"] = float(np.mean(spr[-50:])) if spr else None
-    res["samples_per_s"] = float(np.sum(spr) * cfg.rays / result.wall_time) if spr else None
-    res["steps_per_s"] = result.step / result.wall_time
+    res.update(_train_stats(metrics_path, cfg.rays, result, step_walls))
     res["series"], res["probes"] = series, probes
-    res["step_s_median"] = float(np.median(step_walls)) if step_walls else None
     # final evaluation on every test view (a pixel subset of them where that would be too slow)
     from nerf.checkpoint import load_run
 
@@ -424,6 +377,39 @@ def job_train(job: dict) -> dict:
     return res
 
 
+def _samples_per_ray(metrics_path: Path) -> list[float]:
+    recs = [json.loads(x) for x in metrics_path.read_text().splitlines()]
+    return [r["samples_per_ray"] for r in recs if "samples_per_ray" in r]
+
+
+def _probe(model, cfg, metrics_path: Path, step_walls: list[float]) -> dict:
+    """Throughput probe, side by side with the steps just taken: the bare field on as many
+    points as the last 20 steps evaluated, against the mean of the last 32 step times."""
+    import numpy as np
+
+    spr = _samples_per_ray(metrics_path)[-20:]
+    n = int(round((float(np.mean(spr)) if spr else float("nan")) * cfg.rays))
+    t_bare = bare_field_rate(model, cfg, n)
+    t_step = float(np.mean(step_walls[-32:]))  # two occupancy-update periods
+    return {"samples_per_step": n, "step_s": t_step, "bare_s": t_bare, "ratio": t_bare / t_step}
+
+
+def _train_stats(metrics_path: Path, rays: int, result, step_walls: list[float]) -> dict:
+    """Steps, evaluations per ray and throughput of a finished training run."""
+    import numpy as np
+
+    spr = _samples_per_ray(metrics_path)
+    return {
+        "steps": result.step,
+        "wall": result.wall_time,
+        "train_evals_per_ray": float(np.mean(spr)) if spr else None,
+        "train_evals_per_ray_last": float(np.mean(spr[-50:])) if spr else None,
+        "samples_per_s": float(np.sum(spr) * rays / result.wall_time) if spr else None,
+        "steps_per_s": result.step / result.wall_time,
+        "step_s_median": float(np.median(step_walls)) if step_walls else None,
+    }
+
+
 def _final_eval(job, test, es, series, render) -> dict:
     """PSNR on all test views; pixel subset (seeded) if the estimated time exceeds the cap."""
     per_ray = max((p["eval_s"] / es.n_rays for p in series), default=0.0)
@@ -434,25 +420,42 @@ def _final_eval(job, test, es, series, render) -> dict:
     t0 = time.perf_counter()
     rgb, nev = render(fs)
     p_view, p_pool = fs.psnr(rgb)
-    return {"final": {"psnr": p_view, "psnr_pooled": p_pool, "evals_per_ray": float(nev.mean()),
-                      "views": test.n, "full_images": fs.full, "pixels": fs.n_rays,
-                      "eval_s": time.perf_counter() - t0}}
+    return {
+        "final": {
+            "psnr": p_view,
+            "psnr_pooled": p_pool,
+            "evals_per_ray": float(nev.mean()),
+            "views": test.n,
+            "full_images": fs.full,
+            "pixels": fs.n_rays,
+            "eval_s": time.perf_counter() - t0,
+        }
+    }
 
 
 def _job_kornia(job, ds, es, res) -> dict:
-    import torch
-
     import kornia_baseline as kb
+    import torch
 
     train_f, test = ds.splits["train"], ds.splits["test"]
     res["ray_check_max_error"] = kb.check_rays(train_f, ds.near, ds.far, view=0)
     bg = torch.ones(3)
-    kr = kb.KorniaRun(train_f, ds.near, ds.far, bg, num_ray_points=job["kornia_points"],
-                      batch_size=job["kornia_batch"], lr=job["kornia_lr"], num_img_rays=job["kornia_img_rays"],
-                      seed=job["seed"])
-    res["config"] = {"num_ray_points": job["kornia_points"], "batch_size": job["kornia_batch"],
-                     "lr": job["kornia_lr"], "num_img_rays": job["kornia_img_rays"], "ndc": False,
-                     "irregular_ray_sampling": True, "near": ds.near, "far": ds.far}
+    kr = kb.KorniaRun(
+        train_f,
+        ds.near,
+        ds.far,
+        bg,
+        num_ray_points=job["kornia_points"],
+        batch_size=job["kornia_batch"],
+        lr=job["kornia_lr"],
+        num_img_rays=job["kornia_img_rays"],
+        seed=job["seed"],
+    )
+    res["config"] = {
+        **dict(num_ray_points=job["kornia_points"], batch_size=job["kornia_batch"], lr=job["kornia_lr"]),
+        **dict(num_img_rays=job["kornia_img_rays"], ndc=False, irregular_ray_sampling=True),
+        **dict(near=ds.near, far=ds.far),
+    }
     test_cams = kb.to_kornia_cameras(test.c2w, test.fx, test.fy, test.cx, test.cy, test.width, test.height)
     budget = job["budget"]
     points = _time_points(budget, extra=True)
@@ -467,8 +470,12 @@ def _job_kornia(job, ds, es, res) -> dict:
             rss.paused = True
             rec = _eval_point(render, es, job, state, tp, wall, step)
             series.append(rec)
-            print(f"[{job['scene']}/kornia] t={tp:g}s wall={wall:.1f} step={step} psnr={rec['psnr']:.2f} "
-                  f"(eval {rec['eval_s']:.1f}s)", file=sys.stderr, flush=True)
+            print(
+                f"[{job['scene']}/kornia] t={tp:g}s wall={wall:.1f} step={step} psnr={rec['psnr']:.2f} "
+                f"(eval {rec['eval_s']:.1f}s)",
+                file=sys.stderr,
+                flush=True,
+            )
             rss.paused = False
 
     with RssSampler() as rss:
@@ -505,10 +512,18 @@ def job_dense(job: dict) -> dict:
     rgb, nev = render_ours(model, cfg, fs, job["chunk"])
     p_view, p_pool = fs.psnr(rgb)
     hit = nev > 0
-    return {"job": job, "steps": result.step, "wall": result.wall_time, "psnr": p_view, "psnr_pooled": p_pool,
-            "evals_per_ray": float(nev.mean()), "evals_per_hit_ray": float(nev[hit].mean()) if hit.any() else 0.0,
-            "hit_fraction": float(hit.float().mean()), "nominal_dense": cfg.n_coarse + cfg.n_coarse + cfg.n_fine,
-            "eval_s": time.perf_counter() - t0}
+    return {
+        "job": job,
+        "steps": result.step,
+        "wall": result.wall_time,
+        "psnr": p_view,
+        "psnr_pooled": p_pool,
+        "evals_per_ray": float(nev.mean()),
+        "evals_per_hit_ray": float(nev[hit].mean()) if hit.any() else 0.0,
+        "hit_fraction": float(hit.float().mean()),
+        "nominal_dense": cfg.n_coarse + cfg.n_coarse + cfg.n_fine,
+        "eval_s": time.perf_counter() - t0,
+    }
 
 
 def mesh_metrics(run, ds, resolutions: list[int]) -> dict:
@@ -530,11 +545,20 @@ def mesh_metrics(run, ds, resolutions: list[int]) -> dict:
         rec = {"total_s": t1 - t0, "vertices": int(len(mesh.vertices)), "faces": int(len(mesh.faces))}
         if gt is not None:
             g = compare_meshes(mesh, gt, n_points=100_000)
-            rec.update(fscore=g["fscore"], precision=g["precision"], recall=g["recall"],
-                       chamfer_l1=g["chamfer_l1"], tau=g["tau"], compare_s=time.perf_counter() - t1)
+            rec.update(
+                fscore=g["fscore"],
+                precision=g["precision"],
+                recall=g["recall"],
+                chamfer_l1=g["chamfer_l1"],
+                tau=g["tau"],
+                compare_s=time.perf_counter() - t1,
+            )
         out[str(res)] = rec
-        print(f"[mesh] res {res}: {rec['total_s']:.1f}s, F {rec.get('fscore', float('nan')):.3f}",
-              file=sys.stderr, flush=True)
+        print(
+            f"[mesh] res {res}: {rec['total_s']:.1f}s, F {rec.get('fscore', float('nan')):.3f}",
+            file=sys.stderr,
+            flush=True,
+        )
     return out
 
 
@@ -578,21 +602,32 @@ def run_job(job: dict, resume: bool) -> dict:
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenes", default="primitives,spot,fuze", help="comma-separated: " + ",".join(SCENES))
-    ap.add_argument("--configs", default=",".join(CONFIGS), help="configs run on the first scene (and on all with --full)")
-    ap.add_argument("--other-configs", default="default",
-                    help="configs run on the other scenes ('all' = --configs)")
+    ap.add_argument(
+        "--configs", default=",".join(CONFIGS), help="configs run on the first scene (and on all with --full)"
+    )
+    ap.add_argument("--other-configs", default="default", help="configs run on the other scenes ('all' = --configs)")
     ap.add_argument("--size", type=int, default=128, help="image width and height")
     ap.add_argument("--views", type=int, default=100, help="training views")
     ap.add_argument("--test-views", type=int, default=20, help="test views")
     ap.add_argument("--budget", type=float, default=60.0, help="training seconds per configuration")
     ap.add_argument("--eval-views", type=int, default=5, help="test views used at the intermediate time points")
     ap.add_argument("--eval-pixels", type=int, default=4096, help="random pixels (over --eval-views) at time points")
-    ap.add_argument("--max-final-eval-s", type=float, default=30.0,
-                    help="final evaluation renders all test views unless estimated slower than this "
-                         "(then a random pixel subset of all test views)")
-    ap.add_argument("--max-extra-eval-s", type=float, default=4.0,
-                    help="evaluations slower than this drop the extra (non-reported) time points")
-    ap.add_argument("--dense-iters", type=int, default=50, help="iterations of the dense-marching comparison (0 = skip)")
+    ap.add_argument(
+        "--max-final-eval-s",
+        type=float,
+        default=30.0,
+        help="final evaluation renders all test views unless estimated slower than this "
+        "(then a random pixel subset of all test views)",
+    )
+    ap.add_argument(
+        "--max-extra-eval-s",
+        type=float,
+        default=4.0,
+        help="evaluations slower than this drop the extra (non-reported) time points",
+    )
+    ap.add_argument(
+        "--dense-iters", type=int, default=50, help="iterations of the dense-marching comparison (0 = skip)"
+    )
     ap.add_argument("--dense-scenes", default="primitives", help="scenes of the dense-marching comparison")
     ap.add_argument("--mesh-res", default="128,256", help="extract_mesh resolutions for the default config ('' = skip)")
     ap.add_argument("--kornia-points", type=int, default=64, help="kornia: samples per ray")
@@ -602,8 +637,11 @@ def parse_args(argv=None):
     ap.add_argument("--chunk", type=int, default=2048, help="rays per chunk at evaluation")
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="torch threads of every job")
     ap.add_argument("--seed", type=int, default=0, help="seed of scenes, training and evaluation pixels")
-    ap.add_argument("--full", action="store_true",
-                    help="full-size run: budget 300 s, every config on every scene, dense comparison 400 iterations")
+    ap.add_argument(
+        "--full",
+        action="store_true",
+        help="full-size run: budget 300 s, every config on every scene, dense comparison 400 iterations",
+    )
     ap.add_argument("--resume", action="store_true", help="reuse finished jobs from bench/.cache/jobs")
     ap.add_argument("--out", default=str(BENCH / "results"), help="results folder")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
@@ -637,24 +675,38 @@ def main(argv=None) -> None:
     mesh_res = [int(r) for r in args.mesh_res.split(",") if r]
     jobs = []
     for i, s in enumerate(scenes):
-        for c in (first if i == 0 else other):
-            jobs.append(dict(kind="train", scene=s, config=c, data=str(dirs[s]), budget=args.budget,
-                             eval_views=args.eval_views, eval_pixels=args.eval_pixels,
-                             max_final_eval_s=args.max_final_eval_s, max_extra_eval_s=args.max_extra_eval_s,
-                             mesh_res=mesh_res if c == "default" else [],
-                             kornia_points=args.kornia_points, kornia_batch=args.kornia_batch,
-                             kornia_lr=args.kornia_lr, kornia_img_rays=args.kornia_img_rays, **common))
+        for c in first if i == 0 else other:
+            jobs.append(
+                dict(
+                    kind="train",
+                    scene=s,
+                    config=c,
+                    data=str(dirs[s]),
+                    budget=args.budget,
+                    eval_views=args.eval_views,
+                    eval_pixels=args.eval_pixels,
+                    max_final_eval_s=args.max_final_eval_s,
+                    max_extra_eval_s=args.max_extra_eval_s,
+                    mesh_res=mesh_res if c == "default" else [],
+                    kornia_points=args.kornia_points,
+                    kornia_batch=args.kornia_batch,
+                    kornia_lr=args.kornia_lr,
+                    kornia_img_rays=args.kornia_img_rays,
+                    **common,
+                )
+            )
     if args.dense_iters > 0:
         for s in [x for x in args.dense_scenes.split(",") if x in dirs]:
             for c in ("grid-dense", "default"):
                 jobs.append(dict(kind="dense", scene=s, config=c, data=str(dirs[s]), iters=args.dense_iters, **common))
     results = []
     for k, job in enumerate(jobs):
-        print(f"[bench] job {k + 1}/{len(jobs)}: {job['kind']} {job['scene']} {job['config']}", file=sys.stderr,
-              flush=True)
+        print(
+            f"[bench] job {k + 1}/{len(jobs)}: {job['kind']} {job['scene']} {job['config']}",
+            file=sys.stderr,
+            flush=True,
+        )
         results.append(run_job(job, args.resume))
-    import report
-
     cmd = "python bench/run_bench.py " + " ".join(sys.argv[1:] if argv is None else argv)
     report.write_all(results, args, Path(args.out), cmd.strip(), time.perf_counter() - t_all)
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 
-from datagen.errors import UserError
+from nerfkit.errors import UserError
 
 if os.environ.get("DATAGEN_GL", "").lower() == "egl":
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
@@ -31,9 +31,7 @@ def _gl_error(e: BaseException) -> UserError:
             f"cannot start OSMesa: {e.__class__.__name__}: {msg}; install libosmesa6 "
             "(apt-get install libosmesa6) or set PYOPENGL_PLATFORM=egl"
         )
-    return UserError(
-        f"cannot start OpenGL (PYOPENGL_PLATFORM={platform}): {e.__class__.__name__}: {msg}"
-    )
+    return UserError(f"cannot start OpenGL (PYOPENGL_PLATFORM={platform}): {e.__class__.__name__}: {msg}")
 
 
 def import_pyrender():

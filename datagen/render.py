@@ -15,16 +15,16 @@ Lights are fixed in the world (not attached to the camera), so shading is consis
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from datagen import _gl
 from datagen.scene import NEUTRAL_GREY
+from nerfkit.image import background_rgb
 
 LIGHTS = ("default", "flat", "single")
-BACKGROUNDS = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0), "transparent": (0.0, 0.0, 0.0)}
+BACKGROUNDS = ("white", "black", "transparent")
 OUTPUTS = ("rgb", "depth", "normal")
 
 # world-frame light directions (pointing from the light towards the scene) and intensities
@@ -55,7 +55,7 @@ def srgb_to_linear(c: np.ndarray) -> np.ndarray:
 
 def _light_pose(direction) -> np.ndarray:
     """A pose whose -z axis points along ``direction`` (pyrender lights shine down their -z)."""
-    from datagen.cameras import look_at_c2w
+    from nerfkit.cameras import look_at_c2w
 
     d = np.asarray(direction, dtype=np.float64)
     d = d / np.linalg.norm(d)
@@ -88,9 +88,7 @@ def _primitive(mesh, for_normals: bool, smooth: bool = True):
         kw["color_0"] = np.concatenate([(normals + 1) / 2, np.ones((len(normals), 1))], 1)
         return pyrender.Primitive(
             **kw,
-            material=pyrender.MetallicRoughnessMaterial(
-                baseColorFactor=[1.0, 1.0, 1.0, 1.0], **mat
-            ),
+            material=pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], **mat),
         )
     vis = m.visual
     image = getattr(getattr(vis, "material", None), "image", None)
@@ -110,27 +108,31 @@ def _primitive(mesh, for_normals: bool, smooth: bool = True):
             **mat,
         )
         return pyrender.Primitive(**kw, material=material)
+    colors = _linear_colours(vis, len(positions))
+    if np.allclose(colors, colors[:1]):
+        material = pyrender.MetallicRoughnessMaterial(baseColorFactor=[*colors[0].tolist(), 1.0], **mat)
+    else:
+        kw["color_0"] = np.concatenate([colors, np.ones((len(colors), 1))], 1).astype(np.float32)
+        material = pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], **mat)
+    return pyrender.Primitive(**kw, material=material)
+
+
+def _linear_colours(vis, n: int) -> np.ndarray:
+    """(n, 3) linear RGB per vertex of an untextured mesh: its vertex or face colours, its
+    material's diffuse colour, or the neutral grey."""
     colors = None
     if vis.kind in ("vertex", "face"):
         colors = np.asarray(vis.vertex_colors, np.float64)[:, :4] / 255.0
     elif vis.kind == "texture":  # a material without an image: its diffuse colour
         diffuse = getattr(vis.material, "diffuse", None)
         if diffuse is not None:
-            colors = np.tile(np.asarray(diffuse, np.float64)[:4] / 255.0, (len(positions), 1))
+            colors = np.tile(np.asarray(diffuse, np.float64)[:4] / 255.0, (n, 1))
     if colors is None:
-        colors = np.tile(np.asarray(NEUTRAL_GREY, np.float64) / 255.0, (len(positions), 1))
-    linear = srgb_to_linear(colors[:, :3])
-    if np.allclose(linear, linear[:1]):
-        factor = [*linear[0].tolist(), 1.0]
-        material = pyrender.MetallicRoughnessMaterial(baseColorFactor=factor, **mat)
-    else:
-        kw["color_0"] = np.concatenate([linear, np.ones((len(linear), 1))], 1).astype(np.float32)
-        material = pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], **mat)
-    return pyrender.Primitive(**kw, material=material)
+        colors = np.tile(np.asarray(NEUTRAL_GREY, np.float64) / 255.0, (n, 1))
+    return srgb_to_linear(colors[:, :3])
 
 
-def build_scene(meshes: list, lights: str, ambient: float, for_normals: bool = False,
-                smooth: bool = True):
+def build_scene(meshes: list, lights: str, ambient: float, for_normals: bool = False, smooth: bool = True):
     """A pyrender Scene of world-frame ``meshes`` with world-fixed lights (see ``LIGHTS``).
 
     ``flat`` lighting is ambient 1 with no directional light, i.e. the unlit colours.
@@ -258,7 +260,7 @@ class MeshRenderer:
         self.intrinsics = intrinsics
         self.supersample = int(supersample)
         self.outputs = tuple(outputs)
-        self.background = np.asarray(BACKGROUNDS[background], np.float64)
+        self.background = np.asarray(background_rgb(background), np.float64)
         s = self.supersample
         k = intrinsics
         self._gl = _gl.offscreen_renderer(k.width * s, k.height * s)  # fails fast without GL
@@ -266,12 +268,8 @@ class MeshRenderer:
         try:
             pyrender = _gl.import_pyrender()
             self._scene = build_scene(meshes, lights, ambient, smooth=smooth)
-            self._normal_scene = (
-                build_scene(meshes, lights, 0.0, True, smooth) if "normal" in outputs else None
-            )
-            self._camera = pyrender.IntrinsicsCamera(
-                k.fx * s, k.fy * s, k.cx * s, k.cy * s, znear=znear, zfar=zfar
-            )
+            self._normal_scene = build_scene(meshes, lights, 0.0, True, smooth) if "normal" in outputs else None
+            self._camera = pyrender.IntrinsicsCamera(k.fx * s, k.fy * s, k.cx * s, k.cy * s, znear=znear, zfar=zfar)
             self._cam_node = self._scene.add(self._camera, pose=np.eye(4))
             if self._normal_scene is not None:
                 self._ncam_node = self._normal_scene.add(self._camera, pose=np.eye(4))
@@ -317,9 +315,7 @@ class MeshRenderer:
         covered = count > 0
         denom = np.maximum(count, 1.0)
         alpha = count / (s * s)
-        rgb = box_filter(color[..., :3].astype(np.float32) * hit[..., None], s) / (
-            255.0 * denom[..., None]
-        )
+        rgb = box_filter(color[..., :3].astype(np.float32) * hit[..., None], s) / (255.0 * denom[..., None])
         rgb = np.where(covered[..., None], rgb, self.background)
         out = {"rgba": np.concatenate([rgb, alpha[..., None]], -1).astype(np.float32)}
         if "depth" in self.outputs:
@@ -331,9 +327,7 @@ class MeshRenderer:
             n = self._facing(n, c2w) * (ndepth > 0)[..., None]
             n = box_filter(n, s)
             norm = np.linalg.norm(n, axis=-1, keepdims=True)
-            out["normal"] = np.where(norm > 1e-6, n / np.maximum(norm, 1e-6), 0.0).astype(
-                np.float32
-            )
+            out["normal"] = np.where(norm > 1e-6, n / np.maximum(norm, 1e-6), 0.0).astype(np.float32)
         return out
 
     def _facing(self, n: np.ndarray, c2w: np.ndarray) -> np.ndarray:
@@ -352,7 +346,3 @@ class MeshRenderer:
 def to_uint8(a: np.ndarray) -> np.ndarray:
     """[0, 1] floats to uint8 with rounding."""
     return np.clip(np.round(np.asarray(a) * 255.0), 0, 255).astype(np.uint8)
-
-
-def fov_to_focal(size: int, fov_deg: float) -> float:
-    return 0.5 * size / math.tan(0.5 * math.radians(fov_deg))

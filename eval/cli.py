@@ -5,34 +5,28 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from datagen._cli import add_config_args, config_from_args, run_main
-from datagen.errors import UserError
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse whose usage errors become one-line :class:`UserError` (exit 2, no usage dump)."""
-
-    def error(self, message: str):
-        raise UserError(f"{self.prog}: {message}")
+from nerfkit.cli import OneLineParser, run_main
+from nerfkit.config import add_config_args, config_from_args
 
 # command: (module, config dataclass, function, help)
 COMMANDS = {
-    "psnr": ("eval.psnr", "PsnrConfig", "eval_psnr",
-             "image metrics of a run's renders, or of two image folders"),
-    "mesh": ("eval.mesh", "MeshConfig", "eval_mesh",
-             "extract a colored mesh from a run (TSDF fusion of rendered depth, or marching cubes)"),
-    "geometry": ("eval.geometry", "GeometryConfig", "eval_geometry",
-                 "Chamfer / F-score of a mesh against the GT"),
-    "report": ("eval.report", "ReportConfig", "eval_report",
-               "one self-contained HTML page of a run (RUN/report.html)"),
+    "psnr": ("eval.psnr", "PsnrConfig", "eval_psnr", "image metrics of a run's renders, or of two image folders"),
+    "mesh": (
+        "eval.mesh",
+        "MeshConfig",
+        "eval_mesh",
+        "extract a colored mesh from a run (TSDF fusion of rendered depth, or marching cubes)",
+    ),
+    "geometry": ("eval.geometry", "GeometryConfig", "eval_geometry", "Chamfer / F-score of a mesh against the GT"),
+    "report": ("eval.report", "ReportConfig", "eval_report", "one self-contained HTML page of a run (RUN/report.html)"),
 }
 
 
 def _parser() -> argparse.ArgumentParser:
     import importlib
 
-    p = _Parser(prog="eval", description="Evaluate NeRF runs: views and geometry.")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    p = OneLineParser(prog="eval", description="Evaluate NeRF runs: views and geometry.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     for name, (mod, cfg_name, _, help_text) in COMMANDS.items():
         cls = getattr(importlib.import_module(mod), cfg_name)
         sp = sub.add_parser(name, help=help_text, description=cls.__doc__)

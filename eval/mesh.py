@@ -33,7 +33,8 @@ NaN / Inf densities
     count; the extraction goes on.
 No surface
     An empty or constant grid, or a level outside the open interval (min, max) of the grid,
-    raises :class:`~datagen.errors.UserError` ``"no surface at level L: density range [a, b] ..."``.
+    raises ``ValueError("no surface at level L: density range [a, b] ...")``; ``eval mesh``
+    reports it as the one-line error of ``--run``.
 Orientation
     Faces are wound so that normals point from high density to low (outward for an object).
 """
@@ -42,13 +43,15 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
-from datagen.errors import UserError
+from nerfkit.config import config_field
+from nerfkit.errors import UserError
+from nerfkit.mesh import export_mesh
 
 
 def default_level(aabb, res: int) -> float:
@@ -66,8 +69,9 @@ def default_level(aabb, res: int) -> float:
     return math.log(2.0) / voxel
 
 
-def calibrated_level(model, field, frames, n_rays: int = 8192, n_samples: int = 256, seed: int = 0,
-                     transmittance: float = 0.5) -> float | None:
+def calibrated_level(
+    model, field, frames, n_rays: int = 8192, n_samples: int = 256, seed: int = 0, transmittance: float = 0.5
+) -> float | None:
     """Density at which the field becomes opaque along the training rays (see module docstring).
 
     Parameters
@@ -140,8 +144,9 @@ class GridDensity:
 
         x = xyz.to(self.grid.device, torch.float32)
         u = (x - self.lo) / (self.hi - self.lo) * 2.0 - 1.0
-        out = F.grid_sample(self.grid, u.view(1, -1, 1, 1, 3), mode="bilinear", padding_mode="zeros",
-                            align_corners=True)
+        out = F.grid_sample(
+            self.grid, u.view(1, -1, 1, 1, 3), mode="bilinear", padding_mode="zeros", align_corners=True
+        )
         return out.view(-1)
 
 
@@ -258,8 +263,7 @@ def density_grid(
     bad_nan = ~np.isfinite(grid)
     if bad_nan.any():
         warnings.warn(
-            f"density grid has {int(bad_nan.sum())} NaN/Inf values; NaN and -Inf treated as 0, "
-            "+Inf as 1e30",
+            f"density grid has {int(bad_nan.sum())} NaN/Inf values; NaN and -Inf treated as 0, +Inf as 1e30",
             RuntimeWarning,
             stacklevel=2,
         )
@@ -292,9 +296,15 @@ def fill_interior(grid: np.ndarray, level: float, close: int = 0) -> np.ndarray:
     labels, n = ndimage.label(core)  # face connectivity: a pocket is outside only if open
     if n == 0:
         return grid.copy()
-    border = np.unique(np.concatenate([
-        labels[[0, -1]].ravel(), labels[:, [0, -1]].ravel(), labels[:, :, [0, -1]].ravel(),
-    ]))
+    border = np.unique(
+        np.concatenate(
+            [
+                labels[[0, -1]].ravel(),
+                labels[:, [0, -1]].ravel(),
+                labels[:, :, [0, -1]].ravel(),
+            ]
+        )
+    )
     outside = np.isin(labels, border[border > 0])
     if close > 0:  # grow the outside back into the empty space it was eroded from
         outside = ndimage.binary_dilation(outside, iterations=close, mask=empty)
@@ -304,7 +314,11 @@ def fill_interior(grid: np.ndarray, level: float, close: int = 0) -> np.ndarray:
 
 
 def marching_cubes_grid(
-    grid: np.ndarray, axes: list[np.ndarray], level: float, pad: bool = True, fill: bool = False,
+    grid: np.ndarray,
+    axes: list[np.ndarray],
+    level: float,
+    pad: bool = True,
+    fill: bool = False,
     close: int = 0,
 ):
     """Marching cubes on a density grid, vertices in world coordinates, normals outward.
@@ -335,20 +349,18 @@ def marching_cubes_grid(
         origin = origin - np.array(spacing)
     lo, hi = float(vol.min()), float(vol.max())
     if not (math.isfinite(level) and lo < level < hi):
-        raise UserError(
+        raise ValueError(
             f"no surface at level {level:.6g}: density range [{lo:.6g}, {hi:.6g}] "
-            "(pass --level inside the range, or check the field/box)"
+            "(pass a level inside the range, or check the field/box)"
         )
     if fill:
         vol = fill_interior(vol, level, close)
     try:
-        verts, faces, _, _ = marching_cubes(
-            vol, level=level, spacing=spacing, gradient_direction="ascent"
-        )
+        verts, faces, _, _ = marching_cubes(vol, level=level, spacing=spacing, gradient_direction="ascent")
     except (ValueError, RuntimeError) as e:
-        raise UserError(f"no surface at level {level:.6g}: density range [{lo:.6g}, {hi:.6g}] ({e})")
+        raise ValueError(f"no surface at level {level:.6g}: density range [{lo:.6g}, {hi:.6g}] ({e})") from None
     if len(faces) == 0:
-        raise UserError(f"no surface at level {level:.6g}: density range [{lo:.6g}, {hi:.6g}]")
+        raise ValueError(f"no surface at level {level:.6g}: density range [{lo:.6g}, {hi:.6g}]")
     verts = verts.astype(np.float64) + origin
     return trimesh.Trimesh(verts, faces, process=False)
 
@@ -395,7 +407,7 @@ def extract_mesh(
 
     Raises
     ------
-    UserError
+    ValueError
         No crossing of ``level`` in the grid (message gives the density range).
     """
     aabb = _check_aabb(aabb)
@@ -442,9 +454,7 @@ def clean_mesh(
     if keep.all():
         return mesh
     if not keep.any():
-        raise UserError(
-            f"cleaning removed every face (largest component has {int(counts.max())} of {nf} faces)"
-        )
+        raise ValueError(f"cleaning removed every face (largest component has {int(counts.max())} of {nf} faces)")
     out = trimesh.Trimesh(mesh.vertices, mesh.faces[keep], process=False)
     if mesh.visual.kind == "vertex":
         out.visual.vertex_colors = mesh.visual.vertex_colors
@@ -514,80 +524,56 @@ def color_vertices(mesh, field_fn: Callable, eps: float, chunk: int = 2**16, dev
     return mesh
 
 
-def export_mesh(mesh, path: str | Path) -> Path:
-    """Write ``mesh`` with vertex normals (and colors where set): PLY (binary), OBJ or GLB.
-
-    The format follows the extension; anything but ``.ply``, ``.obj``, ``.glb`` is a UserError.
-    """
-    path = Path(path)
-    ext = path.suffix.lower()
-    if ext not in (".ply", ".obj", ".glb"):
-        raise UserError(f"{path}: unsupported mesh extension {ext!r} (use .ply, .obj or .glb)")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    _ = mesh.vertex_normals  # computed now so the exporters write them
-    if ext == ".ply":
-        from trimesh.exchange.ply import export_ply
-
-        path.write_bytes(export_ply(mesh, encoding="binary", vertex_normal=True))
-    elif ext == ".obj":
-        from trimesh.exchange.obj import export_obj
-
-        path.write_text(export_obj(mesh, include_normals=True, include_color=True))
-    else:
-        mesh.export(path, file_type="glb")
-    return path
-
-
 # ----------------------------------------------------------------------------- command
-
-
-def _f(default, help: str, **kw):
-    """A config field with a default and its one-line ``--help`` text (and ``choices``)."""
-    return field(default=default, metadata={"help": help, **kw})
 
 
 @dataclass
 class MeshConfig:
     """``eval mesh``: extract a colored mesh from a trained run."""
 
-    run: str = _f("", "run directory (newest checkpoint is used)")
-    out: str = _f("", "output mesh (.ply/.obj/.glb); empty: RUN/mesh.ply")
-    method: str = _f("tsdf", "tsdf: fuse the rendered median depth of the training views (Open3D; wins in bench/results/geometry); mc: marching cubes on the density", choices=["tsdf", "mc"])
-    res: int = _f(256, "grid points per axis over the model's aabb (tsdf: voxel = box / res)")
-    level: float | None = _f(None, "density iso-level; default: calibrated on the training views (the density where rays become opaque), else ln2/voxel")
-    network: str = _f("fine", "which field to extract", choices=["fine", "coarse"])
-    chunk: int = _f(2**18, "points per density query")
-    pad: bool = _f(True, "zero-density border so surfaces close")
-    use_occupancy: bool = _f(True, "query only occupied cells (dilated) when the run has a grid")
-    smooth: float = _f(0.5, "mc: Gaussian smoothing (sigma) of the density before extraction, in voxels of the field's density grid (of the extraction grid for MLP fields); 0 = none")
-    level_transmittance: float = _f(0.95, "mc: calibrate the level where the training rays' transmittance first falls below this")
-    fill: bool = _f(True, "mc: outer surface only (flood-fill the empty space from outside; no shells inside solids)")
-    keep_largest: bool = _f(False, "keep only the largest component")
-    min_component_faces: int = _f(0, "drop components with fewer faces")
-    min_component_fraction: float = _f(
+    run: str = config_field("", "run directory (newest checkpoint is used)")
+    out: str = config_field("", "output mesh (.ply/.obj/.glb); empty: RUN/mesh.ply")
+    method: str = config_field(
+        "tsdf",
+        "tsdf: fuse the rendered median depth of the training views (Open3D; wins in "
+        "bench/results/geometry); mc: marching cubes on the density",
+        choices=["tsdf", "mc"],
+    )
+    res: int = config_field(256, "grid points per axis over the model's aabb (tsdf: voxel = box / res)")
+    level: float | None = config_field(
+        None,
+        "density iso-level; default: calibrated on the training views (the density where rays "
+        "become opaque), else ln2/voxel",
+    )
+    network: str = config_field("fine", "which field to extract", choices=["fine", "coarse"])
+    chunk: int = config_field(2**18, "points per density query")
+    pad: bool = config_field(True, "zero-density border so surfaces close")
+    use_occupancy: bool = config_field(True, "query only occupied cells (dilated) when the run has a grid")
+    smooth: float = config_field(
+        0.5,
+        "mc: Gaussian smoothing (sigma) of the density before extraction, in voxels of the field's "
+        "density grid (of the extraction grid for MLP fields); 0 = none",
+    )
+    level_transmittance: float = config_field(
+        0.95, "mc: calibrate the level where the training rays' transmittance first falls below this"
+    )
+    fill: bool = config_field(
+        True, "mc: outer surface only (flood-fill the empty space from outside; no shells inside solids)"
+    )
+    keep_largest: bool = config_field(False, "keep only the largest component")
+    min_component_faces: int = config_field(0, "drop components with fewer faces")
+    min_component_fraction: float = config_field(
         0.01, "drop components with fewer than this fraction of faces (floaters)"
     )
-    faces: int = _f(-1, "quadric decimation (Open3D) to this many faces; -1: 2 * res^2, 0: none")
-    min_opacity: float = _f(0.5, "tsdf: fuse only pixels whose rendered opacity is at least this")
-    colors: bool = _f(True, "vertex colors from the radiance field")
-    units: str = _f(
+    faces: int = config_field(-1, "quadric decimation (Open3D) to this many faces; -1: 2 * res^2, 0: none")
+    min_opacity: float = config_field(0.5, "tsdf: fuse only pixels whose rendered opacity is at least this")
+    colors: bool = config_field(True, "vertex colors from the radiance field")
+    units: str = config_field(
         "world",
         "vertex units: world, or source (dataset.world_to_source)",
         choices=["world", "source"],
     )
-    progress: bool = _f(True, "show a progress bar")
-
-
-def load_run_checked(run_dir: str | Path):
-    """``nerf.checkpoint.load_run`` with a UserError for a missing folder or a missing nerf API."""
-    p = Path(run_dir)
-    if not p.is_dir():
-        raise UserError(f"{p}: run directory not found")
-    try:
-        from nerf.checkpoint import load_run
-    except ImportError as e:
-        raise UserError(f"{p}: cannot load runs: nerf.checkpoint is not available ({e})")
-    return load_run(p)
+    progress: bool = config_field(True, "show a progress bar")
 
 
 def _pick_field(model, network: str):
@@ -595,7 +581,7 @@ def _pick_field(model, network: str):
     if f is None:
         f = getattr(model, "coarse", None)
     if f is None:
-        raise UserError(f"model has no {network!r} field")
+        raise ValueError(f"model has no {network!r} field")
     return f
 
 
@@ -626,10 +612,8 @@ def mesh_from_run(run, cfg: MeshConfig):
 
 
 def _train_frames(run):
-    from datagen.dataset import load_dataset
-
     try:
-        return load_dataset(run.data_dir, splits=("train",), load_depth=False).splits["train"]
+        return run.dataset().splits["train"]
     except UserError:
         return None  # the dataset moved
 
@@ -650,8 +634,7 @@ def _mc_from_run(run, cfg: MeshConfig, fld, device):
     if level is None:
         frames = _train_frames(run)
         if frames is not None:
-            level = calibrated_level(model, GridDensity(grid, axes), frames,
-                                     transmittance=cfg.level_transmittance)
+            level = calibrated_level(model, GridDensity(grid, axes), frames, transmittance=cfg.level_transmittance)
         if level is not None:
             print(f"iso-level calibrated on the training views: {level:.4g}")
         else:
@@ -664,12 +647,19 @@ def _tsdf_from_run(run, cfg: MeshConfig):
 
     frames = _train_frames(run)
     if frames is None:
-        raise UserError(f"{run.data_dir}: --method tsdf needs the run's training views (dataset not found)")
+        raise FileNotFoundError(f"{run.data_dir}: tsdf needs the run's training views (dataset not found)")
     views = render_training_depths(run, frames, cfg.min_opacity, progress=cfg.progress)
-    m = fuse_depth_maps(views["depths"], views["c2w"], views["intrinsics"], _check_aabb(run.model.aabb),
-                        cfg.res, depth_max=float(run.model.far), progress=cfg.progress)
+    m = fuse_depth_maps(
+        views["depths"],
+        views["c2w"],
+        views["intrinsics"],
+        _check_aabb(run.model.aabb),
+        cfg.res,
+        depth_max=float(run.model.far),
+        progress=cfg.progress,
+    )
     if len(m.faces) == 0:
-        raise UserError(f"{run.run_dir}: no surface: no training pixel reaches opacity {cfg.min_opacity}")
+        raise ValueError(f"no surface: no training pixel reaches opacity {cfg.min_opacity}")
     return m
 
 
@@ -687,13 +677,15 @@ def eval_mesh(cfg: MeshConfig) -> Path:
         raise UserError(f"--level-transmittance: must be in (0, 1), got {cfg.level_transmittance}")
     if cfg.smooth < 0:
         raise UserError(f"--smooth: must be >= 0, got {cfg.smooth}")
+    from nerf.checkpoint import load_run_checked
+    from nerfkit.cli import flag_errors
+
     run = load_run_checked(cfg.run)
     out = Path(cfg.out) if cfg.out else Path(cfg.run) / "mesh.ply"
-    m = mesh_from_run(run, cfg)
+    with flag_errors(f"--run {cfg.run}"):
+        m = mesh_from_run(run, cfg)
     if cfg.units == "source":
-        from datagen.dataset import load_dataset
-
-        ds = load_dataset(run.data_dir, splits=("train",), load_depth=False)
+        ds = run.dataset()
         m.apply_transform(np.asarray(ds.world_to_source, dtype=np.float64))
     export_mesh(m, out)
     print(f"wrote {out}: {len(m.vertices)} vertices, {len(m.faces)} faces")
@@ -701,7 +693,17 @@ def eval_mesh(cfg: MeshConfig) -> Path:
 
 
 __all__ = [
-    "MeshConfig", "clean_mesh", "color_vertices", "decimate", "default_level", "density_grid",
-    "eval_mesh", "export_mesh", "extract_mesh", "fill_interior", "marching_cubes_grid",
-    "mesh_from_run", "occupancy_mask", "target_faces",
+    "MeshConfig",
+    "clean_mesh",
+    "color_vertices",
+    "decimate",
+    "default_level",
+    "density_grid",
+    "eval_mesh",
+    "extract_mesh",
+    "fill_interior",
+    "marching_cubes_grid",
+    "mesh_from_run",
+    "occupancy_mask",
+    "target_faces",
 ]

@@ -23,65 +23,45 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass, field
+import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from datagen.errors import UserError
 from eval import metrics
+from nerfkit.config import config_field
+from nerfkit.errors import UserError
+from nerfkit.image import PSNR_CAP_DB, background_rgb, composite, psnr_from_mse
+from nerfkit.meta import jsonable, versions
 
-BACKGROUNDS = {"white": (1.0, 1.0, 1.0), "black": (0.0, 0.0, 0.0)}
 ERROR_VMAX = 0.25
 """Per-pixel RGB error (L2 / sqrt 3) shown at the top of the error heat-map scale."""
-
-
-def _f(default, help: str, **kw):
-    """A config field with a default and its one-line ``--help`` text (and ``choices``)."""
-    return field(default=default, metadata={"help": help, **kw})
 
 
 @dataclass
 class PsnrConfig:
     """``eval psnr``: image metrics of a run's renders (or of two image folders)."""
 
-    run: str = _f("", "run directory (newest checkpoint is used)")
-    data: str = _f("", "dataset directory; default: the run's dataset")
-    split: str = _f("test", "split to score", choices=["train", "val", "test"])
-    out: str = _f("", "output folder; default RUN/eval_<split>/")
-    pred: str = _f("", "folder of predicted images (folder mode)")
-    gt: str = _f("", "folder of ground-truth images (folder mode)")
-    background: str = _f(
+    run: str = config_field("", "run directory (newest checkpoint is used)")
+    data: str = config_field("", "dataset directory; default: the run's dataset")
+    split: str = config_field("test", "split to score", choices=["train", "val", "test"])
+    out: str = config_field("", "output folder; default RUN/eval_<split>/")
+    pred: str = config_field("", "folder of predicted images (folder mode)")
+    gt: str = config_field("", "folder of ground-truth images (folder mode)")
+    background: str = config_field(
         "",
         "folder mode: composite RGBA on white|black (default white)",
         choices=["", "white", "black"],
     )
-    chunk: int = _f(8192, "rays per render chunk")
-    max_views: int = _f(0, "score only the first N views (0: all)")
-    save_images: bool = _f(True, "write a comparison PNG per view")
+    chunk: int = config_field(8192, "rays per render chunk")
+    max_views: int = config_field(0, "score only the first N views (0: all)")
+    save_images: bool = config_field(True, "write a comparison PNG per view")
 
 
-def composite(rgba: np.ndarray, background) -> np.ndarray:
-    """``rgb * a + bg * (1 - a)``.
-
-    Parameters
-    ----------
-    rgba : (h, w, 4) or (h, w, 3) float in [0, 1], straight alpha (RGB is returned as is)
-    background : (3,) float
-
-    Returns
-    -------
-    (h, w, 3) float32
-    """
-    if rgba.shape[-1] == 3:
-        return rgba.astype(np.float32)
-    bg = np.asarray(background, np.float32).reshape(1, 1, 3)
-    a = rgba[..., 3:4]
-    return (rgba[..., :3] * a + bg * (1.0 - a)).astype(np.float32)
-
-
-def view_metrics(pred_rgb, gt_rgba, background, pred_depth=None, gt_depth=None,
-                 diagonal: float | None = None, pred_depth_median=None) -> dict:
+def view_metrics(
+    pred_rgb, gt_rgba, background, pred_depth=None, gt_depth=None, diagonal: float | None = None, pred_depth_median=None
+) -> dict:
     """Metrics of one view.
 
     Parameters
@@ -100,11 +80,9 @@ def view_metrics(pred_rgb, gt_rgba, background, pred_depth=None, gt_depth=None,
     if pred_rgb.shape != gt_rgb.shape:
         raise ValueError(f"pred shape {pred_rgb.shape} and gt shape {gt_rgb.shape} differ")
     m = metrics.mse(pred_rgb, gt_rgb)
-    out = {"mse": m, "psnr": metrics.psnr_from_mse(m), "ssim": metrics.ssim(pred_rgb, gt_rgb)}
+    out = {"mse": m, "psnr": psnr_from_mse(m), "ssim": metrics.ssim(pred_rgb, gt_rgb)}
     mask = gt_rgba[..., 3] > 0.5 if gt_rgba.shape[-1] == 4 else None
-    out["psnr_masked"] = (
-        metrics.masked_psnr(pred_rgb, gt_rgb, mask) if mask is not None else float("nan")
-    )
+    out["psnr_masked"] = metrics.masked_psnr(pred_rgb, gt_rgb, mask) if mask is not None else float("nan")
     if pred_depth is not None and gt_depth is not None:
         mae = metrics.depth_mae(pred_depth, gt_depth, mask)
         out["depth_mae"] = mae
@@ -123,36 +101,13 @@ def _mean(views: list[dict]) -> dict:
         vals = [v[k] for v in views if isinstance(v.get(k), float) and not math.isnan(v[k])]
         out[k] = float(np.mean(vals)) if vals else float("nan")
     if "mse" in out:  # PSNR of the mean MSE, the other common convention
-        out["psnr_of_mean_mse"] = metrics.psnr_from_mse(out["mse"])
+        out["psnr_of_mean_mse"] = psnr_from_mse(out["mse"])
     return out
 
 
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.generic):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
-def _versions() -> dict:
-    from importlib import metadata
-
-    out = {}
-    for name in ("torch", "numpy", "scikit-image", "nerfkit"):
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = None
-    return out
-
-
-def comparison_png(path: Path, gt_rgb, pred_rgb, depth=None, opacity=None,
-                   depth_range: tuple[float, float] | None = None) -> None:
+def comparison_png(
+    path: Path, gt_rgb, pred_rgb, depth=None, opacity=None, depth_range: tuple[float, float] | None = None
+) -> None:
     """Write ``GT | render | error heat map | colorised depth`` (each (h, w, 3)) as one PNG."""
     import imageio.v3 as iio
     from matplotlib import colormaps
@@ -207,15 +162,14 @@ def compare_folders(pred_dir: Path, gt_dir: Path, background: str = "white") -> 
             f"--pred {pred_dir} and --gt {gt_dir}: file names differ "
             f"(only in pred: {only_p[:5]}, only in gt: {only_g[:5]})"
         )
-    bg = BACKGROUNDS[background or "white"]
+    bg = background_rgb(background or "white")
     rows = []
     for name in sorted(gt):
         g = read_image(gt[name], str(gt[name]))
         p = read_image(pred[name], str(pred[name]))
         if p.shape[:2] != g.shape[:2]:
             raise UserError(
-                f"{pred[name]}: image size {p.shape[1]}x{p.shape[0]} differs from "
-                f"{gt[name]} {g.shape[1]}x{g.shape[0]}"
+                f"{pred[name]}: image size {p.shape[1]}x{p.shape[0]} differs from {gt[name]} {g.shape[1]}x{g.shape[0]}"
             )
         g_has_alpha = bool(np.any(g[..., 3] < 1))
         rows.append((name, view_metrics(composite(p, bg), g if g_has_alpha else g[..., :3], bg)))
@@ -229,7 +183,7 @@ def scene_diagonal(ds) -> float:
     """Diagonal of the GT mesh's bbox (world units) when the dataset has one, else of the aabb."""
     if ds.mesh_path is not None:
         try:
-            from eval.geometry import load_mesh
+            from nerfkit.mesh import load_mesh
 
             m = load_mesh(ds.mesh_path)
             return float(np.linalg.norm(m.bounds[1] - m.bounds[0]))
@@ -243,14 +197,12 @@ def eval_run(cfg: PsnrConfig) -> dict:
     """Render and score every view of ``cfg.split``; write metrics.json and the PNGs."""
     import torch
 
-    from datagen.dataset import load_dataset
-    from eval.mesh import load_run_checked
+    from nerf.checkpoint import load_run_checked
 
     run = load_run_checked(cfg.run)
-    from nerf.renderer import render_image
 
     data_dir = Path(cfg.data) if cfg.data else Path(run.data_dir)
-    ds = load_dataset(data_dir, splits=(cfg.split,), load_depth=True)
+    ds = run.dataset(splits=(cfg.split,), load_depth=True, data_dir=data_dir)
     if cfg.split not in ds.splits:
         raise UserError(f"{data_dir}: split {cfg.split!r} not found")
     frames = ds.splits[cfg.split]
@@ -260,19 +212,15 @@ def eval_run(cfg: PsnrConfig) -> dict:
     bg = bg_t.numpy()
     diag = scene_diagonal(ds)
     n = frames.n if cfg.max_views <= 0 else min(frames.n, cfg.max_views)
-    rows = []
     from tqdm import tqdm
 
+    masked = _has_mask(frames, n)
+    rows = []
     for i in tqdm(range(n), desc=f"render {cfg.split}", leave=False):
-        out = render_image(
-            run.model, torch.from_numpy(np.asarray(frames.c2w[i], np.float32)),
-            frames.intrinsics(i), frames.width, frames.height, run.config, bg_t, chunk=cfg.chunk,
-        )
-        pred = np.clip(out["rgb"].cpu().numpy().astype(np.float64), 0, 1)
-        pdepth = out["depth"].cpu().numpy()
+        out = _render_view(run, frames, i, bg_t, cfg.chunk)
         gdepth = frames.depth[i] if frames.depth is not None else None
-        r = view_metrics(pred, frames.images[i], bg, pdepth, gdepth, diag,
-                         out["depth_median"].cpu().numpy())
+        gt = frames.images[i] if masked else frames.images[i][..., :3]
+        r = view_metrics(out["rgb"], gt, bg, out["depth"], gdepth, diag, out["depth_median"])
         for k in ("depth_mae", "depth_median_mae"):
             if k in r:
                 r[k + "_source"] = r[k] * ds.scale_to_source
@@ -282,8 +230,8 @@ def eval_run(cfg: PsnrConfig) -> dict:
         if cfg.save_images:
             hits = gdepth[gdepth > 0] if gdepth is not None else np.zeros(0)
             rng = (float(hits.min()), float(hits.max())) if hits.size else (ds.near, ds.far)
-            comparison_png(out_dir / f"{name}.png", composite(frames.images[i], bg), pred,
-                           out["depth_median"].cpu().numpy(), out["opacity"].cpu().numpy(), rng)
+            gt_rgb = composite(frames.images[i], bg)
+            comparison_png(out_dir / f"{name}.png", gt_rgb, out["rgb"], out["depth_median"], out["opacity"], rng)
     mean = _mean([r for _, r in rows])
     result = {
         "mean": mean,
@@ -296,13 +244,37 @@ def eval_run(cfg: PsnrConfig) -> dict:
         "wall_time": float(run.wall_time),
         "background": bg.tolist(),
         "scene_diagonal": diag,
-        "psnr_cap_db": metrics.PSNR_CAP_DB,
-        "versions": _versions(),
+        "psnr_cap_db": PSNR_CAP_DB,
+        "versions": versions("torch", "numpy", "scikit-image", "nerfkit"),
     }
-    (out_dir / "metrics.json").write_text(json.dumps(_jsonable(result), indent=2))
+    (out_dir / "metrics.json").write_text(json.dumps(jsonable(result), indent=2))
     _print_table(rows, mean)
     print(f"wrote {out_dir / 'metrics.json'}")
     return result
+
+
+def _has_mask(frames, n: int) -> bool:
+    """Whether the first ``n`` views have a foreground mask (some transparent pixel); a capture
+    (every pixel opaque) has none, and its masked PSNR is left out with one line saying so."""
+    if frames.images[:n, ..., 3].min() < 1.0:
+        return True
+    print(f"{frames.json_path}: no transparent pixels: masked PSNR off", file=sys.stderr)
+    return False
+
+
+def _render_view(run, frames, i: int, background, chunk: int) -> dict[str, np.ndarray]:
+    """View ``i`` of ``frames`` rendered by the run: ``rgb (h, w, 3)`` float64 in [0, 1], and
+    ``depth``, ``depth_median``, ``opacity`` (h, w)."""
+    import torch
+
+    from nerf.renderer import render_image
+
+    c2w = torch.from_numpy(np.asarray(frames.c2w[i], np.float32))
+    out = render_image(
+        run.model, c2w, frames.intrinsics(i), frames.width, frames.height, run.config, background, chunk=chunk
+    )
+    rgb = np.clip(out["rgb"].cpu().numpy().astype(np.float64), 0, 1)
+    return {"rgb": rgb, **{k: out[k].cpu().numpy() for k in ("depth", "depth_median", "opacity")}}
 
 
 def eval_psnr(cfg: PsnrConfig) -> dict:
@@ -315,13 +287,19 @@ def eval_psnr(cfg: PsnrConfig) -> dict:
             raise UserError("folder mode needs both --pred DIR and --gt DIR")
         rows = compare_folders(Path(cfg.pred), Path(cfg.gt), cfg.background or "white")
         mean = _mean([r for _, r in rows])
-        result = {"mean": mean, "views": [dict(r, name=n) for n, r in rows],
-                  "pred": cfg.pred, "gt": cfg.gt, "background": cfg.background or "white",
-                  "psnr_cap_db": metrics.PSNR_CAP_DB, "versions": _versions()}
+        result = {
+            "mean": mean,
+            "views": [dict(r, name=n) for n, r in rows],
+            "pred": cfg.pred,
+            "gt": cfg.gt,
+            "background": cfg.background or "white",
+            "psnr_cap_db": PSNR_CAP_DB,
+            "versions": versions("torch", "numpy", "scikit-image", "nerfkit"),
+        }
         _print_table(rows, mean)
         if cfg.out:
             Path(cfg.out).mkdir(parents=True, exist_ok=True)
-            (Path(cfg.out) / "metrics.json").write_text(json.dumps(_jsonable(result), indent=2))
+            (Path(cfg.out) / "metrics.json").write_text(json.dumps(jsonable(result), indent=2))
             print(f"wrote {Path(cfg.out) / 'metrics.json'}")
         return result
     if not cfg.run:

@@ -31,36 +31,33 @@ import html
 import io
 import json
 import math
-import os
 import re
 import shlex
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from datagen.errors import UserError
+from nerfkit.atomic import write_text_atomic
+from nerfkit.config import config_field
+from nerfkit.errors import UserError
+from nerfkit.meta import versions
 
 ASSETS = Path(__file__).resolve().parent / "assets"
 THREE_VERSION = "0.170.0"
-
-
-def _f(default, help: str, **kw):
-    """A config field with a default and its one-line ``--help`` text (and ``choices``)."""
-    return field(default=default, metadata={"help": help, **kw})
 
 
 @dataclass
 class ReportConfig:
     """``eval report``: write one self-contained HTML page of a run (opens from disk, no network)."""
 
-    run: str = _f("", "run directory")
-    out: str = _f("", "output HTML file; default RUN/report.html")
-    spiral: str = _f("", "folder of a spiral render (video.gif); default RUN/spiral, else RUN/*spiral*/")
-    max_faces: int = _f(50_000, "mesh faces shown in the 3D view at most (decimated above)")
-    max_cameras: int = _f(500, "training cameras drawn as frustums at most (evenly subsampled)")
-    progress: bool = _f(True, "show a progress bar")
+    run: str = config_field("", "run directory")
+    out: str = config_field("", "output HTML file; default RUN/report.html")
+    spiral: str = config_field("", "folder of a spiral render (video.gif); default RUN/spiral, else RUN/*spiral*/")
+    max_faces: int = config_field(50_000, "mesh faces shown in the 3D view at most (decimated above)")
+    max_cameras: int = config_field(500, "training cameras drawn as frustums at most (evenly subsampled)")
+    progress: bool = config_field(True, "show a progress bar")
 
 
 # ----------------------------------------------------------------------------- reading the run
@@ -70,7 +67,7 @@ def _read_json(path: Path):
     try:
         return json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise UserError(f"{path}: not valid JSON ({e})")
+        raise UserError(f"{path}: not valid JSON ({e})") from None
 
 
 def check_run_dir(run_dir: str | Path) -> tuple[Path, dict]:
@@ -79,18 +76,13 @@ def check_run_dir(run_dir: str | Path) -> tuple[Path, dict]:
     The report reads files only (no checkpoint is needed), so a run that has just started, with
     a config and nothing else, is a run.
     """
+    from nerf.checkpoint import read_run_json
+    from nerfkit.cli import flag_errors
+
     if not str(run_dir):
         raise UserError("--run: required (a run directory)")
-    p = Path(run_dir)
-    if not p.is_dir():
-        raise UserError(f"{p}: run directory does not exist")
-    cfg_path = p / "config.json"
-    if not cfg_path.is_file():
-        raise UserError(f"{cfg_path}: missing (not a run directory)")
-    cfg = _read_json(cfg_path)
-    if not isinstance(cfg, dict):
-        raise UserError(f"{cfg_path}: expected a JSON object of config fields")
-    return p, cfg
+    with flag_errors("--run"):
+        return Path(run_dir), read_run_json(run_dir)
 
 
 def read_metrics_jsonl(path: Path) -> list[dict]:
@@ -106,7 +98,7 @@ def read_metrics_jsonl(path: Path) -> list[dict]:
         except json.JSONDecodeError as e:
             if i == len(lines) - 1:
                 break
-            raise UserError(f"{path}: line {i + 1}: not valid JSON ({e})")
+            raise UserError(f"{path}: line {i + 1}: not valid JSON ({e})") from None
         if not isinstance(r, dict):
             raise UserError(f"{path}: line {i + 1}: expected a JSON object")
         rows.append(r)
@@ -130,8 +122,9 @@ def numeric_keys(rows: list[dict]) -> list[str]:
 # ----------------------------------------------------------------------------- mesh and cameras
 
 
-def decimate_vertex_clustering(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None,
-                               max_faces: int) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+def decimate_vertex_clustering(
+    vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None, max_faces: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Cap a mesh at ``max_faces`` faces by vertex clustering on a regular grid.
 
     Vertices in one cell of a cubic grid become their mean (position and colour); faces whose
@@ -156,34 +149,40 @@ def decimate_vertex_clustering(vertices: np.ndarray, faces: np.ndarray, colors: 
         return v.astype(np.float32), f, colors
     lo = v.min(0)
     ext = float(np.max(v.max(0) - lo)) or 1.0
-
-    def cluster(cell: float):
-        q = np.floor((v - lo) / cell).astype(np.int64)
-        n = int(q.max()) + 2
-        key = (q[:, 0] * n + q[:, 1]) * n + q[:, 2]
-        _, inv = np.unique(key, return_inverse=True)
-        ff = inv.reshape(-1)[f]
-        ok = (ff[:, 0] != ff[:, 1]) & (ff[:, 1] != ff[:, 2]) & (ff[:, 0] != ff[:, 2])
-        ff = ff[ok]
-        srt = np.sort(ff, 1)
-        if len(inv) and int(inv.max()) < 2**21:  # pack the sorted corners into one int64 key
-            _, first = np.unique((srt[:, 0] << 42) | (srt[:, 1] << 21) | srt[:, 2], return_index=True)
-        else:
-            _, first = np.unique(srt, axis=0, return_index=True)
-        return inv.reshape(-1), ff[np.sort(first)]
-
     small, big = ext / 4096, ext / 2
-    best = cluster(big)
+    best = _cluster(v, f, lo, big)
     for _ in range(18):
         mid = math.sqrt(small * big)
-        inv, ff = cluster(mid)
+        inv, ff = _cluster(v, f, lo, mid)
         if len(ff) <= max_faces:
             big, best = mid, (inv, ff)
         else:
             small = mid
         if big / small < 1.03:
             break
-    inv, ff = best
+    return _merge_clusters(v, colors, *best)
+
+
+def _cluster(v: np.ndarray, f: np.ndarray, lo: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
+    """Cluster index of each vertex (cells of side ``cell`` from ``lo``) and the faces between
+    three different clusters, each once, in their first order."""
+    q = np.floor((v - lo) / cell).astype(np.int64)
+    n = int(q.max()) + 2
+    key = (q[:, 0] * n + q[:, 1]) * n + q[:, 2]
+    _, inv = np.unique(key, return_inverse=True)
+    ff = inv.reshape(-1)[f]
+    ok = (ff[:, 0] != ff[:, 1]) & (ff[:, 1] != ff[:, 2]) & (ff[:, 0] != ff[:, 2])
+    ff = ff[ok]
+    srt = np.sort(ff, 1)
+    if len(inv) and int(inv.max()) < 2**21:  # pack the sorted corners into one int64 key
+        _, first = np.unique((srt[:, 0] << 42) | (srt[:, 1] << 21) | srt[:, 2], return_index=True)
+    else:
+        _, first = np.unique(srt, axis=0, return_index=True)
+    return inv.reshape(-1), ff[np.sort(first)]
+
+
+def _merge_clusters(v: np.ndarray, colors, inv: np.ndarray, ff: np.ndarray):
+    """Each used cluster becomes one vertex at the mean position (and colour) of its vertices."""
     k = int(inv.max()) + 1
     cnt = np.bincount(inv, minlength=k).astype(np.float64)[:, None]
     pos = np.stack([np.bincount(inv, v[:, d], k) for d in range(3)], 1) / cnt
@@ -198,8 +197,7 @@ def decimate_vertex_clustering(vertices: np.ndarray, faces: np.ndarray, colors: 
     return pos[used].astype(np.float32), remap[ff], (col[used] if col is not None else None)
 
 
-def frustum_segments(c2w: np.ndarray, fx, fy, cx, cy, width: int, height: int,
-                     depth: float) -> np.ndarray:
+def frustum_segments(c2w: np.ndarray, fx, fy, cx, cy, width: int, height: int, depth: float) -> np.ndarray:
     """Line segments of camera frustums (apex to the four image corners, and the image rectangle).
 
     Parameters
@@ -238,7 +236,7 @@ def scene_payload(mesh_path: Path | None, cams: dict | None, max_faces: int) -> 
     out: dict = {"mesh": None, "cameras": None}
     pts = []
     if mesh_path is not None:
-        from eval.geometry import load_mesh
+        from nerfkit.mesh import load_mesh
 
         m = load_mesh(mesh_path)
         colors = None
@@ -251,13 +249,18 @@ def scene_payload(mesh_path: Path | None, cams: dict | None, max_faces: int) -> 
             "faces": _b64(f.astype("<u2" if len(v) < 2**16 else "<u4")),
             "index_bits": 16 if len(v) < 2**16 else 32,
             "colors": _b64(c) if c is not None else None,
-            "n_vertices": len(v), "n_faces": len(f), "n_faces_file": len(m.faces),
+            "n_vertices": len(v),
+            "n_faces": len(f),
+            "n_faces_file": len(m.faces),
         }
         pts.append(v)
     if cams is not None:
         seg = cams["segments"]
-        out["cameras"] = {"segments": _b64(seg.reshape(-1, 3).astype("<f4")), "n": int(seg.shape[0]),
-                          "n_total": cams["n_total"]}
+        out["cameras"] = {
+            "segments": _b64(seg.reshape(-1, 3).astype("<f4")),
+            "n": int(seg.shape[0]),
+            "n_total": cams["n_total"],
+        }
         pts.append(seg.reshape(-1, 3))
         out["up"] = cams["up"].tolist()
     if pts:
@@ -282,8 +285,7 @@ def training_cameras(data_dir: Path, max_cameras: int) -> dict:
     c2w = fr.c2w[idx].astype(np.float64)
     centre = np.asarray(ds.aabb, np.float64).mean(0)
     dist = float(np.median(np.linalg.norm(c2w[:, :3, 3] - centre, axis=1)))
-    seg = frustum_segments(c2w, fr.fx[idx], fr.fy[idx], fr.cx[idx], fr.cy[idx], fr.width, fr.height,
-                           depth=0.12 * dist)
+    seg = frustum_segments(c2w, fr.fx[idx], fr.fy[idx], fr.cx[idx], fr.cy[idx], fr.width, fr.height, depth=0.12 * dist)
     up = fr.c2w[:, :3, 1].mean(0).astype(np.float64)
     up = up / np.linalg.norm(up) if np.linalg.norm(up) > 1e-3 else np.array([0.0, 0.0, 1.0])
     return {"segments": seg, "n_total": fr.n, "up": up}
@@ -320,15 +322,13 @@ def curves_png(rows: list[dict]) -> bytes | None:
     import matplotlib.pyplot as plt
 
     def series(key, x):
-        pts = [(r[x], r[key]) for r in rows if _is_num(r.get(x)) and _is_num(r.get(key))
-               and math.isfinite(r[key])]
+        pts = [(r[x], r[key]) for r in rows if _is_num(r.get(x)) and _is_num(r.get(key)) and math.isfinite(r[key])]
         return (np.array([p[0] for p in pts]), np.array([p[1] for p in pts])) if pts else None
 
     if not any(series(k, "step") for k in ("loss", "psnr", "val_psnr")):
         return None
     xs = [x for x in ("step", "time") if any(_is_num(r.get(x)) for r in rows)]
-    fig, axs = plt.subplots(2, len(xs), figsize=(6.2 * len(xs), 6.4), squeeze=False,
-                            constrained_layout=True)
+    fig, axs = plt.subplots(2, len(xs), figsize=(6.2 * len(xs), 6.4), squeeze=False, constrained_layout=True)
     labels = {"step": "step", "time": "training time (s)"}
     for j, x in enumerate(xs):
         loss = series("loss", x)
@@ -341,9 +341,10 @@ def curves_png(rows: list[dict]) -> bytes | None:
         ax.set_xlabel(labels[x])
         ax.grid(alpha=0.3)
         ax = axs[1, j]
-        for key, style in (("psnr", {"color": "tab:blue", "lw": 1.2, "label": "train PSNR"}),
-                           ("val_psnr", {"color": "tab:green", "marker": "o", "ms": 4, "lw": 1,
-                                         "label": "validation PSNR"})):
+        for key, style in (
+            ("psnr", {"color": "tab:blue", "lw": 1.2, "label": "train PSNR"}),
+            ("val_psnr", {"color": "tab:green", "marker": "o", "ms": 4, "lw": 1, "label": "validation PSNR"}),
+        ):
             s = series(key, x)
             if s is not None:
                 ax.plot(*s, **style)
@@ -385,8 +386,10 @@ def _kv_table(d: dict, cls: str = "kv") -> str:
 
 
 def _missing(what: str, cmd: str) -> str:
-    return (f'<div class="missing" data-missing="{E(what)}"><b>missing:</b> {E(what)}. '
-            f"Make it with <code>{E(cmd)}</code></div>")
+    return (
+        f'<div class="missing" data-missing="{E(what)}"><b>missing:</b> {E(what)}. '
+        f"Make it with <code>{E(cmd)}</code></div>"
+    )
 
 
 def _cmd(*parts) -> str:
@@ -394,17 +397,8 @@ def _cmd(*parts) -> str:
 
 
 def _versions_now() -> dict:
-    import platform
-    from importlib import metadata
-
-    out = {"python": platform.python_version()}
-    for name in ("nerfkit", "torch", "numpy", "trimesh", "scikit-image", "matplotlib"):
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = None
-    out["three.js (3D view)"] = THREE_VERSION
-    return out
+    names = ("nerfkit", "torch", "numpy", "trimesh", "scikit-image", "matplotlib")
+    return {**versions(*names), "three.js (3D view)": THREE_VERSION}
 
 
 def _section_config(run: Path, cfg: dict, scene_versions: dict | None, eval_versions: dict) -> str:
@@ -415,12 +409,18 @@ def _section_config(run: Path, cfg: dict, scene_versions: dict | None, eval_vers
         ck = list_checkpoints(run)
     except ImportError:
         ck = []
-    info = {"run": str(run.resolve()), "newest checkpoint": ck[0].name if ck else None,
-            "report written": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
+    info = {
+        "run": str(run.resolve()),
+        "newest checkpoint": ck[0].name if ck else None,
+        "report written": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+    }
     parts.append(_kv_table(info))
     if not ck:
-        parts.append(_missing("checkpoint", _cmd("python", "-m", "nerf", "train", "--data",
-                                                 cfg.get("data", "DATA"), "--out", run)))
+        parts.append(
+            _missing(
+                "checkpoint", _cmd("python", "-m", "nerf", "train", "--data", cfg.get("data", "DATA"), "--out", run)
+            )
+        )
     parts.append("<div class='cols'><div><h3>config.json</h3>" + _kv_table(cfg) + "</div><div>")
     parts.append("<h3>versions (report)</h3>" + _kv_table(_versions_now()))
     for where, vers in eval_versions.items():
@@ -437,9 +437,12 @@ def _section_training(run: Path, cfg: dict) -> str:
     rows = read_metrics_jsonl(path) if path.is_file() else []
     png = curves_png(rows) if rows else None
     if png is None:
-        parts.append(_missing("training metrics (metrics.jsonl)",
-                              _cmd("python", "-m", "nerf", "train", "--data", cfg.get("data", "DATA"),
-                                   "--out", run, "--resume")))
+        parts.append(
+            _missing(
+                "training metrics (metrics.jsonl)",
+                _cmd("python", "-m", "nerf", "train", "--data", cfg.get("data", "DATA"), "--out", run, "--resume"),
+            )
+        )
     else:
         last = {k: v for k, v in rows[-1].items()}
         vals = [r for r in rows if _is_num(r.get("val_psnr"))]
@@ -454,21 +457,29 @@ def _section_training(run: Path, cfg: dict) -> str:
         for p in pngs:
             groups.setdefault(re.sub(r"_view\d+$", "", p.stem), []).append(p)
         newest = max(groups)
-        imgs = "".join(f'<figure><img src="{_image_uri(p)}" alt="{E(p.name)}"><figcaption>{E(p.name)}'
-                       "</figcaption></figure>" for p in groups[newest][:8])
-        parts.append(f"<h3>newest validation renders ({E(newest)}; ground truth | render)</h3>"
-                     f"<div class='gallery'>{imgs}</div>")
+        imgs = "".join(
+            f'<figure><img src="{_image_uri(p)}" alt="{E(p.name)}"><figcaption>{E(p.name)}</figcaption></figure>'
+            for p in groups[newest][:8]
+        )
+        parts.append(
+            f"<h3>newest validation renders ({E(newest)}; ground truth | render)</h3><div class='gallery'>{imgs}</div>"
+        )
     return "".join(parts)
 
 
 def _section_views(run: Path) -> tuple[str, dict]:
     parts = ["<h2 id='views'>Views</h2>"]
     versions = {}
-    dirs = sorted((d for d in run.glob("eval_*") if (d / "metrics.json").is_file()),
-                  key=lambda d: (d.name != "eval_test", d.name))
+    dirs = sorted(
+        (d for d in run.glob("eval_*") if (d / "metrics.json").is_file()), key=lambda d: (d.name != "eval_test", d.name)
+    )
     if not any(d.name == "eval_test" for d in dirs):
-        parts.append(_missing("evaluation of the test views (eval_test/metrics.json)",
-                              _cmd("python", "-m", "eval", "psnr", "--run", run, "--split", "test")))
+        parts.append(
+            _missing(
+                "evaluation of the test views (eval_test/metrics.json)",
+                _cmd("python", "-m", "eval", "psnr", "--run", run, "--split", "test"),
+            )
+        )
     for d in dirs:
         mpath = d / "metrics.json"
         m = _read_json(mpath)
@@ -477,11 +488,13 @@ def _section_views(run: Path) -> tuple[str, dict]:
             raise UserError(f"{mpath}: views: expected a list of objects")
         if isinstance(m.get("versions"), dict):
             versions[f"{d.name}/metrics.json"] = m["versions"]
-        split = m.get("split", d.name[len("eval_"):])
+        split = m.get("split", d.name[len("eval_") :])
         keys = numeric_keys(views)
         sort_key = "psnr" if "psnr" in keys else (keys[0] if keys else "")
-        parts.append(f"<h3>{E(str(split))} split: {len(views)} views "
-                     f"(<code>{E(d.name)}/</code>, step {_fmt(m.get('step'))})</h3>")
+        parts.append(
+            f"<h3>{E(str(split))} split: {len(views)} views "
+            f"(<code>{E(d.name)}/</code>, step {_fmt(m.get('step'))})</h3>"
+        )
         if isinstance(m.get("mean"), dict):
             mean = {k: v for k, v in m["mean"].items() if _is_num(v) or v is None}
             parts.append("<p>mean over views:</p>" + _kv_table(mean, "kv wide"))
@@ -490,18 +503,23 @@ def _section_views(run: Path) -> tuple[str, dict]:
         for v in views:
             name = str(v.get("name", ""))
             img = d / f"{Path(name).name}.png"
-            pic = (f'<img class="view" loading="eager" alt="{E(name)}" src="{_image_uri(img)}">'
-                   if img.is_file() else '<span class="missing-img">no picture</span>')
+            pic = (
+                f'<img class="view" loading="eager" alt="{E(name)}" src="{_image_uri(img)}">'
+                if img.is_file()
+                else '<span class="missing-img">no picture</span>'
+            )
             cells = "".join(
-                f'<td data-value="{v[k] if _is_num(v.get(k)) and math.isfinite(v[k]) else ""}">'
-                f"{_fmt(v.get(k))}</td>" for k in keys)
+                f'<td data-value="{v[k] if _is_num(v.get(k)) and math.isfinite(v[k]) else ""}">{_fmt(v.get(k))}</td>'
+                for k in keys
+            )
             body.append(f"<tr><td class='name'>{E(name)}<br>{pic}</td>{cells}</tr>")
         parts.append(
             f'<p class="hint">Pictures: ground truth | render | error | depth. Click a column to sort '
             f"(sorted by {E(sort_key)}, worst first).</p>"
             f'<table class="views sortable-table" data-sort="{keys.index(sort_key) + 1 if keys else 0}">'
-            f'<thead><tr><th>view (GT | render | error | depth)</th>{head}</tr></thead>'
-            f"<tbody>{''.join(body)}</tbody></table>")
+            f"<thead><tr><th>view (GT | render | error | depth)</th>{head}</tr></thead>"
+            f"<tbody>{''.join(body)}</tbody></table>"
+        )
     return "".join(parts), versions
 
 
@@ -520,11 +538,17 @@ def _section_spiral(run: Path, spiral: str) -> str:
     parts = ["<h2 id='spiral'>Spiral render</h2>"]
     gif = _find_spiral(run, spiral)
     if gif is None:
-        parts.append(_missing("spiral render (video.gif)", _cmd(
-            "python", "-m", "nerf", "render", "--run", run, "--path", "spiral", "--out", run / "spiral")))
+        parts.append(
+            _missing(
+                "spiral render (video.gif)",
+                _cmd("python", "-m", "nerf", "render", "--run", run, "--path", "spiral", "--out", run / "spiral"),
+            )
+        )
     else:
-        parts.append(f"<p><code>{E(str(gif))}</code> (colour | depth)</p>"
-                     f'<img class="spiral" alt="spiral render" src="{_image_uri(gif)}">')
+        parts.append(
+            f"<p><code>{E(str(gif))}</code> (colour | depth)</p>"
+            f'<img class="spiral" alt="spiral render" src="{_image_uri(gif)}">'
+        )
     return "".join(parts)
 
 
@@ -532,8 +556,11 @@ def _section_geometry(run: Path) -> str:
     parts = ["<h2 id='geometry'>Geometry</h2>"]
     gj = run / "geometry.json"
     if not gj.is_file():
-        parts.append(_missing("geometry metrics (geometry.json, geometry.png)",
-                              _cmd("python", "-m", "eval", "geometry", "--run", run)))
+        parts.append(
+            _missing(
+                "geometry metrics (geometry.json, geometry.png)", _cmd("python", "-m", "eval", "geometry", "--run", run)
+            )
+        )
         return "".join(parts)
     g = _read_json(gj)
     if not isinstance(g, dict):
@@ -545,8 +572,9 @@ def _section_geometry(run: Path) -> str:
             cols = list(dict.fromkeys(c for r in v for c in r))
             head = "".join(f"<th>{E(c)}</th>" for c in cols)
             body = "".join("<tr>" + "".join(f"<td>{_fmt(r.get(c))}</td>" for c in cols) + "</tr>" for r in v)
-            parts.append(f"<h3>{E(k)}</h3><table class='grid'><thead><tr>{head}</tr></thead>"
-                         f"<tbody>{body}</tbody></table>")
+            parts.append(
+                f"<h3>{E(k)}</h3><table class='grid'><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+            )
     png = run / "geometry.png"
     if png.is_file():
         parts.append(f'<img class="plot" alt="geometry.png" src="{_image_uri(png, 200_000)}">')
@@ -557,8 +585,11 @@ def _section_3d(run: Path, cfg: dict, rcfg: ReportConfig) -> str:
     parts = ["<h2 id='view3d'>3D view</h2>"]
     mesh_path = run / "mesh.ply"
     if not mesh_path.is_file():
-        parts.append(_missing("extracted mesh (mesh.ply)",
-                              _cmd("python", "-m", "eval", "mesh", "--run", run, "--out", mesh_path)))
+        parts.append(
+            _missing(
+                "extracted mesh (mesh.ply)", _cmd("python", "-m", "eval", "mesh", "--run", run, "--out", mesh_path)
+            )
+        )
         mesh_path = None
     cams, note = None, ""
     data = cfg.get("data")
@@ -595,7 +626,8 @@ def _section_3d(run: Path, cfg: dict, rcfg: ReportConfig) -> str:
         '<label><input type="checkbox" id="show-shading" checked> shading</label> '
         '<span id="view3d-status">loading…</span></div>'
         '<canvas id="view3d-canvas" width="960" height="540"></canvas>'
-        f'<script type="application/json" id="scene-data">{js}</script>')
+        f'<script type="application/json" id="scene-data">{js}</script>'
+    )
     return "".join(parts)
 
 
@@ -726,22 +758,27 @@ def _asset(name: str) -> str:
     return text
 
 
+def _scene_versions(run: Path, data) -> dict | None:
+    """The ``versions`` of the run's dataset's scene.json (None where there is none)."""
+    if not isinstance(data, str) or not data:
+        return None
+    sj = Path(data) / "scene.json"
+    if not Path(data).is_absolute() and (run / data / "scene.json").is_file():
+        sj = run / data / "scene.json"
+    if not sj.is_file():
+        return None
+    try:
+        s = json.loads(sj.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    return s.get("versions") if isinstance(s, dict) else None
+
+
 def build_html(run: Path, cfg: dict, rcfg: ReportConfig) -> str:
     """The whole page as one string (see the module docstring)."""
     from tqdm import tqdm
 
-    scene_versions = None
-    data = cfg.get("data")
-    if isinstance(data, str) and data:
-        sj = Path(data) / "scene.json"
-        if not Path(data).is_absolute() and (run / data / "scene.json").is_file():
-            sj = run / data / "scene.json"
-        if sj.is_file():
-            try:
-                s = json.loads(sj.read_text())
-                scene_versions = s.get("versions") if isinstance(s, dict) else None
-            except (json.JSONDecodeError, UnicodeDecodeError):
-                scene_versions = None
+    scene_versions = _scene_versions(run, cfg.get("data"))
     steps = ["views", "training", "spiral", "geometry", "3d", "config"]
     out: dict[str, str] = {}
     bar = tqdm(steps, desc="report", leave=False, disable=not rcfg.progress)
@@ -762,13 +799,14 @@ def build_html(run: Path, cfg: dict, rcfg: ReportConfig) -> str:
     has3d = 'id="scene-data"' in out["3d"]
     scripts = ""
     if has3d:
-        scripts = (f'<script type="text/plain" id="three-js">{_asset("three.module.min.js")}</script>'
-                   f'<script type="text/plain" id="orbit-js">{_asset("OrbitControls.js")}</script>'
-                   f"<script>{_VIEW_JS}</script>")
+        scripts = (
+            f'<script type="text/plain" id="three-js">{_asset("three.module.min.js")}</script>'
+            f'<script type="text/plain" id="orbit-js">{_asset("OrbitControls.js")}</script>'
+            f"<script>{_VIEW_JS}</script>"
+        )
     title = f"nerfkit report: {run.resolve().name}"
-    nav = " ".join(f'<a href="#{a}">{t}</a>' for a, t in (
-        ("training", "training"), ("views", "views"), ("spiral", "spiral"), ("geometry", "geometry"),
-        ("view3d", "3D view"), ("config", "config")))
+    anchors = ("training", "views", "spiral", "geometry", "view3d", "config")
+    nav = " ".join(f'<a href="#{a}">{"3D view" if a == "view3d" else a}</a>' for a in anchors)
     return (
         "<!doctype html><html lang='en'><head><meta charset='utf-8'>"
         "<meta name='viewport' content='width=device-width, initial-scale=1'>"
@@ -796,12 +834,7 @@ def eval_report(cfg: ReportConfig) -> Path:
     if not out.parent.is_dir():
         raise UserError(f"--out {out}: folder {out.parent} does not exist")
     page = build_html(run, run_cfg, cfg)
-    tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
-    try:
-        tmp.write_text(page, encoding="utf-8")
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
+    write_text_atomic(out, page)
     mb = out.stat().st_size / 2**20
     print(f"wrote {out} ({mb:.2f} MB in {time.perf_counter() - t0:.1f} s)")
     return out

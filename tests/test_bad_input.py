@@ -22,27 +22,13 @@ from _badinput_util import (
     copy_tree,
     diff_snapshots,
     edit_json,
-    make_dataset,
     run_cli,
     snapshot,
-    train_run,
     write_png,
 )
 from PIL import Image
 
 TRAIN_JSON = "transforms_train.json"
-
-
-@pytest.fixture(scope="session")
-def tiny_dataset(tmp_path_factory):
-    return make_dataset(tmp_path_factory.mktemp("badinput") / "ds")
-
-
-@pytest.fixture(scope="session")
-def tiny_run(tiny_dataset, tmp_path_factory):
-    run = tmp_path_factory.mktemp("badinput_run") / "run"
-    train_run(tiny_dataset, run)
-    return run
 
 
 # ----------------------------------------------------------------------------- case builders
@@ -159,11 +145,6 @@ def case_frame_file_missing(tmp):
     return "nerf", _train(tmp), [TRAIN_JSON, "frames[6].file_path", "train/r_999", "not found"]
 
 
-def case_backslash_path(tmp):
-    edit_json(tmp / "ds" / TRAIN_JSON, lambda m: m["frames"][0].update(file_path="train\\r_000"))
-    return "nerf", _train(tmp), [TRAIN_JSON, "frames[0].file_path", "backslash"]
-
-
 def case_mixed_sizes(tmp):
     Image.new("RGBA", (16, 16), (255, 0, 0, 255)).save(tmp / "ds" / "train" / "r_003.png")
     return "nerf", _train(tmp), [TRAIN_JSON, "frames[3].file_path", "r_003.png", "16x16", "32x32"]
@@ -226,8 +207,7 @@ def case_nerf_unknown_preset(tmp):
 
 
 def case_datagen_unknown_preset(tmp):
-    return "datagen", ["make-scene", "--preset", "nope", "--out", tmp / "out", "--quiet"], \
-        ["--preset", "'nope'"]
+    return "datagen", ["make-scene", "--preset", "nope", "--out", tmp / "out", "--quiet"], ["--preset", "'nope'"]
 
 
 def case_config_unknown_key(tmp):
@@ -270,26 +250,38 @@ def _flag_case(flag, value):
 
 
 def case_make_scene_size_0(tmp):
-    return "datagen", ["make-scene", "--preset", "sphere", "--size", "0", "--out", tmp / "out"], \
-        ["--size", "positive", "0"]
+    return (
+        "datagen",
+        ["make-scene", "--preset", "sphere", "--size", "0", "--out", tmp / "out"],
+        ["--size", "positive", "0"],
+    )
 
 
 def case_make_scene_views_neg(tmp):
-    return "datagen", ["make-scene", "--preset", "sphere", "--views", "-1", "--out", tmp / "out"], \
-        ["--views", "positive", "-1"]
+    return (
+        "datagen",
+        ["make-scene", "--preset", "sphere", "--views", "-1", "--out", tmp / "out"],
+        ["--views", "positive", "-1"],
+    )
 
 
 def case_make_scene_val_views_neg(tmp):
-    return "datagen", ["make-scene", "--preset", "sphere", "--val-views", "-2", "--out",
-                       tmp / "out"], ["--val-views", "-2"]
+    return (
+        "datagen",
+        ["make-scene", "--preset", "sphere", "--val-views", "-2", "--out", tmp / "out"],
+        ["--val-views", "-2"],
+    )
 
 
 def _mesh_case(name, content: bytes | str, needles):
     def build(tmp):
         p = tmp / name
         p.write_bytes(content.encode() if isinstance(content, str) else content)
-        return "datagen", ["make-scene", "--mesh", p, "--out", tmp / "out", "--size", "16",
-                           "--views", "2", "--quiet"], [name, *needles]
+        return (
+            "datagen",
+            ["make-scene", "--mesh", p, "--out", tmp / "out", "--size", "16", "--views", "2", "--quiet"],
+            [name, *needles],
+        )
 
     return build
 
@@ -304,11 +296,15 @@ def _glb(doc: dict) -> bytes:
     return struct.pack("<III", 0x46546C67, 2, 12 + len(body)) + body
 
 
-CAMERA_ONLY_GLB = _glb({
-    "asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": [0]}],
-    "nodes": [{"name": "camera", "camera": 0}],
-    "cameras": [{"type": "perspective", "perspective": {"yfov": 0.8, "znear": 0.01}}],
-})
+CAMERA_ONLY_GLB = _glb(
+    {
+        "asset": {"version": "2.0"},
+        "scene": 0,
+        "scenes": [{"nodes": [0]}],
+        "nodes": [{"name": "camera", "camera": 0}],
+        "cameras": [{"type": "perspective", "perspective": {"yfov": 0.8, "znear": 0.01}}],
+    }
+)
 
 
 def case_points_only_glb(tmp):
@@ -316,8 +312,11 @@ def case_points_only_glb(tmp):
 
     pts = np.random.default_rng(0).random((20, 3))
     (tmp / "points.glb").write_bytes(trimesh.Scene(trimesh.PointCloud(pts)).export(file_type="glb"))
-    return "datagen", ["make-scene", "--mesh", tmp / "points.glb", "--out", tmp / "out",
-                       "--quiet"], ["points.glb", "no triangle faces"]
+    return (
+        "datagen",
+        ["make-scene", "--mesh", tmp / "points.glb", "--out", tmp / "out", "--quiet"],
+        ["points.glb", "no triangle faces"],
+    )
 
 
 def case_eval_run_no_checkpoint(tmp):
@@ -349,8 +348,11 @@ def case_eval_run_not_a_run(tmp):
 
 def case_eval_incompatible_config(tmp):
     edit_json(tmp / "src_run" / "config.json", lambda c: c.update(res_density=64))
-    return "eval", ["psnr", "--run", tmp / "src_run", "--max-views", "1"], \
-        ["ckpt_0000005.pt", "res_density", "32", "64", "incompatible"]
+    return (
+        "eval",
+        ["psnr", "--run", tmp / "src_run", "--max-views", "1"],
+        ["ckpt_0000005.pt", "res_density", "32", "64", "incompatible"],
+    )
 
 
 def case_eval_mesh_incompatible_config(tmp):
@@ -371,8 +373,7 @@ def case_make_scene_out_exists(tmp):
     out = tmp / "out"
     out.mkdir()
     (out / "keep.txt").write_text("precious")
-    return "datagen", ["make-scene", *_tiny_scene(), "--out", out], ["--out", "out", "already exists",
-                                                                      "--overwrite"]
+    return "datagen", ["make-scene", *_tiny_scene(), "--out", out], ["--out", "out", "already exists", "--overwrite"]
 
 
 def case_make_scene_out_is_file(tmp):
@@ -389,13 +390,41 @@ def case_train_out_nonempty(tmp):
 
 def case_resume_incompatible(tmp):
     # resuming with a different architecture must refuse, not silently reinitialise
-    return "nerf", ["train", "--data", tmp / "ds", "--out", tmp / "src_run", *TINY_TRAIN,
-                    "--resume", "--res-density", "48", "--iters", "8"], ["res_density", "incompatible"]
+    return (
+        "nerf",
+        [
+            "train",
+            "--data",
+            tmp / "ds",
+            "--out",
+            tmp / "src_run",
+            *TINY_TRAIN,
+            "--resume",
+            "--res-density",
+            "48",
+            "--iters",
+            "8",
+        ],
+        ["res_density", "incompatible"],
+    )
 
 
 def _tiny_scene():
-    return ["--preset", "sphere", "--size", "16", "--views", "2", "--val-views", "0",
-            "--test-views", "0", "--supersample", "1", "--quiet"]
+    return [
+        "--preset",
+        "sphere",
+        "--size",
+        "16",
+        "--views",
+        "2",
+        "--val-views",
+        "0",
+        "--test-views",
+        "0",
+        "--supersample",
+        "1",
+        "--quiet",
+    ]
 
 
 CASES = {
@@ -414,7 +443,6 @@ CASES = {
     "matrix_reflection": case_matrix_reflection,
     "empty_frames": case_empty_frames,
     "frame_file_missing": case_frame_file_missing,
-    "backslash_path": case_backslash_path,
     "mixed_sizes": case_mixed_sizes,
     "truncated_png": case_truncated_png,
     "not_a_png": case_not_a_png,
@@ -443,14 +471,18 @@ CASES = {
     "make_scene_val_views_neg": case_make_scene_val_views_neg,
     "mesh_empty": _mesh_case("empty.obj", b"", ["empty"]),
     "mesh_nan_vertex": _mesh_case(
-        "nan.obj", "v 0 0 0\nv 1 0 0\nv nan 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\n",
-        ["vertices", "NaN"]),
+        "nan.obj", "v 0 0 0\nv 1 0 0\nv nan 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\n", ["vertices", "NaN"]
+    ),
     "mesh_face_out_of_range_obj": _mesh_case(
-        "oor.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n", ["faces", "out of range"]),
+        "oor.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n", ["faces", "out of range"]
+    ),
     "mesh_face_out_of_range_ply": _mesh_case(
-        "oor.ply", "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+        "oor.ply",
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
         "property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
-        "0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n", ["faces", "out of range"]),
+        "0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n",
+        ["faces", "out of range"],
+    ),
     "mesh_camera_only_glb": _mesh_case("camera.glb", CAMERA_ONLY_GLB, ["no geometry"]),
     "mesh_points_only_glb": case_points_only_glb,
     "mesh_unknown_ext": _mesh_case("mesh.xyz", "1 2 3\n", ["unsupported mesh format"]),
@@ -472,23 +504,44 @@ CASES = {
 
 # Variants of the cases above: run with ``-m stress`` to keep the default slice short.
 STRESS_CASES = {
-    "top_level_list", "frames_not_list", "matrix_ragged", "matrix_reflection", "not_a_png",
-    "truncated_png16", "data_is_file", "bad_aabb", "bad_near_far", "bad_focal", "config_not_json",
-    "config_missing", "flag_not_a_number", "unknown_flag", "rays_neg", "iters_neg",
-    "make_scene_val_views_neg", "mesh_face_out_of_range_ply", "mesh_points_only_glb",
-    "mesh_unknown_ext", "mesh_garbage_ply", "eval_run_only_garbage_checkpoint", "eval_run_missing",
-    "eval_run_not_a_run", "eval_mesh_incompatible_config", "eval_run_config_bad_json",
-    "eval_unknown_flag", "make_scene_out_is_file", "config_unknown_preset", "resume_incompatible",
+    "top_level_list",
+    "frames_not_list",
+    "matrix_ragged",
+    "matrix_reflection",
+    "not_a_png",
+    "truncated_png16",
+    "data_is_file",
+    "bad_aabb",
+    "bad_near_far",
+    "bad_focal",
+    "config_not_json",
+    "config_missing",
+    "flag_not_a_number",
+    "unknown_flag",
+    "rays_neg",
+    "iters_neg",
+    "make_scene_val_views_neg",
+    "mesh_face_out_of_range_ply",
+    "mesh_points_only_glb",
+    "mesh_unknown_ext",
+    "mesh_garbage_ply",
+    "eval_run_only_garbage_checkpoint",
+    "eval_run_missing",
+    "eval_run_not_a_run",
+    "eval_mesh_incompatible_config",
+    "eval_run_config_bad_json",
+    "eval_unknown_flag",
+    "make_scene_out_is_file",
+    "config_unknown_preset",
+    "resume_incompatible",
 }
 assert STRESS_CASES <= set(CASES)
 
 
-@pytest.mark.parametrize("name", [
-    pytest.param(n, marks=pytest.mark.stress) if n in STRESS_CASES else n for n in CASES
-])
-def test_bad_input_fails_cleanly(name, tiny_dataset, tiny_run, tmp_path):
-    copy_tree(tiny_dataset, tmp_path / "ds")
-    copy_tree(tiny_run, tmp_path / "src_run")
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.stress) if n in STRESS_CASES else n for n in CASES])
+def test_bad_input_fails_cleanly(name, cli_dataset, cli_run, tmp_path):
+    copy_tree(cli_dataset, tmp_path / "ds")
+    copy_tree(cli_run, tmp_path / "src_run")
     module, argv, needles = CASES[name](tmp_path)
     before = snapshot(tmp_path)
     proc = run_cli(module, *argv)
@@ -497,9 +550,9 @@ def test_bad_input_fails_cleanly(name, tiny_dataset, tiny_run, tmp_path):
     assert not changes, f"{module} {' '.join(map(str, argv))} changed files: {changes}"
 
 
-def test_debug_flag_shows_the_traceback(tiny_dataset, tmp_path):
+def test_debug_flag_shows_the_traceback(cli_dataset, tmp_path):
     """The counterpart of the contract: ``--debug`` is the only way to get a traceback."""
-    edit = copy_tree(tiny_dataset, tmp_path / "ds")
+    edit = copy_tree(cli_dataset, tmp_path / "ds")
     edit_json(edit / TRAIN_JSON, lambda m: m.pop("frames"))
     proc = run_cli("nerf", *_train(tmp_path), "--debug")
     assert proc.returncode == 2
@@ -522,17 +575,17 @@ def _expected(px: np.ndarray, mode: str, peak: float) -> np.ndarray:
     return f
 
 
-PNG_MODES = [(m, bits, flt) for m in ("L", "LA", "RGB", "RGBA") for bits in (8, 16)
-             for flt in ((0,), (0, 1, 2, 3, 4))]
+PNG_MODES = [(m, bits, flt) for m in ("L", "LA", "RGB", "RGBA") for bits in (8, 16) for flt in ((0,), (0, 1, 2, 3, 4))]
 
 
-@pytest.mark.parametrize("mode,bits,filters", PNG_MODES,
-                         ids=[f"{m}{b}-f{''.join(map(str, f))}" for m, b, f in PNG_MODES])
-def test_png_modes_are_converted(mode, bits, filters, tiny_dataset, tmp_path):
+@pytest.mark.parametrize(
+    "mode,bits,filters", PNG_MODES, ids=[f"{m}{b}-f{''.join(map(str, f))}" for m, b, f in PNG_MODES]
+)
+def test_png_modes_are_converted(mode, bits, filters, cli_dataset, tmp_path):
     """Grey is replicated to RGB, a missing alpha is 1, 16-bit is divided by 65535 (not 255)."""
     from datagen.dataset import load_dataset
 
-    ds = copy_tree(tiny_dataset, tmp_path / "ds")
+    ds = copy_tree(cli_dataset, tmp_path / "ds")
     rng = np.random.default_rng(bits * 10 + len(mode))
     peak = 65535 if bits == 16 else 255
     c = {"L": 0, "LA": 2, "RGB": 3, "RGBA": 4}[mode]
@@ -545,11 +598,11 @@ def test_png_modes_are_converted(mode, bits, filters, tiny_dataset, tmp_path):
     np.testing.assert_allclose(got, _expected(px, mode, peak), rtol=0, atol=1e-6)
 
 
-def test_png16_grey_dark_is_divided_by_65535(tiny_dataset, tmp_path):
+def test_png16_grey_dark_is_divided_by_65535(cli_dataset, tmp_path):
     """A 16-bit grey image whose values all happen to be <= 255 is still 16-bit."""
     from datagen.dataset import load_dataset
 
-    ds = copy_tree(tiny_dataset, tmp_path / "ds")
+    ds = copy_tree(cli_dataset, tmp_path / "ds")
     px = np.random.default_rng(3).integers(0, 256, (32, 32)).astype(np.uint16)
     write_png(ds / "train" / "r_000.png", px, "L")
     got = load_dataset(ds, splits=("train",), load_depth=False).splits["train"].images[0]
@@ -557,10 +610,10 @@ def test_png16_grey_dark_is_divided_by_65535(tiny_dataset, tmp_path):
 
 
 @pytest.mark.parametrize("with_trns", [False, True])
-def test_png_palette_is_converted(with_trns, tiny_dataset, tmp_path):
+def test_png_palette_is_converted(with_trns, cli_dataset, tmp_path):
     from datagen.dataset import load_dataset
 
-    ds = copy_tree(tiny_dataset, tmp_path / "ds")
+    ds = copy_tree(cli_dataset, tmp_path / "ds")
     rng = np.random.default_rng(7)
     pal = rng.integers(0, 256, (16, 3)).astype(np.uint8)
     trns = rng.integers(0, 256, 16).astype(np.uint8) if with_trns else None
@@ -583,8 +636,15 @@ def test_png16_interlaced_is_converted(tmp_path):
     h, w = 11, 13
     px = rng.integers(0, 65536, (h, w, 4)).astype(np.uint16)
     data = b""
-    for x0, y0, dx, dy in ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4),
-                           (1, 0, 2, 2), (0, 1, 1, 2)):
+    for x0, y0, dx, dy in (
+        (0, 0, 8, 8),
+        (4, 0, 8, 8),
+        (0, 4, 4, 8),
+        (2, 0, 4, 4),
+        (0, 2, 2, 4),
+        (1, 0, 2, 2),
+        (0, 1, 1, 2),
+    ):
         sub = px[y0::dy, x0::dx]
         if sub.size == 0:
             continue
@@ -594,8 +654,12 @@ def test_png16_interlaced_is_converted(tmp_path):
     def chunk(k, d):
         return struct.pack(">I", len(d)) + k + d + struct.pack(">I", zlib.crc32(k + d))
 
-    png = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 16, 6, 0, 0, 1))
-           + chunk(b"IDAT", zlib.compress(data)) + chunk(b"IEND", b""))
+    png = (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 16, 6, 0, 0, 1))
+        + chunk(b"IDAT", zlib.compress(data))
+        + chunk(b"IEND", b"")
+    )
     (tmp_path / "i.png").write_bytes(png)
     got = read_image(tmp_path / "i.png", "i.png")
     np.testing.assert_allclose(got, px / 65535.0, rtol=0, atol=1e-6)

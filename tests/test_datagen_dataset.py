@@ -39,9 +39,7 @@ def test_original_blender_folder(tmp_path):
                     "transform_matrix": _pose(i),
                 }
             )
-        (tmp_path / f"transforms_{split}.json").write_text(
-            json.dumps({"camera_angle_x": angle, "frames": frames})
-        )
+        (tmp_path / f"transforms_{split}.json").write_text(json.dumps({"camera_angle_x": angle, "frames": frames}))
     ds = load_dataset(tmp_path)
     assert ds.kind == "blender"
     tr = ds.splits["train"]
@@ -78,4 +76,5 @@ def test_instant_ngp_transforms_json(tmp_path):
     assert np.allclose(te.c2w, np.array([_pose(0), _pose(8)]), atol=1e-6)
     assert np.allclose(tr.fx, 7.5) and np.allclose(tr.fy, 7.0) and np.allclose(tr.cx, 4.2)
     assert np.all(tr.images[..., 3] == 1.0)  # RGB images get alpha 1
-    assert np.allclose(ds.aabb, [[-2] * 3, [2] * 3])
+    # instant-ngp: a cube of side aabb_scale in its unit cube, x_ngp = 0.33 x + 0.5
+    assert np.allclose(ds.aabb, [[-2 / 0.33] * 3, [2 / 0.33] * 3])

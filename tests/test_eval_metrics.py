@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from eval import metrics
+from nerfkit.image import PSNR_CAP_DB
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -36,7 +37,7 @@ def test_psnr_closed_form():
 
 def test_identical_images_give_cap():
     img = np.random.default_rng(0).random((10, 10, 3))
-    assert metrics.psnr(img, img) == metrics.PSNR_CAP_DB == 100.0
+    assert metrics.psnr(img, img) == PSNR_CAP_DB == 100.0
     assert math.isfinite(metrics.psnr(img, img))
     assert metrics.ssim(img, img) == pytest.approx(1.0)
 
@@ -76,7 +77,7 @@ def test_masked_psnr_only_counts_mask():
     mask = np.zeros((6, 6), bool)
     mask[:3] = True
     assert metrics.masked_psnr(pred, gt, mask) == pytest.approx(20.0)
-    assert metrics.masked_psnr(pred, gt, ~mask) == metrics.PSNR_CAP_DB
+    assert metrics.masked_psnr(pred, gt, ~mask) == PSNR_CAP_DB
     assert metrics.psnr(pred, gt) == pytest.approx(10 * math.log10(1 / 0.005))
     assert math.isnan(metrics.masked_psnr(pred, gt, np.zeros((6, 6), bool)))
     with pytest.raises(ValueError, match="mask shape"):
@@ -106,8 +107,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "eval", *args], cwd=REPO, capture_output=True,
-                          text=True, timeout=120)
+    return subprocess.run([sys.executable, "-m", "eval", *args], cwd=REPO, capture_output=True, text=True, timeout=120)
 
 
 def _write(path, a):
@@ -134,20 +134,28 @@ def folders(tmp_path):
 
 
 def test_psnr_cli_folders(folders):
-    p = _cli("psnr", "--pred", str(folders / "pred"), "--gt", str(folders / "gt"),
-             "--out", str(folders / "o"))
+    p = _cli("psnr", "--pred", str(folders / "pred"), "--gt", str(folders / "gt"), "--out", str(folders / "o"))
     assert p.returncode == 0, p.stderr
     res = json.loads((folders / "o" / "metrics.json").read_text())
     views = {v["name"]: v for v in res["views"]}
-    assert views["a.png"]["psnr"] == metrics.PSNR_CAP_DB
+    assert views["a.png"]["psnr"] == PSNR_CAP_DB
     expected = 20 * math.log10(255 / 25)
     assert views["b.png"]["psnr"] == pytest.approx(expected, abs=1e-6)
     assert views["b.png"]["psnr_masked"] == pytest.approx(expected, abs=1e-6)
     assert res["mean"]["psnr"] == pytest.approx((100 + expected) / 2, abs=1e-6)
     assert "a.png" in p.stdout and "mean" in p.stdout
     # on black, the transparent GT pixels become 0 while pred has 255 (or 230): PSNR drops
-    q = _cli("psnr", "--pred", str(folders / "pred"), "--gt", str(folders / "gt"),
-             "--background", "black", "--out", str(folders / "k"))
+    q = _cli(
+        "psnr",
+        "--pred",
+        str(folders / "pred"),
+        "--gt",
+        str(folders / "gt"),
+        "--background",
+        "black",
+        "--out",
+        str(folders / "k"),
+    )
     assert q.returncode == 0, q.stderr
     blk = json.loads((folders / "k" / "metrics.json").read_text())
     assert blk["mean"]["psnr"] < 10
@@ -191,6 +199,4 @@ def test_psnr_cli_bad_inputs(args, needle):
 
 def test_psnr_cli_unreadable_image(folders):
     (folders / "pred" / "b.png").write_bytes(b"not a png")
-    assert "b.png" in _one_error_line(
-        _cli("psnr", "--pred", str(folders / "pred"), "--gt", str(folders / "gt"))
-    )
+    assert "b.png" in _one_error_line(_cli("psnr", "--pred", str(folders / "pred"), "--gt", str(folders / "gt")))

@@ -1,9 +1,9 @@
-"""Config dataclasses to argparse, config files, and the one-line error wrapper shared by the CLIs.
+"""Config dataclasses: their fields, their ``--flags``, and JSON config files.
 
-Every command has one dataclass config. Each field has a default and a docstring-like ``help``
-in its metadata; :func:`add_config_args` turns the fields into ``--flags`` (``--rays``,
-``--lr-decay``) whose help shows the default, and :func:`config_from_args` builds the config from
-defaults, then an optional JSON config file (``--config FILE``), then the flags given.
+Every command has one dataclass config. Each field is made with :func:`config_field`: a default
+and a one-line ``help`` in its metadata; :func:`add_config_args` turns the fields into ``--flags``
+(``--rays``, ``--lr-decay``) whose help shows the default, and :func:`config_from_args` builds the
+config from defaults, then an optional JSON config file (``--config FILE``), then the flags given.
 """
 
 from __future__ import annotations
@@ -11,13 +11,16 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import sys
-import traceback
 import typing
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
-from datagen.errors import UserError
+from nerfkit.errors import UserError
+
+
+def config_field(default: Any, help: str, **metadata: Any) -> Any:
+    """A config field with a default and its one-line ``--help`` text (and e.g. ``choices``)."""
+    return dataclasses.field(default=default, metadata={"help": help, **metadata})
 
 
 def _flag(name: str) -> str:
@@ -49,7 +52,7 @@ def _parse_tuple_of(elem):
         try:
             return tuple(elem(p) for p in parts)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {s!r}")
+            raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {s!r}") from None
 
     return parse
 
@@ -60,8 +63,10 @@ def add_config_args(parser: argparse.ArgumentParser, cls, skip: tuple[str, ...] 
         if f.name in skip or f.metadata.get("cli") is False:
             continue
         t = _field_type(cls, f)
-        default = f.default if f.default is not dataclasses.MISSING else (
-            f.default_factory() if f.default_factory is not dataclasses.MISSING else None
+        default = (
+            f.default
+            if f.default is not dataclasses.MISSING
+            else (f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
         )
         help_text = f.metadata.get("help", "")
         shown = ",".join(map(str, default)) if isinstance(default, tuple) else default
@@ -114,7 +119,7 @@ def config_from_dict(cls, values: dict, source: str, base=None):
         except (TypeError, argparse.ArgumentTypeError):
             if typing.get_origin(t) is tuple:
                 name = f"a list of {typing.get_args(t)[0].__name__}"
-            raise UserError(f"{source}: {key}: expected {name}, got {val!r}")
+            raise UserError(f"{source}: {key}: expected {name}, got {val!r}") from None
         choices = names[k].metadata.get("choices")
         if choices is not None and val not in choices:
             raise UserError(f"{source}: {key}: {val!r} is not one of {', '.join(map(str, choices))}")
@@ -126,9 +131,9 @@ def load_config_file(path: Path) -> dict:
     try:
         data = json.loads(Path(path).read_text())
     except FileNotFoundError:
-        raise UserError(f"{path}: config file not found")
+        raise UserError(f"{path}: config file not found") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise UserError(f"{path}: not valid JSON ({e})")
+        raise UserError(f"{path}: not valid JSON ({e})") from None
     if not isinstance(data, dict):
         raise UserError(f"{path}: expected a JSON object of config fields")
     return data
@@ -139,29 +144,5 @@ def config_from_args(cls, args: argparse.Namespace, base=None, config_file: Path
     cfg = base if base is not None else cls()
     if config_file is not None:
         cfg = config_from_dict(cls, load_config_file(config_file), str(config_file), base=cfg)
-    given = {
-        f.name: getattr(args, f.name)
-        for f in dataclasses.fields(cls)
-        if getattr(args, f.name, None) is not None
-    }
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if getattr(args, f.name, None) is not None}
     return config_from_dict(cls, given, "command line", base=cfg)
-
-
-def run_main(fn: Callable[[list[str] | None], int | None], argv: list[str] | None = None) -> int:
-    """Run a CLI entry point: a :class:`UserError` becomes one line on stderr and exit status 2."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    debug = "--debug" in argv
-    if debug:
-        argv.remove("--debug")
-    try:
-        rc = fn(argv)
-        return int(rc or 0)
-    except UserError as e:
-        if debug:
-            traceback.print_exc()
-        msg = " ".join(str(e).split("\n"))
-        print(f"error: {msg}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("error: interrupted", file=sys.stderr)
-        return 130
