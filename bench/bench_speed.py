@@ -90,7 +90,7 @@ class _Evaluator:
     def __init__(self, frames, views, background):
         import torch
 
-        from nerf.train import composite_on
+        from nerfkit.image import composite as composite_on
 
         self.frames, self.views = frames, list(views)
         self.gt = [composite_on(torch.from_numpy(frames.images[i]), background) for i in self.views]

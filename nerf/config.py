@@ -7,11 +7,9 @@ defaults <- ``--preset`` <- ``--config FILE`` (JSON) <- command-line flags.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
-
-def _f(default, help: str, **kw):
-    return field(default=default, metadata={"help": help, **kw})
+from nerfkit.config import config_field as _f
 
 
 @dataclass
@@ -99,7 +97,7 @@ PRESETS: dict[str, dict] = {
 
 
 def preset_config(name: str) -> TrainConfig:
-    from datagen.errors import UserError
+    from nerfkit.errors import UserError
 
     if name not in PRESETS:
         raise UserError(f"--preset: unknown preset {name!r}; choose one of {', '.join(PRESETS)}")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 import os
 import sys
 import time
@@ -14,7 +13,8 @@ import numpy as np
 import torch
 
 from datagen.dataset import Frames, load_dataset
-from datagen.errors import UserError
+from nerfkit.errors import UserError
+from nerfkit.image import composite, psnr_from_mse
 from nerf import distributed
 from nerf.checkpoint import (
     background_color,
@@ -51,14 +51,6 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def psnr_from_mse(mse: float) -> float:
-    return float(10.0 * math.log10(1.0 / max(mse, 1e-10)))
-
-
-def composite_on(images: torch.Tensor, bg: torch.Tensor) -> torch.Tensor:
-    """RGBA (..., 4) straight alpha over a background (3,) or (..., 3) -> RGB (..., 3)."""
-    a = images[..., 3:4]
-    return images[..., :3] * a + bg * (1.0 - a)
 
 
 class _RaySource:
@@ -130,7 +122,7 @@ def validate(model, frames: Frames, cfg: TrainConfig, device, out_dir: Path | No
     psnrs = []
     model.eval()
     for i in range(min(cfg.val_views, frames.n)):
-        gt = composite_on(torch.from_numpy(frames.images[i]).to(device), bg)
+        gt = composite(torch.from_numpy(frames.images[i]).to(device), bg)
         out = render_image(model, torch.from_numpy(frames.c2w[i]).to(device), frames.intrinsics(i),
                            frames.width, frames.height, cfg, bg)
         mse = float(((out["rgb"] - gt) ** 2).mean())
@@ -258,7 +250,7 @@ def _prepare(cfg: TrainConfig, resume: bool, overwrite: bool, progress: bool) ->
     device = distributed.setup(resolve_device(cfg.device))  # torchrun: join the group (else no-op)
     n_ranks, my_rank = distributed.world_size(), distributed.rank()
     torch.set_num_threads(cfg.threads or distributed.default_threads())
-    ds = load_dataset(cfg.data, splits=("train", "val"), load_depth=False)
+    ds = load_dataset(cfg.data, splits=("train", "val"), load_depth=False, downscale=cfg.downscale)
     frames = ds.splits["train"]
     run = Path(cfg.out)
     _check_run_dir(run, resume, overwrite)
@@ -356,7 +348,7 @@ def train_step(loop: _Loop, step: int) -> tuple[dict, torch.Tensor, torch.Tensor
     except FloatingPointError as e:
         err = e
     _diverged(loop, step, err is None, lambda: str(err or "the field returned NaN or Inf on another rank"))
-    mse, loss = training_loss(out, composite_on(rgba, bg), rgba[:, 3], loop)
+    mse, loss = training_loss(out, composite(rgba, bg), rgba[:, 3], loop)
     _diverged(loop, step, bool(torch.isfinite(loss.detach())), lambda: f"loss is {float(loss.detach())}")
     loop.opt.zero_grad(set_to_none=True)
     loss.backward()

@@ -3,7 +3,7 @@
 - ``cli_dataset``: the 32 px sphere of ``_badinput_util.TINY_SCENE``, made by the datagen CLI
   in a subprocess (the bad-input and crash-safety tests).
 - ``cli_run``: 5 steps of ``nerf train`` on it, in a subprocess (``TINY_TRAIN``).
-- ``sphere_dataset`` / ``sphere_run``: the 32x32 sphere of ``test_nerf_train.py`` and its
+- ``sphere_dataset`` / ``sphere_run``: the 32x32 sphere of ``_tiny_run.py`` and its
   200-step default-field run (the renderer, ``nerf render`` and report tests).
 - ``report_run``: 20 steps on that sphere, then ``eval psnr``, ``eval mesh``, ``eval geometry``
   and a 4-frame spiral, all in-process (the report and viewer tests).
@@ -16,9 +16,7 @@ from pathlib import Path
 import pytest
 from _badinput_util import make_dataset, train_run
 
-# merge: tiny_dataset, tiny_config and trained_run live in test_nerf_train.py, which is being
-# rewritten on main; move them into this file (or a helper module) and drop this import.
-from test_nerf_train import tiny_config, tiny_dataset, trained_run
+from _tiny_run import tiny_config, tiny_dataset, trained_run
 
 
 @pytest.fixture(scope="session")

@@ -15,7 +15,7 @@ import math
 import pytest
 import torch
 
-from datagen.errors import UserError
+from nerfkit.errors import UserError
 from nerf.checkpoint import config_from_dict, config_to_dict
 from nerf.config import PRESETS, TrainConfig, lr_at, preset_config
 from nerf.encoding import harmonic_dim

@@ -22,7 +22,7 @@ from contextlib import contextmanager
 import numpy as np
 import pytest
 import torch
-from test_nerf_train import MLP_SMALL, tiny_dataset, trained_run
+from _tiny_run import MLP_SMALL, tiny_dataset, trained_run
 
 from datagen.dataset import load_dataset
 from nerf.checkpoint import load_run

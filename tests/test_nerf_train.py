@@ -1,8 +1,8 @@
 """``nerf.train``: a tiny end-to-end run, the run directory's files, other fields and backgrounds,
 the wall-clock budget, and the ``nerf train`` command line (help text, config precedence).
 
-The trained run of :func:`trained_run` is shared (built once per session) with
-``test_nerf_renderer.py`` and ``test_nerf_render_cli.py``, which import it from here.
+The trained run of ``_tiny_run.trained_run`` is shared (built once per session) with the other
+test files through ``tests/conftest.py``.
 """
 
 from __future__ import annotations
@@ -17,57 +17,15 @@ import numpy as np
 import pytest
 import torch
 from _badinput_util import run_cli
+from _tiny_run import LOG_EVERY, MLP_SMALL, TINY, TRAIN_STEPS, tiny_config, tiny_dataset, trained_run
 
 from datagen.dataset import load_dataset
 from nerf.checkpoint import config_from_dict, list_checkpoints, load_run, read_checkpoint
 from nerf.config import PRESETS, TrainConfig
 from nerf.renderer import render_image
-from nerf.train import composite_on, psnr_from_mse, train
-
-# 32x32 sphere of world radius 1 at the origin; supersampled so that the silhouette is smooth
-SCENE_ARGS = [
-    "--preset", "sphere", "--size", "32", "--views", "24", "--val-views", "2", "--test-views", "2",
-    "--supersample", "2", "--quiet",
-]
-# grids and samples small enough for 2 shared CPU cores
-TINY = dict(
-    rays=512, n_coarse=24, n_fine=24, res_density=32, res_color=16, coarse_res_density=16,
-    coarse_res_color=8, val_every=0, ckpt_every=10**6, occ_warmup=16, occ_every=8, occ_res=32, grow_steps=(50, 120),
-    threads=1, device="cpu",
-)
-TRAIN_STEPS = 200
-LOG_EVERY = 10
-MLP_SMALL = dict(field="mlp", n_layers=2, hidden=32, hidden_dir=16, skips=(), n_harmonic_xyz=4, n_harmonic_dir=2)
-
-_CACHE: dict[tuple[str, str], Path] = {}
-
-
-def tiny_dataset(root: Path) -> Path:
-    """The 32x32 sphere dataset under ``root`` (made once per session)."""
-    key = (str(root), "data")
-    if key not in _CACHE:
-        out = Path(root) / "nerf_sphere_ds"
-        p = run_cli("datagen", "make-scene", *SCENE_ARGS, "--out", out)
-        assert p.returncode == 0, p.stderr
-        _CACHE[key] = out
-    return _CACHE[key]
-
-
-def tiny_config(data: Path, out: Path, **kw) -> TrainConfig:
-    return TrainConfig(data=str(data), out=str(out), **{**TINY, **kw})
-
-
-def trained_run(root: Path) -> Path:
-    """A run of TRAIN_STEPS steps of the default (grid) field on the sphere (made once per session)."""
-    key = (str(root), "run")
-    if key not in _CACHE:
-        data = tiny_dataset(root)
-        out = Path(root) / "nerf_sphere_run"
-        res = train(tiny_config(data, out, iters=TRAIN_STEPS, log_every=LOG_EVERY), overwrite=True, progress=False)
-        assert res.step == TRAIN_STEPS
-        _CACHE[key] = out
-    return _CACHE[key]
-
+from nerf.train import train
+from nerfkit.image import composite as composite_on
+from nerfkit.image import psnr_from_mse
 
 @pytest.fixture(scope="session")
 def data_dir(tmp_path_factory) -> Path:

@@ -24,7 +24,8 @@ import trimesh
 from datagen.dataset import load_dataset
 from nerf.config import TrainConfig
 from nerf.renderer import render_image
-from nerf.train import composite_on, train
+from nerf.train import train
+from nerfkit.image import composite as composite_on
 
 ROOT = Path(__file__).resolve().parents[1]
 MESH = ROOT / "tests" / "data" / "meshes" / "teapot.stl"
