@@ -52,8 +52,18 @@ SCENES = {
     "spot": ["--mesh", str(MESHES / "spot" / "spot.obj"), "--up", "y"],
     "fuze": ["--mesh", str(MESHES / "fuze.ply"), "--up", "z"],
     "teapot-64": ["--mesh", str(MESHES / "teapot.stl"), "--up", "z", "--size", "64"],
-    "bob-200-sphere": ["--mesh", str(MESHES / "bob" / "bob_tri.obj"), "--up", "y", "--size", "200",
-                       "--views", "80", "--hemisphere", "false"],
+    "bob-200-sphere": [
+        "--mesh",
+        str(MESHES / "bob" / "bob_tri.obj"),
+        "--up",
+        "y",
+        "--size",
+        "200",
+        "--views",
+        "80",
+        "--hemisphere",
+        "false",
+    ],
 }
 #: configuration -> TrainConfig overrides of the default ("dense": the previous release's sampling)
 CONFIGS = {
@@ -70,9 +80,30 @@ def make_scene(name: str, args) -> Path:
     out = CACHE / "data" / f"{name}-v{args.views}-t{args.test_views}-s{args.seed}"
     if not (out / "scene.json").is_file():
         out.parent.mkdir(parents=True, exist_ok=True)
-        subprocess.run([sys.executable, "-m", "datagen", "make-scene", *extra, *size, *views, "--out", str(out),
-                        "--test-views", str(args.test_views), "--val-views", "1", "--seed", str(args.seed),
-                        "--quiet", "--overwrite", "true"], cwd=ROOT, check=True)
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "datagen",
+                "make-scene",
+                *extra,
+                *size,
+                *views,
+                "--out",
+                str(out),
+                "--test-views",
+                str(args.test_views),
+                "--val-views",
+                "1",
+                "--seed",
+                str(args.seed),
+                "--quiet",
+                "--overwrite",
+                "true",
+            ],
+            cwd=ROOT,
+            check=True,
+        )
     return out
 
 
@@ -98,8 +129,6 @@ class _Evaluator:
     def psnr(self, render) -> float:
         import math
 
-        import torch
-
         se, n = 0.0, 0
         for i, gt in zip(self.views, self.gt):
             rgb = render(i)
@@ -121,9 +150,17 @@ def job_nerf(job: dict) -> dict:
 
     torch.set_num_threads(job["threads"])
     out = CACHE / "runs" / f"{job['scene']}-{job['config']}"
-    cfg = dataclasses.replace(TrainConfig(), data=job["data"], out=str(out), iters=10**7, val_every=0,
-                              seed=job["seed"], threads=job["threads"], minutes=job["budget"] / 60.0,
-                              **job["overrides"])
+    cfg = dataclasses.replace(
+        TrainConfig(),
+        data=job["data"],
+        out=str(out),
+        iters=10**7,
+        val_every=0,
+        seed=job["seed"],
+        threads=job["threads"],
+        minutes=job["budget"] / 60.0,
+        **job["overrides"],
+    )
     ds = load_dataset(job["data"], splits=("test",), load_depth=False)
     test = ds.splits["test"]
     bg = background_color(cfg.background, torch.device("cpu"))
@@ -132,8 +169,9 @@ def job_nerf(job: dict) -> dict:
     series, state = [], {"i": 0, "cpu": 0.0, "mark": None}
 
     def render(model, i):
-        return render_image(model, torch.from_numpy(test.c2w[i]), test.intrinsics(i), test.width, test.height,
-                            cfg, bg)["rgb"]
+        return render_image(model, torch.from_numpy(test.c2w[i]), test.intrinsics(i), test.width, test.height, cfg, bg)[
+            "rgb"
+        ]
 
     def callback(step, wall, model):
         now = _cpu_seconds()
@@ -143,34 +181,47 @@ def job_nerf(job: dict) -> dict:
             p = ev.psnr(lambda i: render(model, i))
             model.train()
             series.append({"t": times[state["i"]], "wall": wall, "step": step, "psnr": p})
-            print(f"[{job['scene']}/{job['config']}] t={times[state['i']]}s step={step} psnr={p:.2f}",
-                  file=sys.stderr, flush=True)
+            print(
+                f"[{job['scene']}/{job['config']}] t={times[state['i']]}s step={step} psnr={p:.2f}",
+                file=sys.stderr,
+                flush=True,
+            )
             state["i"] += 1
         state["mark"] = _cpu_seconds()
 
     state["mark"] = _cpu_seconds()
     res = train(cfg, progress=False, overwrite=True, callback=callback)
-    metrics = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines() if x.strip()]
-    spr = [m for m in metrics if "samples_per_ray" in m]
-    tail = spr[len(spr) // 2 :] or spr  # the second half of the run
     from nerf.checkpoint import load_run
 
     model = load_run(out).model
     final = _Evaluator(test, range(test.n), bg).psnr(lambda i: render(model, i))
+    return _summary(job, res, cfg.rays, out, state["cpu"], series, final)
+
+
+def _summary(job: dict, res, rays: int, run: Path, cpu: float, series: list, final: float) -> dict:
+    """One table row: rates, evaluations per ray over the second half of the run, CPU use."""
+    metrics = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    spr = [m for m in metrics if "samples_per_ray" in m]
+    tail = spr[len(spr) // 2 :] or spr
     return {
-        "job": job, "steps": res.step, "wall": res.wall_time, "steps_per_s": res.step / res.wall_time,
-        "rays_per_s": res.step * cfg.rays / res.wall_time,
+        "job": job,
+        "steps": res.step,
+        "wall": res.wall_time,
+        "steps_per_s": res.step / res.wall_time,
+        "rays_per_s": res.step * rays / res.wall_time,
         "samples_per_ray": sum(m["samples_per_ray"] for m in tail) / max(1, len(tail)),
         "color_per_ray": sum(m.get("color_per_ray", 0.0) for m in tail) / max(1, len(tail)),
-        "cpu_util": state["cpu"] / res.wall_time, "series": series, "final_psnr": final,
+        "cpu_util": cpu / res.wall_time,
+        "series": series,
+        "final_psnr": final,
     }
 
 
 def job_kornia(job: dict) -> dict:
+    import kornia_baseline as kb
     import numpy as np
     import torch
 
-    import kornia_baseline as kb
     from datagen.dataset import load_dataset
 
     torch.set_num_threads(job["threads"])
@@ -182,7 +233,9 @@ def job_kornia(job: dict) -> dict:
     v, u = np.meshgrid(np.arange(test.height), np.arange(test.width), indexing="ij")
 
     def render(i):
-        return kr.render(cams, [i], u.reshape(1, -1), v.reshape(1, -1), seed=job["seed"]).view(test.height, test.width, 3)
+        return kr.render(cams, [i], u.reshape(1, -1), v.reshape(1, -1), seed=job["seed"]).view(
+            test.height, test.width, 3
+        )
 
     ev = _Evaluator(test, range(min(job["eval_views"], test.n)), bg)
     times = [t for t in EVAL_TIMES if t <= job["budget"]]
@@ -193,16 +246,26 @@ def job_kornia(job: dict) -> dict:
         while state["i"] < len(times) and wall >= times[state["i"]]:
             p = ev.psnr(render)
             series.append({"t": times[state["i"]], "wall": wall, "step": step, "psnr": p})
-            print(f"[{job['scene']}/kornia] t={times[state['i']]}s step={step} psnr={p:.2f}", file=sys.stderr, flush=True)
+            print(
+                f"[{job['scene']}/kornia] t={times[state['i']]}s step={step} psnr={p:.2f}", file=sys.stderr, flush=True
+            )
             state["i"] += 1
         state["mark"] = _cpu_seconds()
 
     steps, wall = kr.train(job["budget"], callback)
     final = _Evaluator(test, range(test.n), bg).psnr(render)
-    return {"job": job, "steps": steps, "wall": wall, "steps_per_s": steps / wall,
-            "rays_per_s": steps * kr.batch_size / wall, "samples_per_ray": float(kr.num_ray_points),
-            "color_per_ray": float(kr.num_ray_points), "cpu_util": state["cpu"] / wall, "series": series,
-            "final_psnr": final}
+    return {
+        "job": job,
+        "steps": steps,
+        "wall": wall,
+        "steps_per_s": steps / wall,
+        "rays_per_s": steps * kr.batch_size / wall,
+        "samples_per_ray": float(kr.num_ray_points),
+        "color_per_ray": float(kr.num_ray_points),
+        "cpu_util": state["cpu"] / wall,
+        "series": series,
+        "final_psnr": final,
+    }
 
 
 def run_job(job: dict) -> dict:
@@ -243,42 +306,54 @@ def markdown(results: list[dict], cmd: str, elapsed: float) -> str:
     fmt = lambda x, f="{:.2f}": "-" if x is None else f.format(x)  # noqa: E731
     cols = (15, 30, 60, 120)
     lines = [
-        "# Speed: sparse sampler vs dense marching", "",
+        "# Speed: sparse sampler vs dense marching",
+        "",
         f"`{cmd}` on {platform.node()} ({os.cpu_count()} CPUs), {elapsed / 60:.1f} min, "
         f"{time.strftime('%Y-%m-%d %H:%M')}. PSNR on the first test views at each training time (clock "
         "stopped), final PSNR on every test view; samples/ray = field evaluations per training ray, "
         "every pass counted (second half of the run); CPU = user+sys seconds of the training loop "
-        "per wall second (2 = both cores).", "",
+        "per wall second (2 = both cores).",
+        "",
         "| scene | config | steps/s | rays/s | samples/ray | colour/ray | CPU | "
-        + " | ".join(f"PSNR@{c}s" for c in cols) + " | final PSNR | time to 30 dB |",
+        + " | ".join(f"PSNR@{c}s" for c in cols)
+        + " | final PSNR | time to 30 dB |",
         "|" + "---|" * (9 + len(cols)),
     ]
     for r in results:
         j = r["job"]
         if j["scene"].startswith("bob-200"):
             continue
-        lines.append(f"| {j['scene']} | {j['config']} | {r['steps_per_s']:.2f} | {r['rays_per_s']:.0f} | "
-                     f"{r['samples_per_ray']:.1f} | {r['color_per_ray']:.1f} | {r['cpu_util']:.2f} | "
-                     + " | ".join(fmt(psnr_at(r["series"], c)) for c in cols)
-                     + f" | {r['final_psnr']:.2f} | {fmt(time_to(r['series'], 30.0), '{:.0f} s')} |")
+        lines.append(
+            f"| {j['scene']} | {j['config']} | {r['steps_per_s']:.2f} | {r['rays_per_s']:.0f} | "
+            f"{r['samples_per_ray']:.1f} | {r['color_per_ray']:.1f} | {r['cpu_util']:.2f} | "
+            + " | ".join(fmt(psnr_at(r["series"], c)) for c in cols)
+            + f" | {r['final_psnr']:.2f} | {fmt(time_to(r['series'], 30.0), '{:.0f} s')} |"
+        )
     by = {(r["job"]["scene"], r["job"]["config"]): r for r in results}
     lines += ["", "Ratios, same scene, same run (sparse / dense):", ""]
     for s in ("primitives", "spot", "fuze"):
         a, b = by.get((s, "sparse")), by.get((s, "dense"))
         if a and b:
-            lines.append(f"- {s}: rays/s x{a['rays_per_s'] / b['rays_per_s']:.2f}, samples/ray "
-                         f"{a['samples_per_ray']:.1f} vs {b['samples_per_ray']:.1f}, PSNR@120s "
-                         f"{fmt(psnr_at(a['series'], 120))} vs {fmt(psnr_at(b['series'], 120))}")
+            lines.append(
+                f"- {s}: rays/s x{a['rays_per_s'] / b['rays_per_s']:.2f}, samples/ray "
+                f"{a['samples_per_ray']:.1f} vs {b['samples_per_ray']:.1f}, PSNR@120s "
+                f"{fmt(psnr_at(a['series'], 120))} vs {fmt(psnr_at(b['series'], 120))}"
+            )
     a, k = by.get(("teapot-64", "sparse")), by.get(("teapot-64", "kornia"))
     if a and k:
-        lines.append(f"- teapot 64x64 (black background): sparse {fmt(psnr_at(a['series'], 120))} dB vs "
-                     f"kornia.nerf {fmt(psnr_at(k['series'], 120))} dB at 120 s")
+        lines.append(
+            f"- teapot 64x64 (black background): sparse {fmt(psnr_at(a['series'], 120))} dB vs "
+            f"kornia.nerf {fmt(psnr_at(k['series'], 120))} dB at 120 s"
+        )
     hard = [r for r in results if r["job"]["scene"].startswith("bob-200")]
     for r in hard:
-        lines += ["", f"Harder scene: bob, 200x200, 80 views over the whole sphere, `{r['job']['config']}`: "
-                  + ", ".join(f"PSNR@{t // 60} min {fmt(psnr_at(r['series'], t))}" for t in (60, 180, 600))
-                  + f"; final {r['final_psnr']:.2f} dB; {r['steps_per_s']:.2f} steps/s, "
-                  f"{r['samples_per_ray']:.1f} samples/ray, CPU {r['cpu_util']:.2f}."]
+        lines += [
+            "",
+            f"Harder scene: bob, 200x200, 80 views over the whole sphere, `{r['job']['config']}`: "
+            + ", ".join(f"PSNR@{t // 60} min {fmt(psnr_at(r['series'], t))}" for t in (60, 180, 600))
+            + f"; final {r['final_psnr']:.2f} dB; {r['steps_per_s']:.2f} steps/s, "
+            f"{r['samples_per_ray']:.1f} samples/ray, CPU {r['cpu_util']:.2f}.",
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -293,8 +368,13 @@ def plot(results: list[dict], path: Path) -> None:
     for ax, s in zip(axes[0], scenes):
         for r in (r for r in results if r["job"]["scene"] == s):
             ser = r["series"]
-            ax.plot([p["wall"] for p in ser], [p["psnr"] for p in ser], marker="o", ms=3,
-                    label=f"{r['job']['config']} ({r['samples_per_ray']:.0f} evals/ray)")
+            ax.plot(
+                [p["wall"] for p in ser],
+                [p["psnr"] for p in ser],
+                marker="o",
+                ms=3,
+                label=f"{r['job']['config']} ({r['samples_per_ray']:.0f} evals/ray)",
+            )
         ax.axhline(30, color="grey", lw=0.5, ls="--")
         ax.set_title(s)
         ax.set_xlabel("training time (s)")
@@ -302,6 +382,52 @@ def plot(results: list[dict], path: Path) -> None:
         ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+
+
+def plan_jobs(args) -> list[dict]:
+    """The jobs of the three parts, one after the other (scenes made once, cached)."""
+    common = dict(seed=args.seed, threads=args.threads, eval_views=args.eval_views)
+    jobs = []
+    for s in [x for x in args.scenes.split(",") if x]:
+        data = str(make_scene(s, args))
+        for c, over in CONFIGS.items():
+            jobs.append(dict(scene=s, config=c, data=data, overrides=over, budget=args.budget, **common))
+    if not args.quick:
+        data = str(make_scene("teapot-64", args))
+        jobs.append(
+            dict(
+                scene="teapot-64",
+                config="sparse",
+                data=data,
+                overrides={"background": "black"},
+                budget=args.budget,
+                **common,
+            )
+        )
+        jobs.append(
+            dict(
+                scene="teapot-64",
+                config="kornia",
+                data=data,
+                overrides={},
+                background="black",
+                budget=args.budget,
+                **common,
+            )
+        )
+    if args.hard_minutes > 0:
+        data = str(make_scene("bob-200-sphere", args))
+        jobs.append(
+            dict(
+                scene="bob-200-sphere",
+                config="sparse",
+                data=data,
+                overrides={},
+                budget=args.hard_minutes * 60.0,
+                **common,
+            )
+        )
+    return jobs
 
 
 def main(argv=None) -> None:
@@ -324,22 +450,7 @@ def main(argv=None) -> None:
     if args.quick:
         args.budget, args.hard_minutes, args.scenes, args.views, args.test_views = 20.0, 0.0, "primitives", 30, 4
     t0 = time.perf_counter()
-    common = dict(seed=args.seed, threads=args.threads, eval_views=args.eval_views)
-    jobs = []
-    for s in [x for x in args.scenes.split(",") if x]:
-        data = str(make_scene(s, args))
-        for c, over in CONFIGS.items():
-            jobs.append(dict(scene=s, config=c, data=data, overrides=over, budget=args.budget, **common))
-    if not args.quick:
-        data = str(make_scene("teapot-64", args))
-        jobs.append(dict(scene="teapot-64", config="sparse", data=data, overrides={"background": "black"},
-                         budget=args.budget, **common))
-        jobs.append(dict(scene="teapot-64", config="kornia", data=data, overrides={}, background="black",
-                         budget=args.budget, **common))
-    if args.hard_minutes > 0:
-        data = str(make_scene("bob-200-sphere", args))
-        jobs.append(dict(scene="bob-200-sphere", config="sparse", data=data, overrides={},
-                         budget=args.hard_minutes * 60.0, **common))
+    jobs = plan_jobs(args)
     results = []
     for i, job in enumerate(jobs):
         print(f"[bench] job {i + 1}/{len(jobs)}: {job['scene']} {job['config']}", file=sys.stderr, flush=True)

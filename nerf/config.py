@@ -16,7 +16,11 @@ from nerfkit.config import config_field as _f
 class TrainConfig:
     data: str = _f("", "dataset directory (ours, original NeRF-synthetic, or instant-ngp transforms.json)")
     out: str = _f("", "run directory: config.json, metrics.jsonl, checkpoints/, val/")
-    preset: str = _f("default", "base configuration: default (grid field, CPU-sized), vanilla (PyTorch3D lego MLP), mlp-small", choices=("default", "vanilla", "mlp-small"))
+    preset: str = _f(
+        "default",
+        "base configuration: default (grid field, CPU-sized), vanilla (PyTorch3D lego MLP), mlp-small",
+        choices=("default", "vanilla", "mlp-small"),
+    )
     iters: int = _f(3000, "number of training steps (stops at iters or minutes, whichever first)")
     minutes: float = _f(0.0, "wall-clock budget in minutes (0 = no limit)")
     seed: int = _f(0, "seed of every random stream (rays, samples, backgrounds, init)")
@@ -24,12 +28,29 @@ class TrainConfig:
     threads: int = _f(0, "torch CPU threads (0 = number of cores)")
     rays: int = _f(4096, "rays per training step, drawn at random across all training images")
     lr: float = _f(1e-3, "initial learning rate of the MLP parameters (the grids: lr * grid_lr_scale)")
-    lr_final: float = _f(1e-4, "learning rate reached at step lr_decay_steps (exponential decay, pure function of the step)")
-    lr_decay_steps: int = _f(3000, "steps (or epochs, see lr_decay_unit) over which lr decays to lr_final (continues decaying after)")
-    lr_decay_unit: str = _f("step", "unit of lr_decay_steps: step, or epoch (one step per training image: PyTorch3D's NeRF steps its scheduler once per epoch of its one-image batches)", choices=("step", "epoch"))
-    grow_steps: tuple[int, ...] = _f((100, 250), "grid: steps at which every grid doubles its resolution, from the configured ones halved once per step listed (DVGO's progressive scaling: cheap early steps, sharp late ones; empty = full resolution from the start)")
+    lr_final: float = _f(
+        1e-4, "learning rate reached at step lr_decay_steps (exponential decay, pure function of the step)"
+    )
+    lr_decay_steps: int = _f(
+        3000, "steps (or epochs, see lr_decay_unit) over which lr decays to lr_final (continues decaying after)"
+    )
+    lr_decay_unit: str = _f(
+        "step",
+        "unit of lr_decay_steps: step, or epoch (one step per training image: PyTorch3D's NeRF steps its scheduler "
+        "once per epoch of its one-image batches)",
+        choices=("step", "epoch"),
+    )
+    grow_steps: tuple[int, ...] = _f(
+        (100, 250),
+        "grid: steps at which every grid doubles its resolution, from the configured ones halved once per step listed"
+        " (DVGO's progressive scaling: cheap early steps, sharp late ones; empty = full resolution from the start)",
+    )
     grid_lr_scale: float = _f(100.0, "grid parameters' learning rate = lr * grid_lr_scale")
-    field: str = _f("grid", "field type: grid (dense voxel grids + small MLP) or mlp (harmonic embedding MLP)", choices=("grid", "mlp"))
+    field: str = _f(
+        "grid",
+        "field type: grid (dense voxel grids + small MLP) or mlp (harmonic embedding MLP)",
+        choices=("grid", "mlp"),
+    )
     n_layers: int = _f(8, "mlp: layers of the trunk")
     hidden: int = _f(256, "mlp: width of the trunk")
     hidden_dir: int = _f(128, "mlp: width of the colour head")
@@ -43,26 +64,68 @@ class TrainConfig:
     color_channels: int = _f(12, "grid: feature channels of the colour grid")
     grid_hidden: int = _f(64, "grid: width of the colour MLP")
     tv_weight: float = _f(1e-5, "grid: weight of the density grid's total-variation loss (0 = off)")
-    density_act: str = _f("softplus", "density activation: relu, softplus or trunc_exp (exp clamped at e^15)", choices=("relu", "softplus", "trunc_exp"))
+    density_act: str = _f(
+        "softplus",
+        "density activation: relu, softplus or trunc_exp (exp clamped at e^15)",
+        choices=("relu", "softplus", "trunc_exp"),
+    )
     view_dependent: bool = _f(True, "colour depends on the view direction (false for diffuse scenes)")
-    sampler: str = _f("sparse", "sparse: the coarse pass marches only occupied cells (ragged, packed samples) and the fine pass evaluates n_fine resampled intervals; dense: PyTorch3D's n_coarse stratified + n_fine importance samples per ray, masked", choices=("sparse", "dense"))
-    march_step: float = _f(2.0, "sparse sampler: coarse step in voxels of the fine density grid (2 = one voxel of the coarse grid)")
-    n_coarse: int = _f(64, "dense sampler: coarse samples per ray (stratified, jittered in training, midpoints at test)")
-    n_fine: int = _f(16, "fine samples per ray (sparse: intervals resampled from the coarse weights; dense: importance samples merged with the coarse ones)")
-    background: str = _f("white", "background composited under the images' alpha: white, black, or random (per ray in training; white at evaluation)", choices=("white", "black", "random"))
-    random_background: bool = _f(True, "train on a random background colour per ray where the images have alpha, so a plain background cannot be explained by fog (evaluation stays on --background)")
-    opacity_weight: float = _f(0.1, "weight of the opacity loss: mean squared difference between the rendered opacity (coarse and fine) and the images' alpha; off where the dataset has no alpha (0 = off)")
-    distortion_weight: float = _f(0.3, "weight of mip-NeRF 360's distortion loss on the fine weights (ray parameter in units of far - near; 0 = off)")
+    sampler: str = _f(
+        "sparse",
+        "sparse: the coarse pass marches only occupied cells (ragged, packed samples) and the fine pass evaluates "
+        "n_fine resampled intervals; dense: PyTorch3D's n_coarse stratified + n_fine importance samples per ray, "
+        "masked",
+        choices=("sparse", "dense"),
+    )
+    march_step: float = _f(
+        2.0, "sparse sampler: coarse step in voxels of the fine density grid (2 = one voxel of the coarse grid)"
+    )
+    n_coarse: int = _f(
+        64, "dense sampler: coarse samples per ray (stratified, jittered in training, midpoints at test)"
+    )
+    n_fine: int = _f(
+        16,
+        "fine samples per ray (sparse: intervals resampled from the coarse weights; dense: importance samples merged "
+        "with the coarse ones)",
+    )
+    background: str = _f(
+        "white",
+        "background composited under the images' alpha: white, black, or random (per ray in training; white at "
+        "evaluation)",
+        choices=("white", "black", "random"),
+    )
+    random_background: bool = _f(
+        True,
+        "train on a random background colour per ray where the images have alpha, so a plain background cannot be "
+        "explained by fog (evaluation stays on --background)",
+    )
+    opacity_weight: float = _f(
+        0.1,
+        "weight of the opacity loss: mean squared difference between the rendered opacity (coarse and fine) and the "
+        "images' alpha; off where the dataset has no alpha (0 = off)",
+    )
+    distortion_weight: float = _f(
+        0.3,
+        "weight of mip-NeRF 360's distortion loss on the fine weights (ray parameter in units of far - near; 0 = off)",
+    )
     occupancy: bool = _f(True, "skip empty space with an occupancy grid")
     occ_res: int = _f(128, "occupancy grid resolution (cells per side; the default matches res_density)")
     occ_threshold: float = _f(0.01, "a cell is occupied when sigma * cell size exceeds this")
     occ_every: int = _f(8, "update the occupancy grid every N steps")
     occ_decay: float = _f(0.5, "occupancy grid memory: cell density = max(decay * old, new) at each update")
-    carve: bool = _f(True, "before training, mark empty the occupancy cells that some training view sees as transparent (alpha 0)")
+    carve: bool = _f(
+        True, "before training, mark empty the occupancy cells that some training view sees as transparent (alpha 0)"
+    )
     occ_warmup: int = _f(16, "steps before the occupancy grid starts skipping")
     early_stop: float = _f(1e-4, "skip samples behind the point where transmittance falls below this (0 = off)")
-    color_min_weight: float = _f(1e-4, "grid field: evaluate colour only at samples whose weight exceeds this (0 = everywhere)")
-    bf16: bool = _f(False, "bf16 autocast for the field's MLPs (CPU with AMX/AVX-512 bf16, or CUDA); embeddings, densities and rendering stay float32")
+    color_min_weight: float = _f(
+        1e-4, "grid field: evaluate colour only at samples whose weight exceeds this (0 = everywhere)"
+    )
+    bf16: bool = _f(
+        False,
+        "bf16 autocast for the field's MLPs (CPU with AMX/AVX-512 bf16, or CUDA); embeddings, densities and rendering"
+        " stay float32",
+    )
     val_every: int = _f(500, "validation PSNR and renders every N steps (0 = off)")
     val_views: int = _f(3, "validation views rendered as PNG")
     ckpt_every: int = _f(500, "checkpoint every N steps (and at the end)")
@@ -78,20 +141,53 @@ PRESETS: dict[str, dict] = {
     "default": {},
     # PyTorch3D's NeRF project, lego configuration (configs/lego.yaml).
     "vanilla": dict(
-        field="mlp", n_layers=8, hidden=256, hidden_dir=128, skips=(5,), n_harmonic_xyz=10,
-        n_harmonic_dir=4, sampler="dense", n_coarse=64, n_fine=64, rays=1024, lr=5e-4, lr_final=5e-5,
-        lr_decay_steps=5000, lr_decay_unit="epoch", density_act="relu", grow_steps=(), occupancy=False, early_stop=0.0, tv_weight=0.0,
+        field="mlp",
+        n_layers=8,
+        hidden=256,
+        hidden_dir=128,
+        skips=(5,),
+        n_harmonic_xyz=10,
+        n_harmonic_dir=4,
+        sampler="dense",
+        n_coarse=64,
+        n_fine=64,
+        rays=1024,
+        lr=5e-4,
+        lr_final=5e-5,
+        lr_decay_steps=5000,
+        lr_decay_unit="epoch",
+        density_act="relu",
+        grow_steps=(),
+        occupancy=False,
+        early_stop=0.0,
+        tv_weight=0.0,
         occ_every=16,
         color_min_weight=0.0,
         iters=20000,
         # PyTorch3D trains on the images as they are: none of the geometry terms
-        random_background=False, opacity_weight=0.0, distortion_weight=0.0,
+        random_background=False,
+        opacity_weight=0.0,
+        distortion_weight=0.0,
     ),
     # A small MLP NeRF that runs on a CPU (still slow to learn: see bench/).
     "mlp-small": dict(
-        field="mlp", n_layers=4, hidden=128, hidden_dir=64, skips=(2,), n_harmonic_xyz=8,
-        n_harmonic_dir=4, sampler="dense", n_coarse=32, n_fine=64, occ_res=64, rays=1024, lr=5e-4, lr_final=5e-5,
-        lr_decay_steps=10000, density_act="softplus", tv_weight=0.0,
+        field="mlp",
+        n_layers=4,
+        hidden=128,
+        hidden_dir=64,
+        skips=(2,),
+        n_harmonic_xyz=8,
+        n_harmonic_dir=4,
+        sampler="dense",
+        n_coarse=32,
+        n_fine=64,
+        occ_res=64,
+        rays=1024,
+        lr=5e-4,
+        lr_final=5e-5,
+        lr_decay_steps=10000,
+        density_act="softplus",
+        tv_weight=0.0,
     ),
 }
 

@@ -77,7 +77,6 @@ def density_activation(raw: Tensor, kind: str) -> Tensor:
     raise ValueError(f"unknown density activation {kind!r} (relu, softplus, trunc_exp)")
 
 
-
 def density_activation_inverse(sigma: Tensor, kind: str) -> Tensor:
     """A raw value whose activation is ``sigma`` (>= 0; 0 maps to a raw value of density ~1e-12
     for softplus and trunc_exp, whose outputs are never exactly 0)."""

@@ -44,6 +44,9 @@ class NeRFField(nn.Module):
     """
 
     cheap_density = False  # density() runs the whole trunk
+    aabb: Tensor
+    freq_xyz: Tensor
+    freq_dir: Tensor
 
     def __init__(
         self,
@@ -119,6 +122,8 @@ class GridField(nn.Module):
     """
 
     cheap_density = True  # density() is one trilinear read; colour does not share work with it
+    aabb: Tensor
+    freq_dir: Tensor
 
     def __init__(
         self,
@@ -142,12 +147,11 @@ class GridField(nn.Module):
         rc = res_color
         # channels-last: each vertex's features side by side (a trilinear read gathers 8 vertices;
         # the backward scatters into this layout with no transpose; bench/bench_speed.py)
-        self.color_grid = nn.Parameter(torch.zeros(1, color_channels, rc, rc, rc).contiguous(
-            memory_format=torch.channels_last_3d))
-        d_dir = harmonic_dim(3, n_harmonic_dir) if view_dependent else 0
-        self.color_mlp = nn.Sequential(
-            nn.Linear(color_channels + d_dir, hidden), nn.ReLU(), nn.Linear(hidden, 3)
+        self.color_grid = nn.Parameter(
+            torch.zeros(1, color_channels, rc, rc, rc).contiguous(memory_format=torch.channels_last_3d)
         )
+        d_dir = harmonic_dim(3, n_harmonic_dir) if view_dependent else 0
+        self.color_mlp = nn.Sequential(nn.Linear(color_channels + d_dir, hidden), nn.ReLU(), nn.Linear(hidden, 3))
         # voxel size in box units, so the density is in box units
         self.res_density = r
 
@@ -207,8 +211,12 @@ class GridField(nn.Module):
             if self.density_act == "relu":
                 raw = F.interpolate(self.density_grid, size=size, mode="trilinear", align_corners=True) * ratio
             else:
-                sigma = F.interpolate(density_activation(self.density_grid, self.density_act), size=size,
-                                      mode="trilinear", align_corners=True)
+                sigma = F.interpolate(
+                    density_activation(self.density_grid, self.density_act),
+                    size=size,
+                    mode="trilinear",
+                    align_corners=True,
+                )
                 raw = density_activation_inverse(sigma * ratio, self.density_act)
             self.density_grid = nn.Parameter(raw.contiguous())
             self.res_density = res_density
@@ -257,8 +265,13 @@ def _grid_sample(grid: Tensor, x: Tensor, split: int | None) -> Tensor:
     k = max(1, min(int(k), n // 2048))  # small batches: one call
     m = -(-n // k)  # points per batch, the last padded
     xp = torch.cat([x, x.new_zeros(m * k - n, 3)]) if m * k > n else x
-    out = F.grid_sample(grid.expand(k, -1, -1, -1, -1), xp.view(k, m, 1, 1, 3), mode="bilinear",
-                        padding_mode="border", align_corners=True)  # (k, c, m, 1, 1)
+    out = F.grid_sample(
+        grid.expand(k, -1, -1, -1, -1),
+        xp.view(k, m, 1, 1, 3),
+        mode="bilinear",
+        padding_mode="border",
+        align_corners=True,
+    )  # (k, c, m, 1, 1)
     return out.view(k, c, m).permute(0, 2, 1).reshape(k * m, c)[:n]
 
 
@@ -275,8 +288,11 @@ def trilinear_corners(x: Tensor, shape: tuple[int, int, int]) -> tuple[Tensor, T
         for dy in (0, 1):
             for dx in (0, 1):
                 idx.append(((i0[:, 2] + dz) * h + (i0[:, 1] + dy)) * w + (i0[:, 0] + dx))
-                wts.append((f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1])
-                           * (f[:, 2] if dz else 1 - f[:, 2]))
+                wts.append(
+                    (f[:, 0] if dx else 1 - f[:, 0])
+                    * (f[:, 1] if dy else 1 - f[:, 1])
+                    * (f[:, 2] if dz else 1 - f[:, 2])
+                )
     return torch.stack(idx, 1), torch.stack(wts, 1)
 
 

@@ -46,8 +46,7 @@ class PackedSamples:
 
     def select(self, idx: Tensor) -> PackedSamples:
         """The samples at sorted positions ``idx (m,)`` (still packed)."""
-        return PackedSamples(self.ray_indices[idx], self.t_starts[idx], self.t_ends[idx],
-                             self.t_mid[idx], self.n_rays)
+        return PackedSamples(self.ray_indices[idx], self.t_starts[idx], self.t_ends[idx], self.t_mid[idx], self.n_rays)
 
     def counts(self) -> Tensor:
         """Samples per ray, (n_rays,) long."""
@@ -187,30 +186,14 @@ def sample_edges_packed(
     m, dev = rays.shape[0], weights.device
     if m == 0:
         return weights.new_zeros(0, n_edges)
-    ordinal = torch.full((samples.n_rays,), -1, dtype=torch.long, device=dev)
-    ordinal[rays] = torch.arange(m, device=dev)
-    w = weights.detach().double()
-    keep = ((ordinal[samples.ray_indices] >= 0) & (w > 0)).nonzero().squeeze(1)
-    ri, wk = ordinal[samples.ray_indices[keep]], w[keep]  # rays renumbered 0..m-1, sorted
-    t0, t1 = samples.t_starts[keep].double(), samples.t_ends[keep].double()
-    total = torch.zeros(m, dtype=torch.float64, device=dev).index_add(0, ri, wk)
-    if bool((total <= 0).any()):
-        raise ValueError("sample_edges_packed: a selected ray has no positive weight")
-    # cdf at the end of each interval, plus the ray's ordinal: one sorted key for all rays
-    cdf_end = (exclusive_sum_packed(wk, ri, m) + wk) / total[ri]
-    starts, counts = ray_starts(ri, m)
-    last = starts + counts - 1
-    cdf_end[last] = 1.0
-    key_end = ri.double() + cdf_end
-    key_start = key_end - wk / total[ri]
+    t0, t1, key_start, key_end, starts, last = _cdf_keys(samples, weights, rays)
     n_inner = n_edges - 2
     q = torch.arange(1, n_inner + 1, device=dev, dtype=torch.float64) / (n_edges - 1)
     q = q.expand(m, n_inner)
     if not deterministic and n_inner > 0:
         r = torch.rand(m, n_inner, generator=generator, device=dev, dtype=torch.float64)
         q = q + (r - 0.5) / (n_edges - 1)
-    q = q.clamp(1e-12, 1.0 - 1e-12)
-    key = torch.arange(m, device=dev, dtype=torch.float64)[:, None] + q
+    key = torch.arange(m, device=dev, dtype=torch.float64)[:, None] + q.clamp(1e-12, 1.0 - 1e-12)
     b = torch.searchsorted(key_end, key.reshape(-1), right=True).clamp(max=key_end.shape[0] - 1)
     b = torch.minimum(torch.maximum(b, starts.repeat_interleave(n_inner)), last.repeat_interleave(n_inner))
     frac = ((key.reshape(-1) - key_start[b]) / (key_end[b] - key_start[b]).clamp_min(1e-300)).clamp(0, 1)
@@ -220,7 +203,28 @@ def sample_edges_packed(
     return edges.to(samples.t_starts.dtype)
 
 
+def _cdf_keys(samples: PackedSamples, weights: Tensor, rays: Tensor):
+    """The intervals of positive weight of the selected ``rays (m,)``, renumbered ``0..m-1``, with
+    one sorted float64 key for all of them: the ray's number plus its cdf at each interval's start
+    and end. Returns ``t0, t1, key_start, key_end`` (k,) and each ray's first and last position."""
+    m, dev = rays.shape[0], weights.device
+    ordinal = torch.full((samples.n_rays,), -1, dtype=torch.long, device=dev)
+    ordinal[rays] = torch.arange(m, device=dev)
+    w = weights.detach().double()
+    keep = ((ordinal[samples.ray_indices] >= 0) & (w > 0)).nonzero().squeeze(1)
+    ri, wk = ordinal[samples.ray_indices[keep]], w[keep]  # rays renumbered 0..m-1, sorted
+    total = torch.zeros(m, dtype=torch.float64, device=dev).index_add(0, ri, wk)
+    if bool((total <= 0).any()):
+        raise ValueError("sample_edges_packed: a selected ray has no positive weight")
+    cdf_end = (exclusive_sum_packed(wk, ri, m) + wk) / total[ri]
+    starts, counts = ray_starts(ri, m)
+    last = starts + counts - 1
+    cdf_end[last] = 1.0
+    key_end = ri.double() + cdf_end
+    t0, t1 = samples.t_starts[keep].double(), samples.t_ends[keep].double()
+    return t0, t1, key_end - wk / total[ri], key_end, starts, last
+
+
 def step_for_voxel(dirs: Tensor, voxel_world: float) -> Tensor:
     """The ray-parameter step (n_rays,) that moves ``voxel_world`` world units along ``dirs (n_rays, 3)``."""
     return voxel_world / dirs.norm(dim=-1).clamp_min(1e-12)
-

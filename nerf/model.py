@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import torch
-from torch import nn
+from torch import Tensor, nn
 
 from nerf.config import TrainConfig
 from nerf.fields import GridField, NeRFField
@@ -13,6 +13,13 @@ from nerf.occupancy import OccupancyGrid
 class NeRFModel(nn.Module):
     """Attributes: ``coarse``, ``fine`` (fields), ``aabb (2, 3)``, ``near``, ``far`` (scalar
     buffers: the dataset's bounds of the ray parameter), ``occupancy`` (OccupancyGrid or None)."""
+
+    aabb: Tensor
+    near: Tensor
+    far: Tensor
+    coarse: GridField | NeRFField
+    fine: GridField | NeRFField
+    occupancy: OccupancyGrid | None
 
     def __init__(self, cfg: TrainConfig, aabb, near: float, far: float):
         super().__init__()
@@ -44,12 +51,18 @@ def grid_resolutions(cfg: TrainConfig, step: int, coarse: bool) -> tuple[int, in
     return max(2, rd >> ahead), max(2, rc >> ahead)
 
 
-def make_field(cfg: TrainConfig, aabb, coarse: bool) -> nn.Module:
+def make_field(cfg: TrainConfig, aabb, coarse: bool) -> GridField | NeRFField:
     if cfg.field == "mlp":
         return NeRFField(
-            aabb, n_layers=cfg.n_layers, hidden=cfg.hidden, hidden_dir=cfg.hidden_dir,
-            skips=cfg.skips, n_harmonic_xyz=cfg.n_harmonic_xyz, n_harmonic_dir=cfg.n_harmonic_dir,
-            density_act=cfg.density_act, view_dependent=cfg.view_dependent,
+            aabb,
+            n_layers=cfg.n_layers,
+            hidden=cfg.hidden,
+            hidden_dir=cfg.hidden_dir,
+            skips=cfg.skips,
+            n_harmonic_xyz=cfg.n_harmonic_xyz,
+            n_harmonic_dir=cfg.n_harmonic_dir,
+            density_act=cfg.density_act,
+            view_dependent=cfg.view_dependent,
         )
     if cfg.field == "grid":
         res_density, res_color = grid_resolutions(cfg, 0, coarse)
@@ -57,8 +70,10 @@ def make_field(cfg: TrainConfig, aabb, coarse: bool) -> nn.Module:
             aabb,
             res_density=res_density,
             res_color=res_color,
-            color_channels=cfg.color_channels, hidden=cfg.grid_hidden,
-            n_harmonic_dir=cfg.n_harmonic_dir, density_act=cfg.density_act,
+            color_channels=cfg.color_channels,
+            hidden=cfg.grid_hidden,
+            n_harmonic_dir=cfg.n_harmonic_dir,
+            density_act=cfg.density_act,
             view_dependent=cfg.view_dependent,
         )
     raise ValueError(f"unknown field {cfg.field!r}")

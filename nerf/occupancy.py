@@ -11,13 +11,21 @@ until the first update. Cells are indexed ``[ix, iy, iz]``; cell
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 from torch import Tensor, nn
 
 
 class OccupancyGrid(nn.Module):
+    aabb: Tensor  # (2, 3)
+    density: Tensor  # (r, r, r) decaying max of sigma per cell, NaN until measured
+    binary: Tensor  # (r, r, r) bool, occupied (grown by one cell)
+    hull: Tensor  # (r, r, r) bool, inside the visual hull of the training masks
+    n_updates: Tensor  # () long
+    _box: Tensor
+    _box_key: tuple[int, int] | None = None
+
     def __init__(self, aabb: Tensor, resolution: int = 64, threshold: float = 0.01, decay: float = 0.5):
         super().__init__()
         self.resolution = int(resolution)
@@ -53,7 +61,7 @@ class OccupancyGrid(nn.Module):
         grid changes.
         """
         key = (int(self.n_updates), self.binary.data_ptr())
-        if getattr(self, "_box_key", None) != key:
+        if self._box_key != key:
             r = self.resolution
             lo = torch.zeros(3, dtype=torch.long, device=self.binary.device)
             hi = torch.full((3,), r, dtype=torch.long, device=self.binary.device)

@@ -31,7 +31,7 @@ def pixel_centres(width: int, height: int, device=None) -> tuple[Tensor, Tensor]
 
 
 def camera_rays(
-    c2w: Tensor, fx: Tensor, fy: Tensor, cx: Tensor, cy: Tensor, u: Tensor, v: Tensor
+    c2w: Tensor, fx: Tensor | float, fy: Tensor | float, cx: Tensor | float, cy: Tensor | float, u: Tensor, v: Tensor
 ) -> tuple[Tensor, Tensor]:
     """Rays through image points.
 

@@ -174,8 +174,9 @@ def march_voxel(model) -> float:
     return extent / (res - 1)
 
 
-def coarse_samples(model, origins: Tensor, dirs: Tensor, options: RenderOptions, train: bool,
-                   generator: torch.Generator | None = None) -> PackedSamples:
+def coarse_samples(
+    model, origins: Tensor, dirs: Tensor, options: RenderOptions, train: bool, generator: torch.Generator | None = None
+) -> PackedSamples:
     """The coarse pass's samples: a march through the occupied cells (all cells before the first
     occupancy update), clipped to the box of occupied cells and to ``[near, far]``."""
     occ = _active_occupancy(model)
@@ -187,12 +188,14 @@ def coarse_samples(model, origins: Tensor, dirs: Tensor, options: RenderOptions,
     def points_at(ray_idx, t):
         return origins[ray_idx] + t[:, None] * dirs[ray_idx]
 
-    return march_rays(t_near, t_far, step, points_at, occ.occupied if occ is not None else None,
-                      perturb=train, generator=generator)
+    return march_rays(
+        t_near, t_far, step, points_at, occ.occupied if occ is not None else None, perturb=train, generator=generator
+    )
 
 
-def densities_until_opaque(field, pts: Tensor, samples: PackedSamples, early_stop: float,
-                           first: int = 4) -> tuple[Tensor, Tensor]:
+def densities_until_opaque(
+    field, pts: Tensor, samples: PackedSamples, early_stop: float, first: int = 4
+) -> tuple[Tensor, Tensor]:
     """Evaluate the density along each ray in growing groups, stopping rays that turned opaque.
 
     Groups of ``first``, ``2 first``, ``4 first``, ... samples of every ray still alive are
@@ -265,8 +268,9 @@ def _fine_pass(field, origins, dirs, viewdirs, edges, background, options, with_
     return w, out
 
 
-def render_rays_sparse(model, origins, dirs, options: RenderOptions, *, background, train=False,
-                       generator=None) -> dict[str, Tensor]:
+def render_rays_sparse(
+    model, origins, dirs, options: RenderOptions, *, background, train=False, generator=None
+) -> dict[str, Tensor]:
     """The sparse sampler (module docstring); arguments and outputs as :func:`render_rays`."""
     n_rays = origins.shape[0]
     viewdirs = F.normalize(dirs, dim=-1)
@@ -279,10 +283,10 @@ def render_rays_sparse(model, origins, dirs, options: RenderOptions, *, backgrou
     w_pdf = torch.where(w_c.detach() > options.color_min_weight, w_c.detach(), torch.zeros_like(w_c))
     has_mass = accumulate_packed(w_pdf, None, coarse.ray_indices, n_rays) > 0
     fr = has_mass.nonzero().squeeze(1)
-    edges = sample_edges_packed(coarse, w_pdf, fr, options.n_fine + 1, deterministic=not train,
-                                generator=generator)
-    w_f, out_f = _fine_pass(model.fine, origins[fr], dirs[fr], viewdirs[fr], edges, background[fr],
-                            options, with_median=not train)
+    edges = sample_edges_packed(coarse, w_pdf, fr, options.n_fine + 1, deterministic=not train, generator=generator)
+    w_f, out_f = _fine_pass(
+        model.fine, origins[fr], dirs[fr], viewdirs[fr], edges, background[fr], options, with_median=not train
+    )
     out = {key: out_c[key].index_put((fr,), out_f[key]) for key in ("rgb", "opacity", "depth")}
     out["rgb_coarse"], out["opacity_coarse"] = out_c["rgb"], out_c["opacity"]
     out["weights"] = w_f.new_zeros(n_rays, options.n_fine).index_put((fr,), w_f)
@@ -363,8 +367,9 @@ def _occupied_mask(occ, hit: Tensor, pts: Tensor) -> Tensor:
     return mask
 
 
-def render_rays_dense(model, origins, dirs, options: RenderOptions, *, background, train=False,
-                      generator=None) -> dict[str, Tensor]:
+def render_rays_dense(
+    model, origins, dirs, options: RenderOptions, *, background, train=False, generator=None
+) -> dict[str, Tensor]:
     """The dense sampler (module docstring); arguments and outputs as :func:`render_rays`."""
     n_rays = origins.shape[0]
     t_near, t_far, hit = ray_aabb(origins, dirs, model.aabb, model.near, model.far)
@@ -374,8 +379,9 @@ def render_rays_dense(model, origins, dirs, options: RenderOptions, *, backgroun
     t_c, edges_c = stratified_samples(t_near, t_far, options.n_coarse, perturb=train, generator=generator)
     pts_c = origins[:, None] + t_c[..., None] * dirs[:, None]
     mask_c = _occupied_mask(occ, hit, pts_c)
-    w_c, out_c = dense_pass(model.coarse, pts_c, viewdirs, mask_c, edges_c, t_c, background, options,
-                            options.early_stop)
+    w_c, out_c = dense_pass(
+        model.coarse, pts_c, viewdirs, mask_c, edges_c, t_c, background, options, options.early_stop
+    )
     # --- fine pass: importance samples from the coarse weights, merged with the coarse samples
     t_f = sample_pdf(edges_c, w_c, options.n_fine, deterministic=not train, generator=generator)
     t, edges = merge_samples(t_c, t_f, t_near, t_far)
@@ -390,8 +396,18 @@ def render_rays_dense(model, origins, dirs, options: RenderOptions, *, backgroun
             bin_idx = torch.searchsorted(edges_c.contiguous(), t.contiguous(), right=True) - 1
             mask &= torch.gather(trans_edges, 1, bin_idx.clamp(0, options.n_coarse)) > options.early_stop
     # fields with a cheap density (the grid): exact early termination from a fine density pre-pass
-    w_f, out = dense_pass(model.fine, pts, viewdirs, mask, edges, t, background, options,
-                          options.early_stop if cheap else 0.0, with_median=not train)
+    w_f, out = dense_pass(
+        model.fine,
+        pts,
+        viewdirs,
+        mask,
+        edges,
+        t,
+        background,
+        options,
+        options.early_stop if cheap else 0.0,
+        with_median=not train,
+    )
     out["weights"], out["edges"] = w_f, edges
     out["rgb_coarse"], out["opacity_coarse"] = out_c["rgb"], out_c["opacity"]
     out["n_evals"] = out_c["n_evals"] + out["n_evals"]
@@ -400,8 +416,18 @@ def render_rays_dense(model, origins, dirs, options: RenderOptions, *, backgroun
     return out
 
 
-def dense_pass(field, pts, viewdirs, mask, edges, t_mid, background, options: RenderOptions,
-               early_stop: float, with_median: bool = False):
+def dense_pass(
+    field,
+    pts,
+    viewdirs,
+    mask,
+    edges,
+    t_mid,
+    background,
+    options: RenderOptions,
+    early_stop: float,
+    with_median: bool = False,
+):
     """One pass of the dense sampler: evaluate ``field`` at the masked samples, weights, composite.
 
     For fields with a cheap density (the grid field), work no output needs is skipped: with

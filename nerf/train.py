@@ -8,13 +8,12 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 import torch
 
-from datagen.dataset import Frames, load_dataset
-from nerfkit.errors import UserError
-from nerfkit.image import composite, psnr_from_mse
+from datagen.dataset import Dataset, Frames, load_dataset
 from nerf import distributed
 from nerf.checkpoint import (
     background_color,
@@ -24,10 +23,13 @@ from nerf.checkpoint import (
     save_checkpoint,
 )
 from nerf.config import TrainConfig, lr_at
+from nerf.fields import GridField
 from nerf.model import NeRFModel, grid_resolutions
 from nerf.rays import camera_rays
-from nerf.renderer import render_image, render_options, render_rays
+from nerf.renderer import RenderOptions, render_image, render_options, render_rays
 from nerf.volrend import distortion_loss, opacity_loss
+from nerfkit.errors import UserError
+from nerfkit.image import composite, psnr_from_mse
 
 
 class TrainingDiverged(UserError):
@@ -51,8 +53,6 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-
-
 class _RaySource:
     """All training pixels, drawn uniformly at random across images."""
 
@@ -74,7 +74,8 @@ class _RaySource:
 
 
 def make_optimizer(model: NeRFModel, cfg: TrainConfig) -> torch.optim.Optimizer:
-    grid, other = [], []
+    grid: list[torch.nn.Parameter] = []
+    other: list[torch.nn.Parameter] = []
     for name, p in model.named_parameters():
         (grid if name.endswith("_grid") else other).append(p)
     groups = []
@@ -82,7 +83,7 @@ def make_optimizer(model: NeRFModel, cfg: TrainConfig) -> torch.optim.Optimizer:
         groups.append({"params": grid, "lr": cfg.lr * cfg.grid_lr_scale, "scale": cfg.grid_lr_scale})
     if other:
         groups.append({"params": other, "lr": cfg.lr, "scale": 1.0})
-    kw = dict(betas=(0.9, 0.99), eps=1e-15 if grid else 1e-8)
+    kw: dict[str, Any] = dict(betas=(0.9, 0.99), eps=1e-15 if grid else 1e-8)
     try:  # the fused kernel: one pass over each tensor (on the CPU 10x faster than the default loop)
         return torch.optim.Adam(groups, fused=True, **kw)
     except (RuntimeError, TypeError):  # a device or torch without it
@@ -101,10 +102,12 @@ def update_occupancy(model: NeRFModel, generator: torch.Generator, reduce=None) 
     sampling one jittered point per cell (the MLP). ``reduce`` combines the ranks' grids (see
     ``OccupancyGrid.update``)."""
     occ = model.occupancy
-    if all(hasattr(f, "cell_max_density") for f in (model.fine, model.coarse)):
+    assert occ is not None
+    if isinstance(model.fine, GridField) and isinstance(model.coarse, GridField):
         r = occ.resolution
-        occ.update_from_max(torch.maximum(model.fine.cell_max_density(r), model.coarse.cell_max_density(r)),
-                            reduce=reduce)
+        occ.update_from_max(
+            torch.maximum(model.fine.cell_max_density(r), model.coarse.cell_max_density(r)), reduce=reduce
+        )
     else:
         occ.update(_density_for_occupancy(model), generator=generator, reduce=reduce)
 
@@ -123,8 +126,15 @@ def validate(model, frames: Frames, cfg: TrainConfig, device, out_dir: Path | No
     model.eval()
     for i in range(min(cfg.val_views, frames.n)):
         gt = composite(torch.from_numpy(frames.images[i]).to(device), bg)
-        out = render_image(model, torch.from_numpy(frames.c2w[i]).to(device), frames.intrinsics(i),
-                           frames.width, frames.height, cfg, bg)
+        out = render_image(
+            model,
+            torch.from_numpy(frames.c2w[i]).to(device),
+            frames.intrinsics(i),
+            frames.width,
+            frames.height,
+            cfg,
+            bg,
+        )
         mse = float(((out["rgb"] - gt) ** 2).mean())
         psnrs.append(psnr_from_mse(mse))
         if out_dir is not None:
@@ -136,15 +146,18 @@ def validate(model, frames: Frames, cfg: TrainConfig, device, out_dir: Path | No
 
 def _rng_state(gen: torch.Generator) -> dict:
     """Every RNG the loop may touch; training itself draws only from ``gen``."""
-    return {"generator": gen.get_state(), "torch": torch.get_rng_state(),
-            "numpy": torch.from_numpy(np.random.get_state()[1].astype(np.int64))}
+    return {
+        "generator": gen.get_state(),
+        "torch": torch.get_rng_state(),
+        "numpy": torch.from_numpy(cast(tuple, np.random.get_state())[1].astype(np.int64)),
+    }
 
 
 def _set_rng_state(gen: torch.Generator, state: dict) -> None:
     gen.set_state(state["generator"])
     torch.set_rng_state(state["torch"])
     if "numpy" in state:
-        np.random.set_state(("MT19937", np.asarray(state["numpy"], dtype=np.uint32), 624))
+        np.random.set_state(("MT19937", np.asarray(state["numpy"], dtype=np.uint32), 624, 0, 0.0))
 
 
 def _rank_rng(data: dict, rank: int, n_ranks: int) -> dict:
@@ -181,12 +194,12 @@ class _Loop:
     rank: int
     main: bool
     local_rays: int
-    ds: object
+    ds: Dataset
     model: NeRFModel
     opt: torch.optim.Optimizer
     gen: torch.Generator
     src: _RaySource
-    options: object
+    options: RenderOptions
     has_alpha: bool
     ray_scale: float
     start_step: int = 0
@@ -200,8 +213,7 @@ def check_config(cfg: TrainConfig) -> None:
         raise UserError("--data: required")
     if not cfg.out:
         raise UserError("--out: required")
-    for name in ("iters", "rays", "n_coarse", "n_fine", "chunk", "keep_ckpts", "ckpt_every", "log_every",
-                 "occ_every"):
+    for name in ("iters", "rays", "n_coarse", "n_fine", "chunk", "keep_ckpts", "ckpt_every", "log_every", "occ_every"):
         if getattr(cfg, name) <= 0:
             raise UserError(f"--{name.replace('_', '-')}: must be positive, got {getattr(cfg, name)}")
     if cfg.minutes < 0:
@@ -259,11 +271,24 @@ def _prepare(cfg: TrainConfig, resume: bool, overwrite: bool, progress: bool) ->
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     model = NeRFModel(cfg, ds.aabb, ds.near, ds.far).to(device)
-    loop = _Loop(cfg, run, device, n_ranks, my_rank, distributed.is_main(),
-                 distributed.rays_per_rank(cfg.rays, n_ranks), ds, model, make_optimizer(model, cfg), gen,
-                 _RaySource(frames, device), render_options(cfg),
-                 # a capture without alpha (every pixel opaque) says nothing about where the object ends
-                 bool(frames.images[..., 3].min() < 1.0), max(float(ds.far - ds.near), 1e-6))
+    loop = _Loop(
+        cfg,
+        run,
+        device,
+        n_ranks,
+        my_rank,
+        distributed.is_main(),
+        distributed.rays_per_rank(cfg.rays, n_ranks),
+        ds,
+        model,
+        make_optimizer(model, cfg),
+        gen,
+        _RaySource(frames, device),
+        render_options(cfg),
+        # a capture without alpha (every pixel opaque) says nothing about where the object ends
+        bool(frames.images[..., 3].min() < 1.0),
+        max(float(ds.far - ds.near), 1e-6),
+    )
     if resume:
         _restore(loop)
     distributed.broadcast_module(model)  # every rank starts from rank 0's parameters
@@ -288,8 +313,7 @@ def _carve_and_announce(loop: _Loop, verbose: bool) -> None:
         if verbose:
             print(f"space carving from the training masks: {100 * kept:.1f}% of the box kept", file=sys.stderr)
     if verbose and not loop.has_alpha and (cfg.opacity_weight > 0 or cfg.random_background):
-        print("the training images have no transparent pixels: opacity loss and random background off",
-              file=sys.stderr)
+        print("the training images have no transparent pixels: opacity loss and random background off", file=sys.stderr)
 
 
 def _checkpoint(loop: _Loop, step: int) -> None:
@@ -297,12 +321,20 @@ def _checkpoint(loop: _Loop, step: int) -> None:
     if not loop.main:
         return
     ds = loop.ds
-    save_checkpoint(loop.run, step, {
-        "model": loop.model.state_dict(), "optimizer": loop.opt.state_dict(), "wall_time": loop.wall,
-        "config": config_to_dict(loop.cfg), "rng": _rng_state(loop.gen),
-        "scene": {"aabb": torch.as_tensor(ds.aabb).tolist(), "near": ds.near, "far": ds.far},
-        **extra,
-    }, keep=loop.cfg.keep_ckpts)
+    save_checkpoint(
+        loop.run,
+        step,
+        {
+            "model": loop.model.state_dict(),
+            "optimizer": loop.opt.state_dict(),
+            "wall_time": loop.wall,
+            "config": config_to_dict(loop.cfg),
+            "rng": _rng_state(loop.gen),
+            "scene": {"aabb": torch.as_tensor(ds.aabb).tolist(), "near": ds.near, "far": ds.far},
+            **extra,
+        },
+        keep=loop.cfg.keep_ckpts,
+    )
 
 
 def _diverged(loop: _Loop, step: int, ok: bool, why) -> None:
@@ -315,17 +347,21 @@ def _diverged(loop: _Loop, step: int, ok: bool, why) -> None:
     raise TrainingDiverged(f"step {step}: {why()}; last good checkpoint kept in {loop.run / 'checkpoints'}")
 
 
-def training_loss(out: dict, target: torch.Tensor, alpha: torch.Tensor, loop: _Loop) -> tuple[torch.Tensor, torch.Tensor]:
+def training_loss(
+    out: dict, target: torch.Tensor, alpha: torch.Tensor, loop: _Loop
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The fine colour MSE (what PSNR reports) and the total loss: colour of both passes, opacity
     against alpha, distortion of the fine weights, total variation of the density grids."""
     cfg, model = loop.cfg, loop.model
     mse = torch.mean((out["rgb"] - target) ** 2)
     loss = mse + torch.mean((out["rgb_coarse"] - target) ** 2)
     if loop.has_alpha and cfg.opacity_weight > 0:
-        loss = loss + cfg.opacity_weight * (opacity_loss(out["opacity"], alpha) + opacity_loss(out["opacity_coarse"], alpha))
+        loss = loss + cfg.opacity_weight * (
+            opacity_loss(out["opacity"], alpha) + opacity_loss(out["opacity_coarse"], alpha)
+        )
     if cfg.distortion_weight > 0:
         loss = loss + cfg.distortion_weight * distortion_loss(out["weights"], out["edges"], loop.ray_scale)
-    if cfg.field == "grid" and cfg.tv_weight > 0:
+    if isinstance(model.fine, GridField) and isinstance(model.coarse, GridField) and cfg.tv_weight > 0:
         loss = loss + cfg.tv_weight * (model.fine.tv_loss(32, loop.gen) + model.coarse.tv_loss(32, loop.gen))
     return mse, loss
 
@@ -358,8 +394,11 @@ def train_step(loop: _Loop, step: int) -> tuple[dict, torch.Tensor, torch.Tensor
         grow_grids(loop, step + 1)
     if model.occupancy is not None:
         model.occupancy.update_every_n_steps(
-            step + 1, lambda: update_occupancy(model, gen, reduce=distributed.max_over_ranks),
-            n=cfg.occ_every, warmup=cfg.occ_warmup)
+            step + 1,
+            lambda: update_occupancy(model, gen, reduce=distributed.max_over_ranks),
+            n=cfg.occ_every,
+            warmup=cfg.occ_warmup,
+        )
     return out, mse, loss
 
 
@@ -368,7 +407,8 @@ def grow_grids(loop: _Loop, step: int) -> None:
     Adam state of every parameter that kept its tensor (the MLPs) carries over."""
     old = loop.opt
     for coarse, f in ((True, loop.model.coarse), (False, loop.model.fine)):
-        f.resample(*grid_resolutions(loop.cfg, step, coarse))
+        if isinstance(f, GridField):
+            f.resample(*grid_resolutions(loop.cfg, step, coarse))
     loop.opt = make_optimizer(loop.model, loop.cfg)
     for p in loop.model.parameters():
         if p in old.state:
@@ -382,11 +422,22 @@ class _Progress:
         from tqdm import tqdm
 
         self.by_time = cfg.minutes > 0
-        total, initial, unit = ((round(cfg.minutes * 60.0), min(wall, cfg.minutes * 60.0), "s") if self.by_time
-                                else (cfg.iters, start_step, "step"))
+        total, initial, unit = (
+            (round(cfg.minutes * 60.0), min(wall, cfg.minutes * 60.0), "s")
+            if self.by_time
+            else (cfg.iters, start_step, "step")
+        )
         fmt = "{l_bar}{bar}| {n:.0f}/{total_fmt} s [{elapsed}<{remaining}{postfix}]" if self.by_time else None
-        self.bar = tqdm(total=total, initial=initial, disable=not enabled, file=sys.stderr, dynamic_ncols=True,
-                        unit=unit, mininterval=0.5, bar_format=fmt)
+        self.bar = tqdm(
+            total=total,
+            initial=initial,
+            disable=not enabled,
+            file=sys.stderr,
+            dynamic_ncols=True,
+            unit=unit,
+            mininterval=0.5,
+            bar_format=fmt,
+        )
         self.total = total
 
     def update(self, step: int, dt: float, **postfix) -> None:
@@ -403,12 +454,60 @@ class _Progress:
 
 
 def _log_record(loop: _Loop, step: int, out: dict, shown_loss: float, psnr: float) -> dict:
-    rec = {"step": step, "time": round(loop.wall, 3), "loss": shown_loss, "psnr": psnr,
-           "samples_per_ray": float(out["n_evals"].float().mean()),
-           "color_per_ray": float(out["n_color"].float().mean()), "lr": lr_at(loop.cfg, step, loop.src.n)}
+    rec = {
+        "step": step,
+        "time": round(loop.wall, 3),
+        "loss": shown_loss,
+        "psnr": psnr,
+        "samples_per_ray": float(out["n_evals"].float().mean()),
+        "color_per_ray": float(out["n_color"].float().mean()),
+        "lr": lr_at(loop.cfg, step, loop.src.n),
+    }
     if loop.model.occupancy is not None:
         rec["occupied"] = loop.model.occupancy.occupied_fraction()
     return rec
+
+
+@dataclass
+class _Shown:
+    """What the log and the progress bar last showed."""
+
+    psnr: float = float("nan")
+    loss: float = float("nan")
+    val_psnr: float | None = None
+
+
+def _log_step(loop: _Loop, step: int, out: dict, mse, loss, dt: float, shown: _Shown, bar, mfh) -> None:
+    """After a step: the progress bar, a ``metrics.jsonl`` line every ``log_every`` steps, the
+    validation every ``val_every``, a checkpoint every ``ckpt_every``."""
+    cfg, val_frames = loop.cfg, loop.ds.splits.get("val")
+    show = step % cfg.log_every == 0 or step == cfg.iters
+    validating = loop.main and cfg.val_every > 0 and val_frames is not None and step % cfg.val_every == 0
+    if show or validating:  # a host sync, only when shown; under torchrun the ranks' mean
+        shown_mse, shown.loss = distributed.mean_over_ranks(torch.stack([mse.detach(), loss.detach()])).tolist()
+        shown.psnr = psnr_from_mse(shown_mse)
+    bar.update(step, dt, **({"loss": f"{shown.loss:.4f}", "psnr": f"{shown.psnr:.2f}"} if show else {}))
+    rec = _log_record(loop, step, out, shown.loss, shown.psnr) if step % cfg.log_every == 0 else None
+    if validating and val_frames is not None:
+        shown.val_psnr = validate(loop.model, val_frames, cfg, loop.device, loop.run / "val", step)
+        rec = rec or {"step": step, "time": round(loop.wall, 3), "loss": shown.loss, "psnr": shown.psnr}
+        rec["val_psnr"] = shown.val_psnr
+    if rec is not None:
+        mfh.write(json.dumps(rec) + "\n")
+        mfh.flush()
+    if step % cfg.ckpt_every == 0:
+        _checkpoint(loop, step)
+
+
+def _finish(loop: _Loop, step: int, mse, shown: _Shown, mfh) -> None:
+    """The last PSNR of the training batch, and a validation at the last step if none ran there."""
+    cfg, val_frames = loop.cfg, loop.ds.splits.get("val")
+    if mse is not None:
+        shown.psnr = psnr_from_mse(distributed.mean_over_ranks(mse.detach()).item())
+    due = cfg.val_every > 0 and (shown.val_psnr is None or step % cfg.val_every != 0)
+    if loop.main and val_frames is not None and due:
+        shown.val_psnr = validate(loop.model, val_frames, cfg, loop.device, loop.run / "val", step)
+        mfh.write(json.dumps({"step": step, "time": round(loop.wall, 3), "val_psnr": shown.val_psnr}) + "\n")
 
 
 def train(
@@ -429,10 +528,9 @@ def train(
     ``checkpoints/``, ``val/`` (PNG: ground truth | render).
     """
     loop = _prepare(cfg, resume, overwrite, progress)
-    val_frames = loop.ds.splits.get("val")
     budget = cfg.minutes * 60.0 if cfg.minutes > 0 else float("inf")
     bar = _Progress(cfg, loop.start_step, loop.wall, progress and loop.main)
-    step, last_psnr, val_psnr, mse = loop.start_step, float("nan"), None, None
+    step, mse, shown = loop.start_step, None, _Shown()
     loop.model.train()
 
     def out_of_time() -> bool:  # rank 0's clock decides for every rank
@@ -445,29 +543,10 @@ def train(
             step += 1
             dt = time.perf_counter() - t0
             loop.wall += dt
-            shown = step % cfg.log_every == 0 or step == cfg.iters
-            validating = loop.main and cfg.val_every > 0 and val_frames is not None and step % cfg.val_every == 0
-            if shown or validating:  # a host sync, only when shown; under torchrun the ranks' mean
-                shown_mse, shown_loss = distributed.mean_over_ranks(torch.stack([mse.detach(), loss.detach()])).tolist()
-                last_psnr = psnr_from_mse(shown_mse)
-            bar.update(step, dt, **({"loss": f"{shown_loss:.4f}", "psnr": f"{last_psnr:.2f}"} if shown else {}))
-            rec = _log_record(loop, step, out, shown_loss, last_psnr) if step % cfg.log_every == 0 else None
-            if validating:
-                val_psnr = validate(loop.model, val_frames, cfg, loop.device, loop.run / "val", step)
-                rec = rec or {"step": step, "time": round(loop.wall, 3), "loss": shown_loss, "psnr": last_psnr}
-                rec["val_psnr"] = val_psnr
-            if rec is not None:
-                mfh.write(json.dumps(rec) + "\n")
-                mfh.flush()
-            if step % cfg.ckpt_every == 0:
-                _checkpoint(loop, step)
+            _log_step(loop, step, out, mse, loss, dt, shown, bar, mfh)
             if callback is not None:
                 callback(step, loop.wall, loop.model)
         bar.close()
-        if mse is not None:
-            last_psnr = psnr_from_mse(distributed.mean_over_ranks(mse.detach()).item())
-        if loop.main and val_frames is not None and cfg.val_every > 0 and (val_psnr is None or step % cfg.val_every != 0):
-            val_psnr = validate(loop.model, val_frames, cfg, loop.device, loop.run / "val", step)
-            mfh.write(json.dumps({"step": step, "time": round(loop.wall, 3), "val_psnr": val_psnr}) + "\n")
+        _finish(loop, step, mse, shown, mfh)
     _checkpoint(loop, step)
-    return TrainResult(loop.run, step, loop.wall, last_psnr, val_psnr)
+    return TrainResult(loop.run, step, loop.wall, shown.psnr, shown.val_psnr)

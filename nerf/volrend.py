@@ -78,9 +78,7 @@ def accumulate(weights: Tensor, values: Tensor | None = None) -> Tensor:
     return (weights.unsqueeze(-1) * values).sum(dim=-2)
 
 
-def composite(
-    weights: Tensor, rgb: Tensor, t_mid: Tensor, background: Tensor | None = None
-) -> dict[str, Tensor]:
+def composite(weights: Tensor, rgb: Tensor, t_mid: Tensor, background: Tensor | None = None) -> dict[str, Tensor]:
     """Colour, depth and opacity of rays.
 
     Parameters

@@ -13,14 +13,37 @@ from nerf.train import train
 
 # 32x32 sphere of world radius 1 at the origin; supersampled so that the silhouette is smooth
 SCENE_ARGS = [
-    "--preset", "sphere", "--size", "32", "--views", "24", "--val-views", "2", "--test-views", "2",
-    "--supersample", "2", "--quiet",
+    "--preset",
+    "sphere",
+    "--size",
+    "32",
+    "--views",
+    "24",
+    "--val-views",
+    "2",
+    "--test-views",
+    "2",
+    "--supersample",
+    "2",
+    "--quiet",
 ]
 # grids and samples small enough for 2 shared CPU cores
 TINY = dict(
-    rays=512, n_coarse=24, n_fine=24, res_density=32, res_color=16, coarse_res_density=16,
-    coarse_res_color=8, val_every=0, ckpt_every=10**6, occ_warmup=16, occ_every=8, occ_res=32, grow_steps=(50, 120),
-    threads=1, device="cpu",
+    rays=512,
+    n_coarse=24,
+    n_fine=24,
+    res_density=32,
+    res_color=16,
+    coarse_res_density=16,
+    coarse_res_color=8,
+    val_every=0,
+    ckpt_every=10**6,
+    occ_warmup=16,
+    occ_every=8,
+    occ_res=32,
+    grow_steps=(50, 120),
+    threads=1,
+    device="cpu",
 )
 TRAIN_STEPS = 200
 LOG_EVERY = 10
@@ -54,5 +77,3 @@ def trained_run(root: Path) -> Path:
         assert res.step == TRAIN_STEPS
         _CACHE[key] = out
     return _CACHE[key]
-
-

@@ -15,7 +15,6 @@ from pathlib import Path
 
 import pytest
 from _badinput_util import make_dataset, train_run
-
 from _tiny_run import tiny_config, tiny_dataset, trained_run
 
 

@@ -15,11 +15,11 @@ import math
 import pytest
 import torch
 
-from nerfkit.errors import UserError
 from nerf.checkpoint import config_from_dict, config_to_dict
 from nerf.config import PRESETS, TrainConfig, lr_at, preset_config
 from nerf.encoding import harmonic_dim
 from nerf.model import NeRFModel
+from nerfkit.errors import UserError
 
 AABB = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
 
@@ -171,8 +171,15 @@ def test_unknown_preset_raises_user_error():
 
 def test_config_from_dict_accepts_good_values():
     cfg = config_from_dict(
-        {"iters": 7, "lr": 1, "skips": [1, 3], "view_dependent": False, "field": "mlp", "minutes": 0.5,
-         "lr-final": 1e-5},
+        {
+            "iters": 7,
+            "lr": 1,
+            "skips": [1, 3],
+            "view_dependent": False,
+            "field": "mlp",
+            "minutes": 0.5,
+            "lr-final": 1e-5,
+        },
         "cfg.json",
     )
     assert cfg.iters == 7

@@ -87,8 +87,9 @@ def test_growing_keeps_the_adam_state_of_the_mlp(tmp_path):
     opt.step()
     mlp = model.fine.color_mlp[0].weight
     state = opt.state[mlp]
-    loop = _Loop(cfg, tmp_path, torch.device("cpu"), 1, 0, True, 16, None, model, opt, torch.Generator(), None,
-                 None, True, 1.0)
+    loop = _Loop(
+        cfg, tmp_path, torch.device("cpu"), 1, 0, True, 16, None, model, opt, torch.Generator(), None, None, True, 1.0
+    )
     grow_grids(loop, 1)
     assert model.fine.density_grid.shape[-1] == 16
     assert loop.opt is not opt and loop.opt.state[mlp] is state

@@ -90,8 +90,15 @@ def test_march_samples_are_sorted_and_inside_occupied_cells():
     t_near = torch.full((300,), 1.0, dtype=torch.float64)
     t_far = torch.full((300,), 5.0, dtype=torch.float64)
     g = torch.Generator().manual_seed(0)
-    s = march_rays(t_near, t_far, step_for_voxel(d, 0.03), lambda ri, t: o[ri] + t[:, None] * d[ri],
-                   lambda p: occ.occupied(p.float()), perturb=True, generator=g)
+    s = march_rays(
+        t_near,
+        t_far,
+        step_for_voxel(d, 0.03),
+        lambda ri, t: o[ri] + t[:, None] * d[ri],
+        lambda p: occ.occupied(p.float()),
+        perturb=True,
+        generator=g,
+    )
     assert len(s) > 1000
     ri = s.ray_indices
     assert bool((ri[1:] >= ri[:-1]).all())
@@ -220,8 +227,9 @@ def test_occupied_box_bounds_every_occupied_cell():
     occ.n_updates += 1
     box = occ.occupied_box()
     cs = 0.2
-    torch.testing.assert_close(box, torch.tensor([[-1 + 2 * cs, -1 + 1 * cs, -1 + 7 * cs],
-                                                  [-1 + 5 * cs, -1 + 6 * cs, -1 + 9 * cs]]))
+    torch.testing.assert_close(
+        box, torch.tensor([[-1 + 2 * cs, -1 + 1 * cs, -1 + 7 * cs], [-1 + 5 * cs, -1 + 6 * cs, -1 + 9 * cs]])
+    )
     occ.binary.fill_(True)
     occ.n_updates += 1
     torch.testing.assert_close(occ.occupied_box(), occ.aabb)
@@ -233,8 +241,11 @@ def test_grid_read_equals_grid_sample(shape, split):
     g = torch.Generator().manual_seed(0)
     grid = torch.randn(*shape, generator=g, dtype=torch.float64, requires_grad=True)
     x = torch.rand(7001, 3, generator=g, dtype=torch.float64) * 2.4 - 1.2  # some outside: border
-    ref = F.grid_sample(grid, x.view(1, -1, 1, 1, 3), mode="bilinear", padding_mode="border",
-                        align_corners=True).view(shape[1], -1).t()
+    ref = (
+        F.grid_sample(grid, x.view(1, -1, 1, 1, 3), mode="bilinear", padding_mode="border", align_corners=True)
+        .view(shape[1], -1)
+        .t()
+    )
     (g_ref,) = torch.autograd.grad((ref * ref.detach().sin()).sum(), grid)
     out = grid_read(grid, x, split=split)
     (g_out,) = torch.autograd.grad((out * out.detach().sin()).sum(), grid)

@@ -145,10 +145,13 @@ def test_dense_early_stop_alone_matches_reference(run, val_rays):
     assert with_grad <= 0.8 * _n_ref(cfg), with_grad
 
 
-@pytest.mark.parametrize("early_stop", [
-    1e-4,
-    pytest.param(1e-2),
-])
+@pytest.mark.parametrize(
+    "early_stop",
+    [
+        1e-4,
+        pytest.param(1e-2),
+    ],
+)
 def test_dense_early_stop_error_is_bounded_by_its_threshold(run, val_rays, early_stop):
     """Samples behind transmittance ``early_stop`` carry at most that much weight in total: the
     opacity may fall by at most ``early_stop``, and the colour move by at most as much."""
@@ -305,20 +308,24 @@ def test_sparse_training_pass_reaches_both_fields(run, val_rays):
 
 def _missing_rays():
     """Rays that never enter the box [-1.1, 1.1]^3 within [near, far] = [1.42, 5.05]."""
-    o = torch.tensor([
-        [5.0, 0.0, 0.0],  # pointing away
-        [0.0, 5.0, 0.0],  # passing beside the box
-        [3.0, 3.0, 3.0],  # diagonal, away
-        [0.0, 0.0, 1.2],  # through the box, but all of it nearer than `near`
-        [-4.0, 1.2, 0.0],  # parallel to a face, just outside
-    ])
-    d = torch.tensor([
-        [1.0, 0.0, 0.0],
-        [1.0, 0.0, 0.0],
-        [1.0, 1.0, 0.0],
-        [0.0, 0.0, -2.0],
-        [1.0, 0.0, 0.0],
-    ])
+    o = torch.tensor(
+        [
+            [5.0, 0.0, 0.0],  # pointing away
+            [0.0, 5.0, 0.0],  # passing beside the box
+            [3.0, 3.0, 3.0],  # diagonal, away
+            [0.0, 0.0, 1.2],  # through the box, but all of it nearer than `near`
+            [-4.0, 1.2, 0.0],  # parallel to a face, just outside
+        ]
+    )
+    d = torch.tensor(
+        [
+            [1.0, 0.0, 0.0],
+            [1.0, 0.0, 0.0],
+            [1.0, 1.0, 0.0],
+            [0.0, 0.0, -2.0],
+            [1.0, 0.0, 0.0],
+        ]
+    )
     return o, d
 
 
@@ -428,8 +435,17 @@ def test_rays_reproduce_the_datagen_depth(sphere_dataset):
 
 
 def _tiny_model(sphere_dataset, **kw):
-    cfg = TrainConfig(res_density=16, res_color=8, coarse_res_density=8, coarse_res_color=8, n_coarse=16,
-                      n_fine=16, occ_res=16, grow_steps=(), **kw)
+    cfg = TrainConfig(
+        res_density=16,
+        res_color=8,
+        coarse_res_density=8,
+        coarse_res_color=8,
+        n_coarse=16,
+        n_fine=16,
+        occ_res=16,
+        grow_steps=(),
+        **kw,
+    )
     torch.manual_seed(0)
     return NeRFModel(cfg, sphere_dataset.aabb, sphere_dataset.near, sphere_dataset.far), cfg
 
@@ -504,4 +520,3 @@ def test_bf16_close_to_float32(run, val_rays, sampler):
     assert torch.isfinite(b["rgb"]).all()
     # bf16 has 8 bits of mantissa: the colour MLP's outputs move by ~1e-2 at most
     assert _diff(a, b)[0] < 1e-2
-

@@ -162,15 +162,11 @@ def test_sample_pdf_random_mode_follows_pdf():
     t = sample_pdf(edges, w, n, deterministic=False, generator=torch.Generator().manual_seed(0))
     p = (w / w.amax() + 1e-5)[0]
     p = p / p.sum()
-    counts = torch.tensor(
-        [((t >= edges[0, k]) & (t < edges[0, k + 1])).sum() for k in range(5)], dtype=torch.float64
-    )
+    counts = torch.tensor([((t >= edges[0, k]) & (t < edges[0, k + 1])).sum() for k in range(5)], dtype=torch.float64)
     counts[-1] += (t == 5.0).sum()
     observed = counts / n
     expected = p.clone()
-    expected[4] += expected[
-        3
-    ]  # the zero-width bin at 4.0 has no interior; its mass sits at t = 4.0
+    expected[4] += expected[3]  # the zero-width bin at 4.0 has no interior; its mass sits at t = 4.0
     expected[3] = 0.0
     assert torch.all((observed - expected).abs() < 0.015), (observed, expected)
     # within a bin the samples are uniform: the mean of those in [1.5, 4) is ~2.75
@@ -206,17 +202,13 @@ def test_stratified_jitter_inside_bins(dtype):
     g = torch.Generator().manual_seed(0)
     t_near = torch.rand(50, generator=g, dtype=dtype) * 3
     t_far = t_near + torch.rand(50, generator=g, dtype=dtype) * 5
-    t, edges = stratified_samples(
-        t_near, t_far, 16, perturb=True, generator=torch.Generator().manual_seed(1)
-    )
+    t, edges = stratified_samples(t_near, t_far, 16, perturb=True, generator=torch.Generator().manual_seed(1))
     assert torch.all(t >= edges[:, :-1]) and torch.all(t <= edges[:, 1:])
     assert torch.all(t[:, 1:] >= t[:, :-1])
     # actually jittered (not midpoints), and reproducible with the same generator seed
     t_mid, _ = stratified_samples(t_near, t_far, 16, perturb=False)
     assert (t - t_mid).abs().max() > 1e-3
-    t2, _ = stratified_samples(
-        t_near, t_far, 16, perturb=True, generator=torch.Generator().manual_seed(1)
-    )
+    t2, _ = stratified_samples(t_near, t_far, 16, perturb=True, generator=torch.Generator().manual_seed(1))
     assert torch.equal(t, t2)
     # the jitter is spread over each bin: relative positions are roughly uniform in [0, 1)
     rel = ((t - edges[:, :-1]) / (edges[:, 1:] - edges[:, :-1])).flatten()

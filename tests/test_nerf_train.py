@@ -27,6 +27,7 @@ from nerf.train import train
 from nerfkit.image import composite as composite_on
 from nerfkit.image import psnr_from_mse
 
+
 @pytest.fixture(scope="session")
 def data_dir(tmp_path_factory) -> Path:
     return tiny_dataset(tmp_path_factory.getbasetemp())
@@ -52,8 +53,11 @@ def val_psnr_and_baseline(run: Path) -> tuple[float, float]:
     gts, outs = [], []
     for i in range(fr.n):
         gts.append(composite_on(torch.from_numpy(fr.images[i]), bg))
-        outs.append(render_image(r.model, torch.from_numpy(fr.c2w[i]), fr.intrinsics(i), fr.width, fr.height,
-                                 r.config, bg)["rgb"])
+        outs.append(
+            render_image(r.model, torch.from_numpy(fr.c2w[i]), fr.intrinsics(i), fr.width, fr.height, r.config, bg)[
+                "rgb"
+            ]
+        )
     gt, out = torch.stack(gts), torch.stack(outs)
     psnr = psnr_from_mse(float(((out - gt) ** 2).mean()))
     const = gt.reshape(-1, 3).mean(0)
@@ -192,14 +196,38 @@ def test_train_cli_precedence(data_dir, tmp_path):
     """defaults <- --preset <- --config FILE <- flags, as written to RUN/config.json."""
     preset = PRESETS["mlp-small"]
     file_cfg = {
-        "iters": 1, "rays": 64, "n_coarse": 8, "n_fine": 8, "threads": 1, "device": "cpu", "val_every": 0,
-        "hidden": 16, "n_layers": 2, "skips": [1], "lr": 2e-3,
+        "iters": 1,
+        "rays": 64,
+        "n_coarse": 8,
+        "n_fine": 8,
+        "threads": 1,
+        "device": "cpu",
+        "val_every": 0,
+        "hidden": 16,
+        "n_layers": 2,
+        "skips": [1],
+        "lr": 2e-3,
     }
     cfg_file = tmp_path / "cfg.json"
     cfg_file.write_text(json.dumps(file_cfg))
     run = tmp_path / "run"
-    p = run_cli("nerf", "train", "--data", data_dir, "--out", run, "--preset", "mlp-small", "--config", cfg_file,
-                "--lr", "3e-3", "--n-fine", "4", "--no-progress")
+    p = run_cli(
+        "nerf",
+        "train",
+        "--data",
+        data_dir,
+        "--out",
+        run,
+        "--preset",
+        "mlp-small",
+        "--config",
+        cfg_file,
+        "--lr",
+        "3e-3",
+        "--n-fine",
+        "4",
+        "--no-progress",
+    )
     assert p.returncode == 0, p.stderr
     c = _config_json(run)
     default = TrainConfig()
@@ -219,13 +247,27 @@ def test_train_cli_precedence(data_dir, tmp_path):
 
 def test_train_cli_preset_named_in_the_config_file(data_dir, tmp_path):
     cfg_file = tmp_path / "cfg.json"
-    cfg_file.write_text(json.dumps({
-        "preset": "mlp-small", "iters": 1, "rays": 64, "n_coarse": 8, "n_fine": 8, "threads": 1,
-        "device": "cpu", "val_every": 0, "hidden": 16, "n_layers": 2, "skips": [],
-    }))
+    cfg_file.write_text(
+        json.dumps(
+            {
+                "preset": "mlp-small",
+                "iters": 1,
+                "rays": 64,
+                "n_coarse": 8,
+                "n_fine": 8,
+                "threads": 1,
+                "device": "cpu",
+                "val_every": 0,
+                "hidden": 16,
+                "n_layers": 2,
+                "skips": [],
+            }
+        )
+    )
     run = tmp_path / "run"
-    p = run_cli("nerf", "train", "--data", data_dir, "--out", run, "--config", cfg_file, "--hidden-dir", "8",
-                "--no-progress")
+    p = run_cli(
+        "nerf", "train", "--data", data_dir, "--out", run, "--config", cfg_file, "--hidden-dir", "8", "--no-progress"
+    )
     assert p.returncode == 0, p.stderr
     c = _config_json(run)
     assert c["preset"] == "mlp-small" and c["field"] == "mlp"
@@ -246,8 +288,9 @@ def test_tiny_run_depth_on_the_sphere(run_dir):
     diag = 2.0 * math.sqrt(3.0)  # the unit sphere's bounding box
     errs = []
     for i in range(fr.n):
-        out = render_image(r.model, torch.from_numpy(fr.c2w[i]), fr.intrinsics(i), fr.width, fr.height,
-                           r.config, torch.ones(3))
+        out = render_image(
+            r.model, torch.from_numpy(fr.c2w[i]), fr.intrinsics(i), fr.width, fr.height, r.config, torch.ones(3)
+        )
         assert torch.isfinite(out["depth_median"]).all() and torch.isfinite(out["depth"]).all()
         gt = torch.from_numpy(fr.depth[i])
         mask = (torch.from_numpy(fr.images[i, ..., 3]) > 0.5) & (gt > 0)
