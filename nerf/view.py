@@ -307,6 +307,8 @@ def view(cfg: ViewConfig, stop: threading.Event | None = None, ready=None) -> in
     finally:
         if renderer is not None:
             renderer.stop.set()
-            renderer.thread.join(timeout=30)
+            # a render in flight ends within a frame; a send to a client that went away can block,
+            # and the thread is a daemon: Ctrl-C must not wait on it
+            renderer.thread.join(timeout=5)
         server.stop()
     return renderer.n_renders if renderer is not None else 0
