@@ -129,7 +129,7 @@ def _extract(vol, with_color: bool):
 
 
 def render_training_depths(run, frames, min_opacity: float = 0.5, stride: int = 1, progress: bool = True) -> dict:
-    """Render the run at the training cameras: colour, median depth masked by opacity.
+    """Render the run at the training cameras (dense sampler): colour, median depth masked by opacity.
 
     Parameters
     ----------
@@ -145,12 +145,18 @@ def render_training_depths(run, frames, min_opacity: float = 0.5, stride: int = 
     dict with ``depths (m, h, w)``, ``colors (m, h, w, 3)``, ``c2w (m, 4, 4)``,
     ``intrinsics (m, 4)`` as float32 numpy arrays.
     """
+    import dataclasses
+
     import torch
     from tqdm import tqdm
 
-    from nerf.renderer import render_image
+    from nerf.renderer import render_image, render_options
 
     bg = torch.as_tensor(run.eval_background, dtype=torch.float32).reshape(3)
+    # depth maps from the dense sampler (64 stratified + 64 importance samples): its median depth
+    # is placed more finely than by the 16 resampled intervals of the sparse one (measured on the
+    # 2-minute demo run of primitives: tsdf F@1% 0.997 with it, 0.914 with the run's sparse sampler)
+    options = dataclasses.replace(render_options(run.config), sampler="dense", n_coarse=64, n_fine=64)
     idx = list(range(0, frames.n, max(1, int(stride))))
     depths, colors = [], []
     for i in tqdm(idx, desc="render depth", unit="view", disable=not progress, leave=False):
@@ -160,7 +166,7 @@ def render_training_depths(run, frames, min_opacity: float = 0.5, stride: int = 
             frames.intrinsics(i),
             frames.width,
             frames.height,
-            run.config,
+            options,
             bg,
         )
         d = out["depth_median"].cpu().numpy()
