@@ -109,6 +109,13 @@ def _view(argv: list[str]) -> int:
 
     n = view(cfg, ready=ready)
     print(f"viewer stopped ({n} renders)", flush=True)
+    import os
+    import threading
+
+    if any(t.is_alive() and not t.daemon for t in threading.enumerate() if t is not threading.main_thread()):
+        # a server thread that did not stop would keep the process alive after Ctrl-C
+        sys.stderr.flush()
+        os._exit(0)
     return 0
 
 

@@ -310,5 +310,15 @@ def view(cfg: ViewConfig, stop: threading.Event | None = None, ready=None) -> in
             # a render in flight ends within a frame; a send to a client that went away can block,
             # and the thread is a daemon: Ctrl-C must not wait on it
             renderer.thread.join(timeout=5)
-        server.stop()
+        _stop_server(server)
     return renderer.n_renders if renderer is not None else 0
+
+
+def _stop_server(server, timeout: float = 10.0) -> None:
+    """``server.stop()``, bounded: viser's shutdown can wait on a websocket that a closed browser
+    left half-open, so it runs in a daemon thread and Ctrl-C returns after ``timeout`` at most."""
+    t = threading.Thread(target=server.stop, name="nerf-view-stop", daemon=True)
+    t.start()
+    t.join(timeout)
+    if t.is_alive():
+        log.warning("viser server did not stop within %.0f s; leaving it to the exit", timeout)
