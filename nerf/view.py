@@ -299,11 +299,14 @@ def view(cfg: ViewConfig, stop: threading.Event | None = None, ready=None) -> in
         if ready is not None:
             ready(f"http://{cfg.host}:{server.get_port()}")
         stop = stop or threading.Event()
+        restore = _stop_on_signals(stop)
         try:
             while not stop.wait(0.2):
                 pass
         except KeyboardInterrupt:
             pass
+        finally:
+            restore()
     finally:
         if renderer is not None:
             renderer.stop.set()
@@ -312,6 +315,24 @@ def view(cfg: ViewConfig, stop: threading.Event | None = None, ready=None) -> in
             renderer.thread.join(timeout=5)
         _stop_server(server)
     return renderer.n_renders if renderer is not None else 0
+
+
+def _stop_on_signals(stop: threading.Event):
+    """SIGINT and SIGTERM set ``stop`` (from the main thread only). Installed explicitly: a process
+    started in the background of a script, or by a parent that ignores SIGINT, inherits SIGINT
+    ignored, and Python then never raises KeyboardInterrupt. Returns a function restoring the
+    previous handlers."""
+    import signal
+
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def restore() -> None:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+    return restore
 
 
 def _stop_server(server, timeout: float = 10.0) -> None:

@@ -163,3 +163,26 @@ def test_viewer_in_chromium(report_run, tmp_path):
         if p.poll() is None:
             p.kill()
             p.wait()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_viewer_stops_on_a_signal_even_when_started_with_sigint_ignored(report_run, sig):
+    """A process started in the background of a script (or by a parent that ignores SIGINT)
+    inherits SIGINT ignored, and Python then never raises KeyboardInterrupt: the viewer installs
+    its own handlers, so Ctrl-C (and SIGTERM) still stop it cleanly."""
+    pytest.importorskip("viser")
+
+    def ignore_sigint():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    p = popen_cli("nerf", "view", "--run", report_run, "--port", "0", "--device", "cpu", preexec_fn=ignore_sigint)
+    out_lines: list[str] = []
+    threading.Thread(target=lambda: out_lines.extend(iter(p.stdout.readline, "")), daemon=True).start()
+    try:
+        assert wait_for(lambda: any(ln.startswith("viewer: ") for ln in out_lines), 90), out_lines
+        p.send_signal(sig)
+        assert p.wait(timeout=30) == 0
+        assert wait_for(lambda: any("viewer stopped" in ln for ln in out_lines), 5), out_lines
+    finally:
+        if p.poll() is None:
+            p.kill()
