@@ -129,7 +129,7 @@ def exclusive_sum_packed(values: Tensor, ray_indices: Tensor, n_rays: int) -> Te
     if values.shape[0] == 0:
         return values
     cs = torch.cumsum(values.double(), 0) - values.double()
-    starts, counts = ray_starts(ray_indices, n_rays)
+    starts, _ = ray_starts(ray_indices, n_rays)
     first = cs[starts.clamp(max=values.shape[0] - 1)]
     return (cs - first[ray_indices]).clamp_min(0).to(values.dtype)
 

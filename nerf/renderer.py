@@ -313,7 +313,7 @@ def render_rays_sparse_reference(model, origins, dirs, options: RenderOptions, b
     t_far = torch.where(hit, t_far, t_near)
     step = step_for_voxel(dirs, options.march_step * march_voxel(model))
     n_steps = torch.ceil((t_far - t_near).clamp_min(0) / step).long()
-    k = torch.arange(max(int(n_steps.max()), 1), dtype=t_near.dtype)
+    k = torch.arange(max(int(n_steps.max()), 1), dtype=t_near.dtype, device=t_near.device)
     t0 = t_near[:, None] + k * step[:, None]
     t1 = torch.minimum(t0 + step[:, None], t_far[:, None])
     valid = (k < n_steps[:, None]) & (t1 > t0)
@@ -327,12 +327,12 @@ def render_rays_sparse_reference(model, origins, dirs, options: RenderOptions, b
     packed = PackedSamples(ri, t0[ri, ki], t1[ri, ki], tm[ri, ki], n_rays)
     w = w_dense[ri, ki]
     w_pdf = torch.where(w > options.color_min_weight, w, torch.zeros_like(w))
-    fr = (torch.zeros(n_rays).index_add(0, ri, w_pdf) > 0).nonzero().squeeze(1)
+    fr = (accumulate_packed(w_pdf, None, ri, n_rays) > 0).nonzero().squeeze(1)
     edges = sample_edges_packed(packed, w_pdf, fr, options.n_fine + 1, deterministic=True)
     full = dataclasses.replace(options, color_min_weight=0.0)
     _, out_f = _fine_pass(model.fine, origins[fr], dirs[fr], viewdirs[fr], edges, background[fr], full, True)
     out = {key: out_c[key].index_put((fr,), out_f[key]) for key in ("rgb", "opacity", "depth")}
-    out["depth_median"] = torch.zeros(n_rays).index_put((fr,), out_f["depth_median"])
+    out["depth_median"] = origins.new_zeros(n_rays).index_put((fr,), out_f["depth_median"])
     out["rgb_coarse"] = out_c["rgb"]
     return out
 
