@@ -99,7 +99,7 @@ def run_job(scene: str, data: Path, name: str, overrides: dict, minutes: float, 
     rec = _train_record(scene, name, minutes, result, cpu0, t0, at, args, overrides, run_dir)
     ev = eval_run(PsnrConfig(run=str(run_dir), split="test", save_images=False))
     mean = ev["mean"]
-    for k in ("psnr", "ssim", "psnr_masked", "depth_mae_rel", "depth_median_mae_rel"):
+    for k in ("psnr", "ssim", "psnr_masked", "depth_mae_rel", "depth_median_mae_rel", "depth_median_miss"):
         rec[k] = mean.get(k)
     run = load_run(run_dir)
     gt = load_mesh(load_dataset(data, splits=("train",), load_depth=False).mesh_path)
@@ -166,8 +166,8 @@ def _fmt(x, spec=".3f", scale=1.0):
 
 def table(rows: list[dict], psnr_key: str) -> str:
     head = (
-        "| scene | config | train | steps | PSNR@120s | PSNR end | depth MAE median | depth MAE expected "
-        "| extractor | F@0.5% | F@1% | Chamfer-L1 | vertices | extract s |"
+        "| scene | config | train | steps | PSNR@120s | PSNR end | depth MAE expected | depth MAE median "
+        "| no median | extractor | F@0.5% | F@1% | Chamfer-L1 | vertices | extract s |"
     )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
@@ -184,8 +184,9 @@ def table(rows: list[dict], psnr_key: str) -> str:
                         str(r["steps"]) if first else "",
                         _fmt(r.get(psnr_key), ".2f") if first else "",
                         _fmt(r["psnr"], ".2f") if first else "",
-                        (_fmt(r["depth_median_mae_rel"], ".2f", 100) + "%") if first else "",
                         (_fmt(r["depth_mae_rel"], ".2f", 100) + "%") if first else "",
+                        (_fmt(r["depth_median_mae_rel"], ".2f", 100) + "%") if first else "",
+                        (_fmt(r.get("depth_median_miss"), ".2f", 100) + "%") if first else "",
                         m,
                         _fmt(g["F@0.5%"]),
                         _fmt(g["F@1%"]),
@@ -228,8 +229,8 @@ def plot(rows: list[dict], ablations: list[dict], path: Path) -> None:
         axs[1].bar([i - 0.2 for i in x], [a["mc"]["F@1%"] for a in ablations], 0.4, label="F@1% (mc)")
         axs[1].bar([i + 0.2 for i in x], [a["tsdf"]["F@1%"] for a in ablations], 0.4, label="F@1% (tsdf)")
         ax2 = axs[1].twinx()
-        ax2.plot(list(x), [100 * a["depth_median_mae_rel"] for a in ablations], "k^-", label="median depth MAE %")
-        ax2.set_ylabel("median depth MAE (% of diagonal)")
+        ax2.plot(list(x), [100 * a["depth_mae_rel"] for a in ablations], "k^-", label="depth MAE %")
+        ax2.set_ylabel("expected depth MAE (% of diagonal)")
         axs[1].set_xticks(list(x), names, fontsize=7, rotation=20)
         axs[1].set_ylim(0, 1.05)
         axs[1].set_title(f"ablations, {ablations[0]['minutes']:g} min of training")
@@ -294,7 +295,8 @@ def write_results(out: Path, rows: list, ablations: list, args, argv, elapsed_s:
         f"# Geometry benchmark\n\n`{meta['command']}`, {meta['date']}, {meta['cpus']} cores, torch "
         f"{meta['torch']}, {meta['elapsed_min']:.0f} min in all. {args.size}x{args.size}, {args.views} "
         f"training / {args.test_views} test views. Depth MAE: inside the mask (alpha > 0.5), % of the GT "
-        "diagonal; F-score at % of the GT diagonal; both extractors with `eval mesh` defaults.\n",
+        "diagonal; the median depth where the render has one, 'no median' the share of the mask where its "
+        "opacity stays below 0.5; F-score at % of the GT diagonal; both extractors with `eval mesh` defaults.\n",
         "## Default, every scene\n",
         table(rows, key),
     ]

@@ -14,8 +14,9 @@ PSNR inside the GT foreground (alpha > 0.5) and, where the dataset has depth, th
 depth error inside the foreground (scene units, and as a fraction of the GT mesh's bbox diagonal,
 or of the aabb diagonal when there is no GT mesh), for both the expected depth (``depth_mae*``:
 ``sum w t / opacity``) and the median depth (``depth_median_mae*``: where the transmittance
-crosses 0.5; a pixel whose rendered opacity stays below 0.5 has median depth 0 and so counts its
-whole GT depth as error). The PNG's depth panel shows the median depth. Means skip views where a
+crosses 0.5, scored where the rendered opacity reaches 0.5; ``depth_median_miss`` is the fraction
+of the foreground where it does not, so has no median depth). The PNG's depth panel shows the
+median depth. Means skip views where a
 value is undefined.
 """
 
@@ -72,7 +73,9 @@ def view_metrics(
     pred_depth, gt_depth : (h, w) float or None
         z-depth; gt 0 = no hit. ``pred_depth`` is the expected depth (``sum w t / opacity``).
     pred_depth_median : (h, w) float or None
-        Where the rendered transmittance crosses 0.5 (``depth_median_mae*`` keys).
+        Where the rendered transmittance crosses 0.5, 0 where the opacity stays below 0.5: scored
+        where it is positive (``depth_median_mae*``), with ``depth_median_miss`` the fraction of
+        the foreground (with a GT hit) where it is 0.
     diagonal : float or None
         Scene size for the relative depth error.
     """
@@ -88,9 +91,12 @@ def view_metrics(
         out["depth_mae"] = mae
         out["depth_mae_rel"] = mae / diagonal if diagonal else float("nan")
         if pred_depth_median is not None:
-            mae = metrics.depth_mae(pred_depth_median, gt_depth, mask)
+            fg = (np.asarray(gt_depth) > 0) & (mask if mask is not None else True)
+            hit = np.asarray(pred_depth_median) > 0
+            mae = metrics.depth_mae(pred_depth_median, gt_depth, fg & hit)
             out["depth_median_mae"] = mae
             out["depth_median_mae_rel"] = mae / diagonal if diagonal else float("nan")
+            out["depth_median_miss"] = float((fg & ~hit).sum() / fg.sum()) if fg.any() else float("nan")
     return out
 
 

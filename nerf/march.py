@@ -153,6 +153,23 @@ def accumulate_packed(weights: Tensor, values: Tensor | None, ray_indices: Tenso
     return out.index_add(0, ray_indices, weights[:, None] * values)
 
 
+def blur_weights_packed(weights: Tensor, ray_indices: Tensor) -> Tensor:
+    """mip-NeRF's blur of a pdf before resampling, on packed samples: each weight becomes the mean
+    of its max with the previous and its max with the next sample of the same ray, so the mass of
+    a sample spreads into its neighbours (a surface just before the first sample that saw it is
+    still resampled).
+
+    weights : (n,), ray_indices : (n,) sorted -> (n,)
+    """
+    same_prev = torch.zeros_like(ray_indices, dtype=torch.bool)
+    same_prev[1:] = ray_indices[1:] == ray_indices[:-1]
+    prev = torch.where(same_prev, weights.roll(1), torch.zeros_like(weights))
+    same_next = torch.zeros_like(same_prev)
+    same_next[:-1] = same_prev[1:]
+    nxt = torch.where(same_next, weights.roll(-1), torch.zeros_like(weights))
+    return 0.5 * (torch.maximum(prev, weights) + torch.maximum(weights, nxt))
+
+
 def sample_edges_packed(
     samples: PackedSamples,
     weights: Tensor,

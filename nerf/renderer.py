@@ -8,11 +8,13 @@ Two samplers, both coarse then fine (``RenderOptions.sampler``):
     (``nerf.march``). Their coarse densities are evaluated in growing groups along each ray
     (4, 8, 16, ... samples), and a ray stops once its transmittance falls below ``early_stop``.
     The fine pass draws ``n_fine + 1`` interval edges from the coarse weights (inverse transform
-    sampling; weights at most ``color_min_weight`` count as 0) and evaluates the fine field at
-    the ``n_fine`` interval midpoints only. Colour is evaluated only where a sample's weight
-    exceeds ``color_min_weight``. Rays that miss the box of occupied cells, or cross only empty
-    cells, render the background with no evaluation at all; rays whose coarse weights are all
-    below the threshold keep their coarse result (no fine pass).
+    sampling; weights at most ``color_min_weight`` count as 0; blurred as mip-NeRF's, each the
+    mean of its max with either neighbour, so that the fine pass also covers the coarse interval
+    in front of the first one that turned opaque: the coarser field's surface lags the fine one)
+    and evaluates the fine field at the ``n_fine`` interval midpoints only. Colour is evaluated
+    only where a sample's weight exceeds ``color_min_weight``. Rays that miss the box of occupied
+    cells, or cross only empty cells, render the background with no evaluation at all; rays whose
+    coarse weights are all below the threshold keep their coarse result (no fine pass).
 
 ``"dense"`` (PyTorch3D's NeRF; ``render_rays_dense``)
     ``n_coarse`` stratified samples over ``[near, far]`` clipped to the box, then ``n_fine``
@@ -43,6 +45,7 @@ from torch.nn import functional as F
 from nerf.march import (
     PackedSamples,
     accumulate_packed,
+    blur_weights_packed,
     march_rays,
     rank_in_ray,
     render_weights_packed,
@@ -51,7 +54,14 @@ from nerf.march import (
 )
 from nerf.rays import image_rays, ray_aabb
 from nerf.sampling import merge_samples, sample_pdf, stratified_samples
-from nerf.volrend import composite, median_depth, optical_thickness, render_transmittance, render_weights
+from nerf.volrend import (
+    composite,
+    median_depth,
+    optical_thickness,
+    render_transmittance,
+    render_weights,
+    termination_depth,
+)
 
 
 class Field(Protocol):
@@ -244,7 +254,8 @@ def _composite_packed(field, pts, viewdirs, samples: PackedSamples, sigma, backg
     rgb = _color(field, pts[cm], viewdirs[ri[cm]], options.bf16)
     opacity = accumulate_packed(w, None, ri, n_rays)
     color = accumulate_packed(w[cm], rgb, ri[cm], n_rays) + (1.0 - opacity).clamp_min(0)[:, None] * background
-    depth_sum = accumulate_packed(w * samples.t_mid, None, ri, n_rays)
+    edges = torch.stack([samples.t_starts, samples.t_ends], -1)
+    depth_sum = accumulate_packed(w * termination_depth(sigma[:, None], edges)[:, 0], None, ri, n_rays)
     depth = torch.where(opacity > 1e-6, depth_sum / opacity.clamp_min(1e-6), torch.zeros_like(opacity))
     n_color = torch.bincount(ri[cm], minlength=n_rays)
     return w, {"rgb": color, "opacity": opacity, "depth": depth, "n_color": n_color}
@@ -260,7 +271,7 @@ def _fine_pass(field, origins, dirs, viewdirs, edges, background, options, with_
     cmask = w.detach() > options.color_min_weight
     ci, ck = cmask.nonzero(as_tuple=True)
     rgb = pts.new_zeros(m, k, 3).index_put((ci, ck), _color(field, pts[ci, ck], viewdirs[ci], options.bf16))
-    out = composite(w, rgb, t, background)
+    out = composite(w, rgb, termination_depth(sigma, edges), background)
     if with_median:
         with torch.no_grad():
             out["depth_median"] = median_depth(sigma.detach(), edges)
@@ -279,8 +290,9 @@ def render_rays_sparse(
     idx, sigma_c = densities_until_opaque(model.coarse, pts_all, march, options.early_stop)
     coarse = march.select(idx)
     w_c, out_c = _composite_packed(model.coarse, pts_all[idx], viewdirs, coarse, sigma_c, background, options)
-    # --- fine pass: intervals resampled from the coarse weights that matter
+    # --- fine pass: intervals resampled from the coarse weights that matter, blurred
     w_pdf = torch.where(w_c.detach() > options.color_min_weight, w_c.detach(), torch.zeros_like(w_c))
+    w_pdf = blur_weights_packed(w_pdf, coarse.ray_indices)
     has_mass = accumulate_packed(w_pdf, None, coarse.ray_indices, n_rays) > 0
     fr = has_mass.nonzero().squeeze(1)
     edges = sample_edges_packed(coarse, w_pdf, fr, options.n_fine + 1, deterministic=not train, generator=generator)
@@ -322,11 +334,12 @@ def render_rays_sparse_reference(model, origins, dirs, options: RenderOptions, b
     sigma = model.coarse.density(pts.reshape(-1, 3)).view(tm.shape) * valid
     w_dense, _, _ = render_weights(sigma, (t1 - t0) * valid)
     rgb = model.coarse.color(pts.reshape(-1, 3), viewdirs[:, None].expand_as(pts).reshape(-1, 3)).view(*tm.shape, 3)
-    out_c = composite(w_dense, rgb, tm, background)
+    out_c = composite(w_dense, rgb, termination_depth(sigma[..., None], torch.stack([t0, t1], -1))[..., 0], background)
     ri, ki = valid.nonzero(as_tuple=True)
     packed = PackedSamples(ri, t0[ri, ki], t1[ri, ki], tm[ri, ki], n_rays)
     w = w_dense[ri, ki]
     w_pdf = torch.where(w > options.color_min_weight, w, torch.zeros_like(w))
+    w_pdf = blur_weights_packed(w_pdf, ri)
     fr = (accumulate_packed(w_pdf, None, ri, n_rays) > 0).nonzero().squeeze(1)
     edges = sample_edges_packed(packed, w_pdf, fr, options.n_fine + 1, deterministic=True)
     full = dataclasses.replace(options, color_min_weight=0.0)
@@ -379,9 +392,7 @@ def render_rays_dense(
     t_c, edges_c = stratified_samples(t_near, t_far, options.n_coarse, perturb=train, generator=generator)
     pts_c = origins[:, None] + t_c[..., None] * dirs[:, None]
     mask_c = _occupied_mask(occ, hit, pts_c)
-    w_c, out_c = dense_pass(
-        model.coarse, pts_c, viewdirs, mask_c, edges_c, t_c, background, options, options.early_stop
-    )
+    w_c, out_c = dense_pass(model.coarse, pts_c, viewdirs, mask_c, edges_c, background, options, options.early_stop)
     # --- fine pass: importance samples from the coarse weights, merged with the coarse samples
     t_f = sample_pdf(edges_c, w_c, options.n_fine, deterministic=not train, generator=generator)
     t, edges = merge_samples(t_c, t_f, t_near, t_far)
@@ -402,7 +413,6 @@ def render_rays_dense(
         viewdirs,
         mask,
         edges,
-        t,
         background,
         options,
         options.early_stop if cheap else 0.0,
@@ -422,7 +432,6 @@ def dense_pass(
     viewdirs,
     mask,
     edges,
-    t_mid,
     background,
     options: RenderOptions,
     early_stop: float,
@@ -436,7 +445,7 @@ def dense_pass(
     ``options.color_min_weight`` (elsewhere it contributes at most that weight times a colour).
 
     pts : (n_rays, n, 3), viewdirs : (n_rays, 3), mask : (n_rays, n) bool,
-    edges : (n_rays, n + 1), t_mid : (n_rays, n).
+    edges : (n_rays, n + 1).
     Returns weights (n_rays, n) and the composite dict (with ``depth_median`` when
     ``with_median``, ``n_evals`` counting the pre-pass, and ``n_color``).
     """
@@ -459,7 +468,7 @@ def dense_pass(
         sigma, rgb = eval_field_masked(field, pts, viewdirs, mask, options.bf16)
         w, _, _ = render_weights(sigma, deltas)
         cmask = mask
-    out = composite(w, rgb, t_mid, background)
+    out = composite(w, rgb, termination_depth(sigma, edges), background)
     if with_median:
         with torch.no_grad():
             out["depth_median"] = median_depth(sigma.detach(), edges)
@@ -488,7 +497,7 @@ def render_rays_dense_reference(model, origins, dirs, options: RenderOptions, ba
     sigma, rgb = eval_field_masked(model.fine, pts, viewdirs, torch.ones_like(t, dtype=torch.bool))
     sigma = sigma * hit[:, None]
     w, _, _ = render_weights(sigma, edges[:, 1:] - edges[:, :-1])
-    out = composite(w, rgb, t, background)
+    out = composite(w, rgb, termination_depth(sigma, edges), background)
     out["depth_median"] = median_depth(sigma, edges)
     return out
 

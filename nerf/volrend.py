@@ -68,6 +68,28 @@ def render_weights(sigma: Tensor, deltas: Tensor) -> tuple[Tensor, Tensor, Tenso
     return weights, trans, alpha
 
 
+def termination_depth(sigma: Tensor, edges: Tensor) -> Tensor:
+    """Expected ray parameter of termination inside each interval, given termination there.
+
+    With constant density ``sigma`` over ``[t_k, t_k + delta_k]`` the ray terminates at ``t`` with
+    density proportional to ``exp(-sigma (t - t_k))``, whose mean is ``t_k + delta_k g(tau_k)``,
+    ``g(tau) = 1 / tau - 1 / (exp(tau) - 1)``: the midpoint for a transparent interval
+    (``g -> 1/2``), the interval's start plus ``1 / sigma`` for an opaque one (``g -> 1 / tau``).
+    Compositing with these instead of the midpoints gives the expected depth of the same
+    piecewise-constant density that the weights come from, without the midpoints' bias of up to
+    half an interval behind an opaque surface. No gradient (depth is reported, not trained).
+
+    sigma : (..., n), edges : (..., n + 1) sorted -> (..., n)
+    """
+    with torch.no_grad():
+        deltas = (edges[..., 1:] - edges[..., :-1]).clamp_min(0)
+        tau = optical_thickness(sigma.detach(), deltas)
+        small = tau < 1e-2
+        big = torch.where(small, torch.ones_like(tau), tau)
+        g = torch.where(small, 0.5 - tau / 12.0 + tau**3 / 720.0, 1.0 / big - 1.0 / torch.expm1(big))
+        return edges[..., :-1] + deltas * g.clamp(0.0, 0.5)
+
+
 def accumulate(weights: Tensor, values: Tensor | None = None) -> Tensor:
     """Sum of ``weights`` (..., n) times ``values`` (..., n, c) over samples -> (..., c).
 
@@ -86,7 +108,8 @@ def composite(weights: Tensor, rgb: Tensor, t_mid: Tensor, background: Tensor | 
     weights : (n_rays, n_samples)
     rgb : (n_rays, n_samples, 3)
     t_mid : (n_rays, n_samples)
-        Ray parameter of each sample (z-depth, see ``nerf.rays``).
+        Ray parameter that the depth gives each sample (z-depth, see ``nerf.rays``): the
+        interval's midpoint, or :func:`termination_depth` (what the renderers pass).
     background : (3,) or (n_rays, 3), optional
         Composited with weight ``1 - opacity``.
 

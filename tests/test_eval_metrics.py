@@ -84,6 +84,30 @@ def test_masked_psnr_only_counts_mask():
         metrics.masked_psnr(pred, gt, np.ones((5, 6), bool))
 
 
+def test_view_metrics_depth_scores_expected_and_median_depth():
+    """Hand-built 8 x 8 view: GT depth 2 on the 32-pixel foreground (alpha 1), no hit elsewhere.
+    The expected depth is scored on the whole foreground; the median only where the render has
+    one (> 0), with the rest counted as its miss fraction, not as an error of the whole depth."""
+    from eval.psnr import view_metrics
+
+    gt = np.zeros((8, 8, 4))
+    gt[:4, :, 3] = 1.0
+    gt_depth = np.where(gt[..., 3] > 0, 2.0, 0.0)
+    exp_depth = gt_depth + 0.1 * (gt[..., 3] > 0)  # off by 0.1 everywhere in the foreground
+    med = gt_depth.copy()
+    med[0, :2] = 2.3  # off by 0.3 on 2 pixels
+    med[1, :2] = 0.0  # no median (opacity < 0.5) on 2 pixels
+    med[6, 6] = 5.0  # outside the foreground: not scored
+    out = view_metrics(np.ones((8, 8, 3)), gt, np.ones(3), exp_depth, gt_depth, 4.0, med)
+    assert abs(out["depth_mae"] - 0.1) < 1e-12 and abs(out["depth_mae_rel"] - 0.025) < 1e-12
+    assert abs(out["depth_median_mae"] - 0.6 / 30) < 1e-12
+    assert abs(out["depth_median_mae_rel"] - 0.6 / 30 / 4) < 1e-12
+    assert out["depth_median_miss"] == 2 / 32
+    # no median anywhere: undefined error, everything missed
+    out = view_metrics(np.ones((8, 8, 3)), gt, np.ones(3), exp_depth, gt_depth, 4.0, np.zeros((8, 8)))
+    assert math.isnan(out["depth_median_mae"]) and out["depth_median_miss"] == 1.0
+
+
 def test_depth_mae_skips_no_hit_and_mask():
     gt = np.array([[1.0, 2.0], [0.0, 4.0]])
     pred = np.array([[1.5, 2.0], [9.0, 3.0]])

@@ -14,6 +14,7 @@ from nerf.fields import grid_read
 from nerf.march import (
     PackedSamples,
     accumulate_packed,
+    blur_weights_packed,
     exclusive_sum_packed,
     march_rays,
     rank_in_ray,
@@ -209,6 +210,34 @@ def test_sample_edges_rejects_rays_without_weight():
         sample_edges_packed(s, w, torch.tensor([0]), 5, deterministic=True)
     with pytest.raises(ValueError, match="n_edges"):
         sample_edges_packed(s, w, torch.tensor([0]), 1, deterministic=True)
+
+
+def test_blur_weights_match_mipnerf_per_ray():
+    """Packed blur against a per-ray loop of mip-NeRF's formula (0.5 (max(w[k-1], w[k]) +
+    max(w[k], w[k+1])), no neighbour across a ray's ends), with one-sample and empty rays."""
+    g = torch.Generator().manual_seed(3)
+    counts = [5, 1, 0, 7, 2]
+    ri = torch.repeat_interleave(torch.arange(len(counts)), torch.tensor(counts))
+    w = torch.rand(len(ri), generator=g, dtype=torch.float64)
+    w[torch.rand(len(ri), generator=g) < 0.3] = 0.0
+    got = blur_weights_packed(w, ri)
+    ref, i = [], 0
+    for c in counts:
+        row = w[i : i + c].tolist()
+        for k in range(c):
+            left = max(row[k - 1], row[k]) if k > 0 else row[k]
+            right = max(row[k], row[k + 1]) if k + 1 < c else row[k]
+            ref.append(0.5 * (left + right))
+        i += c
+    torch.testing.assert_close(got, torch.tensor(ref, dtype=torch.float64), atol=0, rtol=0)
+    # a lone spike spreads half its mass into each neighbour of its own ray only
+    spike = torch.zeros(6, dtype=torch.float64)
+    spike[2] = 1.0
+    ri2 = torch.tensor([0, 0, 0, 0, 1, 1])
+    assert blur_weights_packed(spike, ri2).tolist() == [0.0, 0.5, 1.0, 0.5, 0.0, 0.0]
+    spike = torch.zeros(6, dtype=torch.float64)
+    spike[3] = 1.0
+    assert blur_weights_packed(spike, ri2).tolist() == [0.0, 0.0, 0.5, 1.0, 0.0, 0.0]
 
 
 def test_dilate_grows_by_one_cell():

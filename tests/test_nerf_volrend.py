@@ -7,7 +7,14 @@ import math
 import pytest
 import torch
 
-from nerf.volrend import MAX_TAU, composite, optical_thickness, render_transmittance, render_weights
+from nerf.volrend import (
+    MAX_TAU,
+    composite,
+    optical_thickness,
+    render_transmittance,
+    render_weights,
+    termination_depth,
+)
 
 DTYPES = [torch.float32, torch.float64]
 
@@ -284,3 +291,58 @@ def test_composite_depth_and_background_per_ray(dtype):
     torch.testing.assert_close(out["rgb"], rgb_ref)
     # depth is an expected value of t: inside the sampled range where the opacity is not tiny
     assert torch.all(out["depth"][2:] >= t_mid[2:, 0]) and torch.all(out["depth"][2:] <= t_mid[2:, -1])
+
+
+def _termination_mean_quadrature(sigma: float, t0: float, t1: float, n: int = 200_000) -> float:
+    """Float64 twin of termination_depth for one interval: the mean of t under the termination
+    density sigma exp(-sigma (t - t0)) on [t0, t1], by the midpoint rule on n sub-intervals."""
+    if t1 <= t0:
+        return t0
+    t = t0 + (torch.arange(n, dtype=torch.float64) + 0.5) * (t1 - t0) / n
+    p = torch.exp(-sigma * (t - t0))
+    return float((p * t).sum() / p.sum())
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_termination_depth_matches_quadrature(dtype):
+    sigma, edges = _random_block(3, 12, torch.float64, seed=5, sigma_scale=80.0)
+    got = termination_depth(sigma.to(dtype), edges.to(dtype)).double()
+    tol = 1e-9 if dtype == torch.float64 else 2e-5
+    for r in range(3):
+        for k in range(12):
+            ref = _termination_mean_quadrature(float(sigma[r, k]), float(edges[r, k]), float(edges[r, k + 1]))
+            assert abs(float(got[r, k]) - ref) < tol, (r, k, float(sigma[r, k]))
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_termination_depth_limits_and_extremes(dtype):
+    edges = torch.tensor([[1.0, 1.5, 2.0, 2.0, 3.0, 4.0, 5.0]], dtype=dtype)
+    sigma = torch.tensor([[0.0, 1e-9, 7.0, 1e30, math.inf, 1e4]], dtype=dtype)
+    got = termination_depth(sigma, edges)[0]
+    assert torch.isfinite(got).all()
+    assert got[0] == 1.25  # transparent: the midpoint
+    assert abs(float(got[1]) - 1.75) < 1e-6
+    assert float(got[2]) == 2.0  # zero-width interval: its start
+    # opaque: the start, up to delta / MAX_TAU (the optical thickness is clamped there)
+    assert abs(float(got[3]) - 2.0) <= 1.01 / MAX_TAU and abs(float(got[4]) - 3.0) <= 1.01 / MAX_TAU
+    assert abs(float(got[5]) - (4.0 + 1e-4)) < 1e-6  # t0 + 1 / sigma
+    assert torch.all((got >= edges[0, :-1]) & (got <= 0.5 * (edges[0, 1:] + edges[0, :-1])))
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("n", [4, 16, 128])
+def test_step_density_expected_depth_without_midpoint_bias(dtype, n):
+    """A density step at an interval edge D, sigma after it: the expected termination depth is
+    D + 1 / sigma whatever the interval width (the midpoints would put it half an interval
+    behind, at D + delta / 2)."""
+    near, far, sig = 1.0, 7.0, 1e3
+    edges = torch.linspace(near, far, n + 1, dtype=torch.float64).expand(2, n + 1).contiguous()
+    k = n // 2
+    d = float(edges[0, k])
+    sigma = torch.zeros(2, n, dtype=torch.float64)
+    sigma[:, k:] = sig
+    w, _, _ = render_weights(sigma.to(dtype), (edges[:, 1:] - edges[:, :-1]).to(dtype))
+    out = composite(w, torch.ones(2, n, 3, dtype=dtype), termination_depth(sigma.to(dtype), edges.to(dtype)))
+    torch.testing.assert_close(
+        out["depth"].double(), torch.full((2,), d + 1 / sig, dtype=torch.float64), atol=2e-5, rtol=0
+    )
