@@ -88,6 +88,11 @@ class TrainConfig:
         "fine samples per ray (sparse: intervals resampled from the coarse weights; dense: importance samples merged "
         "with the coarse ones)",
     )
+    n_fine_test: int = _f(
+        64,
+        "fine samples per ray when rendering a view (evaluation, validation, renders, mesh extraction; training "
+        "uses n_fine): the fine field is sharper than 16 intervals resolve (0 = n_fine)",
+    )
     background: str = _f(
         "white",
         "background composited under the images' alpha: white, black, or random (per ray in training; white at "

@@ -83,6 +83,7 @@ class RenderOptions:
     sampler: str = "sparse"
     n_coarse: int = 64  # dense sampler: stratified samples per ray
     n_fine: int = 16  # fine samples per ray (sparse: resampled intervals; dense: merged)
+    n_fine_test: int = 64  # n_fine when rendering with train=False (0 = n_fine)
     march_step: float = 2.0  # sparse sampler: coarse step in voxels of the fine grid
     early_stop: float = 1e-4  # stop a ray once its transmittance falls below this (0 = off)
     color_min_weight: float = 1e-4  # colour only where the weight exceeds this (0 = everywhere)
@@ -95,6 +96,8 @@ class RenderOptions:
         for name in ("n_coarse", "n_fine", "chunk"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name}: must be positive, got {getattr(self, name)}")
+        if self.n_fine_test < 0:
+            raise ValueError(f"n_fine_test: must be >= 0, got {self.n_fine_test}")
         if not self.march_step > 0:
             raise ValueError(f"march_step: must be positive, got {self.march_step}")
 
@@ -124,7 +127,8 @@ def render_rays(
         ``dirs`` need not be unit length; ``t`` is measured in units of ``|dirs|``.
     background : (3,) or (n_rays, 3)
     train : bool
-        Jittered samples and random quantiles (True) or midpoints and fixed quantiles (False).
+        Jittered samples and random quantiles (True) or midpoints, fixed quantiles and
+        ``options.n_fine_test`` fine samples (False).
 
     Returns
     -------
@@ -136,8 +140,17 @@ def render_rays(
     fine pass), ``n_evals (n_rays,)`` and ``n_color (n_rays,)``.
     """
     background = background.expand(origins.shape[0], 3)
+    if not train:
+        options = test_options(options)
     fn = render_rays_sparse if options.sampler == "sparse" else render_rays_dense
     return fn(model, origins, dirs, options, background=background, train=train, generator=generator)
+
+
+def test_options(options: RenderOptions) -> RenderOptions:
+    """The options a test-time render uses: ``n_fine_test`` fine samples (unless 0)."""
+    if options.n_fine_test > 0 and options.n_fine_test != options.n_fine:
+        return dataclasses.replace(options, n_fine=options.n_fine_test)
+    return options
 
 
 def _autocast(bf16: bool, device: torch.device):
@@ -318,6 +331,7 @@ def render_rays_sparse_reference(model, origins, dirs, options: RenderOptions, b
     and ``nerf.volrend``'s dense compositing for the coarse pass, colour everywhere; the fine
     pass resamples from all coarse weights above ``color_min_weight``, as the fast renderer.
     """
+    options = test_options(options)
     n_rays = origins.shape[0]
     background = background.expand(n_rays, 3)
     viewdirs = F.normalize(dirs, dim=-1)
@@ -484,6 +498,7 @@ def render_rays_dense_reference(model, origins, dirs, options: RenderOptions, ba
     Same samples (midpoints, fixed quantiles), no box clipping skip, no occupancy, no early
     termination; samples outside the box have density 0 (as the box clip implies).
     """
+    options = test_options(options)
     background = background.expand(origins.shape[0], 3)
     t_near, t_far, hit = ray_aabb(origins, dirs, model.aabb, model.near, model.far)
     viewdirs = F.normalize(dirs, dim=-1)

@@ -218,6 +218,8 @@ def check_config(cfg: TrainConfig) -> None:
             raise UserError(f"--{name.replace('_', '-')}: must be positive, got {getattr(cfg, name)}")
     if cfg.minutes < 0:
         raise UserError(f"--minutes: must be >= 0, got {cfg.minutes}")
+    if cfg.n_fine_test < 0:
+        raise UserError(f"--n-fine-test: must be >= 0 (0 = --n-fine), got {cfg.n_fine_test}")
     if not cfg.march_step > 0:
         raise UserError(f"--march-step: must be positive, got {cfg.march_step}")
 

@@ -21,6 +21,7 @@ Camera conventions: datasets store OpenGL camera-to-world matrices (x right, y u
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import threading
@@ -116,13 +117,16 @@ class _Renderer:
     def _render(self, client, res: int) -> None:
         import torch
 
-        from nerf.renderer import render_image
+        from nerf.renderer import render_image, render_options
 
         cam = client.camera
         w, h, K = pinhole_for(float(cam.fov), float(cam.aspect), res)
         c2w = torch.from_numpy(camera_to_c2w_gl(cam.wxyz, cam.position)).to(self.run.model.aabb.device)
         t0 = time.perf_counter()
-        out = render_image(self.run.model, c2w, K, w, h, self.run.config, self.run.eval_background)
+        options = render_options(self.run.config)
+        if res == self.cfg.preview_res:  # while the camera moves: the training's fine samples, for speed
+            options = dataclasses.replace(options, n_fine_test=0)
+        out = render_image(self.run.model, c2w, K, w, h, options, self.run.eval_background)
         rgb = (out["rgb"].clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
         client.scene.set_background_image(rgb, format="jpeg", jpeg_quality=90)
         self.n_renders += 1

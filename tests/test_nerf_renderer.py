@@ -80,8 +80,9 @@ def opaque_copy(model, shift: float = 5.0):
 
 
 def _opts(cfg, **kw):
-    """The run's render options with the dense sampler (section (a) up to the sparse tests)."""
-    return dataclasses.replace(render_options(cfg), **{"sampler": "dense", **kw})
+    """The run's render options with the dense sampler (section (a) up to the sparse tests); test
+    renders keep ``n_fine`` (``n_fine_test=0``) unless a test says otherwise."""
+    return dataclasses.replace(render_options(cfg), **{"sampler": "dense", "n_fine_test": 0, **kw})
 
 
 def _fast(model, o, d, opts, bg=WHITE, occupancy=True):
@@ -216,7 +217,30 @@ def test_dense_everything_on_close_to_reference(run, val_rays):
 
 
 def _sparse(cfg, **kw):
-    return dataclasses.replace(render_options(cfg), **{"sampler": "sparse", **kw})
+    return dataclasses.replace(render_options(cfg), **{"sampler": "sparse", "n_fine_test": 0, **kw})
+
+
+@pytest.mark.parametrize("sampler", ["sparse", "dense"])
+def test_test_renders_use_n_fine_test(run, val_rays, sampler):
+    """Training renders take ``n_fine`` fine samples, test renders ``n_fine_test`` (0: n_fine),
+    the references too; a negative count is refused."""
+    o, d = val_rays[0][::13], val_rays[1][::13]
+    opts = dataclasses.replace(render_options(run.config), sampler=sampler, n_fine=8, n_fine_test=24)
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        train_out = render_rays(run.model, o, d, opts, background=WHITE, train=True, generator=g)
+        test_out = render_rays(run.model, o, d, opts, background=WHITE)
+        same = render_rays(run.model, o, d, dataclasses.replace(opts, n_fine=24, n_fine_test=0), background=WHITE)
+    n_train = 8 if sampler == "sparse" else opts.n_coarse + 8
+    n_test = 24 if sampler == "sparse" else opts.n_coarse + 24
+    assert train_out["weights"].shape == (len(o), n_train)
+    assert test_out["weights"].shape == (len(o), n_test)
+    for key in ("rgb", "depth", "depth_median", "opacity"):
+        torch.testing.assert_close(test_out[key], same[key], atol=0, rtol=0)
+    ref = _ref(run.model, o, d, opts)
+    assert _diff(test_out, ref)[0] < 0.02
+    with pytest.raises(ValueError, match="n_fine_test"):
+        dataclasses.replace(opts, n_fine_test=-1)
 
 
 def fully_occupied(model):
@@ -486,8 +510,8 @@ def test_extreme_grid_densities_are_finite(sphere_dataset, act, raw, bf16, sampl
     out = _check_finite_render(model, cfg, o, d, bg)
     hit = ray_aabb(o, d, model.aabb, model.near, model.far)[2]
     assert hit.all()
-    if raw > 0:  # an opaque box: every ray stops at its first sample
-        assert (out["opacity"] >= 1 - 1e-6).all()
+    if raw > 0:  # an opaque box: every ray stops at its first samples (early termination leaves at most its T)
+        assert (out["opacity"] >= 1 - cfg.early_stop - 1e-6).all(), float(out["opacity"].min())
         t_near = ray_aabb(o, d, model.aabb, model.near, model.far)[0]
         assert (out["depth"] >= t_near - 1e-4).all() and (out["depth"] <= t_near + 0.5).all()
     else:  # an empty box: the background
