@@ -70,7 +70,7 @@ def run_job(scene: str, data: Path, name: str, overrides: dict, minutes: float, 
     import torch
 
     from datagen.dataset import load_dataset
-    from eval.psnr import PsnrConfig, eval_run
+    from eval.commands import PsnrConfig, eval_run
     from nerf.checkpoint import load_run
     from nerf.config import TrainConfig
     from nerf.train import train, validate
@@ -138,8 +138,8 @@ def _train_record(scene, name, minutes, result, cpu0, t0, at, args, overrides, r
 
 def mesh_record(run, gt, method: str, n_points: int) -> dict:
     """Extract the run's mesh with ``method`` (eval mesh's defaults) and score it against ``gt``."""
+    from eval.commands import MeshConfig, mesh_from_run
     from eval.geometry import compare_meshes
-    from eval.mesh import MeshConfig, mesh_from_run
 
     t1 = time.perf_counter()
     mesh = mesh_from_run(run, MeshConfig(run=str(run.run_dir), method=method, progress=False))

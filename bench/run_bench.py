@@ -529,8 +529,9 @@ def job_dense(job: dict) -> dict:
 def mesh_metrics(run, ds, resolutions: list[int]) -> dict:
     """``eval mesh`` (its defaults: smoothed, calibrated level, outer surface, decimated) at each
     resolution, timed; F-score vs GT."""
-    from eval.geometry import compare_meshes, load_mesh
-    from eval.mesh import MeshConfig, mesh_from_run
+    from eval.commands import MeshConfig, mesh_from_run
+    from eval.geometry import compare_meshes
+    from nerfkit.mesh import load_mesh
 
     gt = load_mesh(ds.mesh_path) if ds.mesh_path else None
     out = {}

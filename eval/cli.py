@@ -8,17 +8,22 @@ from pathlib import Path
 from nerfkit.cli import OneLineParser, run_main
 from nerfkit.config import add_config_args, config_from_args
 
-# command: (module, config dataclass, function, help)
+# command: (module of the command layer, config dataclass, function, help)
 COMMANDS = {
-    "psnr": ("eval.psnr", "PsnrConfig", "eval_psnr", "image metrics of a run's renders, or of two image folders"),
+    "psnr": ("eval.commands", "PsnrConfig", "eval_psnr", "image metrics of a run's renders, or of two image folders"),
     "mesh": (
-        "eval.mesh",
+        "eval.commands",
         "MeshConfig",
         "eval_mesh",
         "extract a colored mesh from a run (TSDF fusion of rendered depth, or marching cubes)",
     ),
-    "geometry": ("eval.geometry", "GeometryConfig", "eval_geometry", "Chamfer / F-score of a mesh against the GT"),
-    "report": ("eval.report", "ReportConfig", "eval_report", "one self-contained HTML page of a run (RUN/report.html)"),
+    "geometry": ("eval.commands", "GeometryConfig", "eval_geometry", "Chamfer / F-score of a mesh against the GT"),
+    "report": (
+        "eval.commands",
+        "ReportConfig",
+        "eval_report",
+        "one self-contained HTML page of a run (RUN/report.html)",
+    ),
 }
 
 

@@ -21,16 +21,11 @@ surface.
 
 from __future__ import annotations
 
-import json
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from nerfkit.config import config_field
-from nerfkit.errors import MeshError, UserError
-from nerfkit.mesh import load_mesh
-from nerfkit.meta import jsonable
+from nerfkit.errors import MeshError
 
 DEFAULT_TAU_FRACTIONS = (0.005, 0.01, 0.02, 0.05)
 
@@ -292,101 +287,3 @@ def vertex_distances(mesh, points: np.ndarray) -> np.ndarray:
 
     d, _ = cKDTree(points).query(np.asarray(mesh.vertices, np.float64), workers=-1)
     return d
-
-
-# ----------------------------------------------------------------------------- command
-
-
-@dataclass
-class GeometryConfig:
-    """``eval geometry``: compare a predicted mesh with the ground truth."""
-
-    mesh: str = config_field("", "predicted mesh file (or use --run)")
-    gt: str = config_field("", "ground-truth mesh; default: the dataset's mesh_path")
-    run: str = config_field("", "run directory: uses RUN/mesh.ply, extracting it if absent")
-    data: str = config_field("", "dataset directory; default: the run's dataset")
-    out: str = config_field("", "output folder; default: the run dir or the mesh's folder")
-    n_points: int = config_field(200_000, "surface samples per mesh")
-    seed: int = config_field(0, "sampling seed")
-    tau_fraction: float = config_field(0.01, "headline F-score tau as a fraction of the GT bbox diagonal")
-    tau_fractions: tuple[float, ...] = config_field(
-        DEFAULT_TAU_FRACTIONS, "F-score table taus (fractions of the diagonal)"
-    )
-    visible_only: bool = config_field(False, "count only GT surface seen in the training depth maps")
-    depth_stride: int = config_field(4, "pixel stride when back-projecting depth for --visible-only")
-    res: int = config_field(256, "grid resolution if the run's mesh must be extracted")
-
-
-def eval_geometry(cfg: GeometryConfig) -> dict:
-    """Run ``eval geometry``: resolve meshes, compare, write ``geometry.json`` and ``geometry.png``."""
-    from nerfkit.cli import flag_errors
-
-    if bool(cfg.mesh) == bool(cfg.run):
-        raise UserError("give exactly one of --mesh MESH or --run RUN")
-    if cfg.n_points < 1:
-        raise UserError(f"--n-points: must be >= 1, got {cfg.n_points}")
-    mesh_path, gt_path, out_dir, ds = _resolve_inputs(cfg)
-    pred, gt = load_mesh(mesh_path), load_mesh(gt_path)
-    diag = float(np.linalg.norm(gt.bounds[1] - gt.bounds[0]))
-    with flag_errors("--visible-only"):
-        vis = depth_points(ds.splits["train"], cfg.depth_stride) if cfg.visible_only else None
-        res = compare_meshes(
-            pred,
-            gt,
-            n_points=cfg.n_points,
-            taus=[f * diag for f in cfg.tau_fractions],
-            seed=cfg.seed,
-            tau=cfg.tau_fraction * diag,
-            gt_visible_points=vis,
-        )
-    res.update(pred_mesh=str(mesh_path), gt_mesh=str(gt_path))
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "geometry.json").write_text(json.dumps(jsonable(res), indent=2))
-    gt_pts, _ = sample_surface(gt, cfg.n_points, cfg.seed)
-    render_comparison(pred, gt, vertex_distances(pred, gt_pts), out_dir / "geometry.png", vmax=2 * res["tau"])
-    print(
-        f"accuracy {res['accuracy']:.5f}  completeness {res['completeness']:.5f}  "
-        f"chamfer-L1 {res['chamfer_l1']:.5f}  F@{res['tau']:.4g} {res['fscore']:.4f}  "
-        f"normal consistency {res['normal_consistency']:.4f}"
-    )
-    print(f"wrote {out_dir / 'geometry.json'} and {out_dir / 'geometry.png'}")
-    return res
-
-
-def _resolve_inputs(cfg: GeometryConfig):
-    """The predicted mesh (extracted from the run where it has none), the GT mesh, the output
-    folder and the dataset (None where neither --data nor --run names one or none is needed)."""
-    data_dir = Path(cfg.data) if cfg.data else None
-    if cfg.run:
-        run_dir = Path(cfg.run)
-        mesh_path = run_dir / "mesh.ply"
-        if data_dir is None or not mesh_path.is_file():
-            from nerf.checkpoint import load_run_checked
-
-            run = load_run_checked(run_dir)
-            data_dir = data_dir or Path(run.data_dir)
-            if not mesh_path.is_file():
-                from eval.mesh import MeshConfig, mesh_from_run
-                from nerfkit.cli import flag_errors
-                from nerfkit.mesh import export_mesh
-
-                with flag_errors(f"--run {run_dir}"):
-                    export_mesh(mesh_from_run(run, MeshConfig(run=str(run_dir), res=cfg.res)), mesh_path)
-        out_dir = Path(cfg.out) if cfg.out else run_dir
-    else:
-        mesh_path = Path(cfg.mesh)
-        out_dir = Path(cfg.out) if cfg.out else mesh_path.parent
-    ds = None
-    if data_dir is not None and (not cfg.gt or cfg.visible_only):
-        from datagen.dataset import load_dataset
-
-        ds = load_dataset(data_dir, splits=("train",), load_depth=cfg.visible_only)
-    if cfg.gt:
-        gt_path = Path(cfg.gt)
-    elif ds is not None and ds.mesh_path is not None:
-        gt_path = Path(ds.mesh_path)
-    else:
-        raise UserError("--gt: required (no dataset with a mesh_path to take it from)")
-    if cfg.visible_only and ds is None:
-        raise UserError("--visible-only: needs the dataset (--data DIR or --run RUN)")
-    return mesh_path, gt_path, out_dir, ds

@@ -1,4 +1,6 @@
-"""Mesh extraction from a density field: marching cubes on a grid over the scene box.
+"""Mesh extraction from a density field: marching cubes on a grid over the scene box (library).
+
+The ``eval mesh`` command (its config, checks and printing) is in :mod:`eval.commands`.
 
 Choices
 -------
@@ -33,8 +35,8 @@ NaN / Inf densities
     count; the extraction goes on.
 No surface
     An empty or constant grid, or a level outside the open interval (min, max) of the grid,
-    raises ``ValueError("no surface at level L: density range [a, b] ...")``; ``eval mesh``
-    reports it as the one-line error of ``--run``.
+    raises ``ValueError("no surface at level L: density range [a, b] ...")``; the ``eval mesh``
+    command (:mod:`eval.commands`) reports it as the one-line error of ``--run``.
 Orientation
     Faces are wound so that normals point from high density to low (outward for an object).
 """
@@ -44,14 +46,10 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
-from nerfkit.config import config_field
 from nerfkit.errors import UserError
-from nerfkit.mesh import export_mesh
 
 
 def default_level(aabb, res: int) -> float:
@@ -524,56 +522,7 @@ def color_vertices(mesh, field_fn: Callable, eps: float, chunk: int = 2**16, dev
     return mesh
 
 
-# ----------------------------------------------------------------------------- command
-
-
-@dataclass
-class MeshConfig:
-    """``eval mesh``: extract a colored mesh from a trained run."""
-
-    run: str = config_field("", "run directory (newest checkpoint is used)")
-    out: str = config_field("", "output mesh (.ply/.obj/.glb); empty: RUN/mesh.ply")
-    method: str = config_field(
-        "tsdf",
-        "tsdf: fuse the rendered median depth of the training views (Open3D; wins in "
-        "bench/results/geometry); mc: marching cubes on the density",
-        choices=["tsdf", "mc"],
-    )
-    res: int = config_field(256, "grid points per axis over the model's aabb (tsdf: voxel = box / res)")
-    level: float | None = config_field(
-        None,
-        "density iso-level; default: calibrated on the training views (the density where rays "
-        "become opaque), else ln2/voxel",
-    )
-    network: str = config_field("fine", "which field to extract", choices=["fine", "coarse"])
-    chunk: int = config_field(2**18, "points per density query")
-    pad: bool = config_field(True, "zero-density border so surfaces close")
-    use_occupancy: bool = config_field(True, "query only occupied cells (dilated) when the run has a grid")
-    smooth: float = config_field(
-        0.5,
-        "mc: Gaussian smoothing (sigma) of the density before extraction, in voxels of the field's "
-        "density grid (of the extraction grid for MLP fields); 0 = none",
-    )
-    level_transmittance: float = config_field(
-        0.95, "mc: calibrate the level where the training rays' transmittance first falls below this"
-    )
-    fill: bool = config_field(
-        True, "mc: outer surface only (flood-fill the empty space from outside; no shells inside solids)"
-    )
-    keep_largest: bool = config_field(False, "keep only the largest component")
-    min_component_faces: int = config_field(0, "drop components with fewer faces")
-    min_component_fraction: float = config_field(
-        0.01, "drop components with fewer than this fraction of faces (floaters)"
-    )
-    faces: int = config_field(-1, "quadric decimation (Open3D) to this many faces; -1: 2 * res^2, 0: none")
-    min_opacity: float = config_field(0.5, "tsdf: fuse only pixels whose rendered opacity is at least this")
-    colors: bool = config_field(True, "vertex colors from the radiance field")
-    units: str = config_field(
-        "world",
-        "vertex units: world, or source (dataset.world_to_source)",
-        choices=["world", "source"],
-    )
-    progress: bool = config_field(True, "show a progress bar")
+# ----------------------------------------------------------------------------- a trained run
 
 
 def _pick_field(model, network: str):
@@ -585,28 +534,56 @@ def _pick_field(model, network: str):
     return f
 
 
-def target_faces(cfg: MeshConfig) -> int:
-    """Faces after decimation: ``cfg.faces``, or ``2 res^2`` for -1 (0: no decimation)."""
-    return 2 * cfg.res * cfg.res if cfg.faces < 0 else int(cfg.faces)
+def target_faces(res: int, faces: int) -> int:
+    """Faces after decimation: ``faces``, or ``2 res^2`` for -1 (0: no decimation)."""
+    return 2 * res * res if faces < 0 else int(faces)
 
 
-def mesh_from_run(run, cfg: MeshConfig):
-    """Extract (clean, decimate, colour) the mesh of a loaded run, in world units."""
+def run_mesh(
+    run,
+    method: str = "tsdf",
+    res: int = 256,
+    level: float | None = None,
+    network: str = "fine",
+    chunk: int = 2**18,
+    pad: bool = True,
+    use_occupancy: bool = True,
+    smooth: float = 0.5,
+    level_transmittance: float = 0.95,
+    fill: bool = True,
+    keep_largest: bool = False,
+    min_component_faces: int = 0,
+    min_component_fraction: float = 0.01,
+    faces: int = -1,
+    min_opacity: float = 0.5,
+    colors: bool = True,
+    progress: bool = True,
+    log: Callable[[str], object] | None = None,
+):
+    """Extract (clean, decimate, colour) the mesh of a loaded run, in world units.
+
+    The parameters are those of ``eval mesh`` (``eval.commands.MeshConfig`` documents each, with
+    the same defaults); ``log`` is given the line that reports a calibrated iso-level. Raises
+    ``ValueError`` (no surface, no such field) or ``FileNotFoundError`` (tsdf without the run's
+    dataset).
+    """
     model = run.model
-    fld = _pick_field(model, cfg.network)
+    fld = _pick_field(model, network)
     aabb = model.aabb
     device = aabb.device if hasattr(aabb, "device") else "cpu"
     a = _check_aabb(aabb)
-    voxel = float(np.mean((a[1] - a[0]) / (cfg.res - 1)))
-    if cfg.method == "tsdf":
-        m = _tsdf_from_run(run, cfg)
+    voxel = float(np.mean((a[1] - a[0]) / (res - 1)))
+    if method == "tsdf":
+        m = _tsdf_from_run(run, res, min_opacity, progress)
     else:
-        m = _mc_from_run(run, cfg, fld, device)
-    m = clean_mesh(m, cfg.keep_largest, cfg.min_component_faces, cfg.min_component_fraction)
-    n_faces = target_faces(cfg)
+        opts = dict(chunk=chunk, pad=pad, smooth=smooth, fill=fill, level_transmittance=level_transmittance)
+        occ = getattr(model, "occupancy", None) if use_occupancy else None
+        m = _mc_from_run(run, fld, res, level, occ, device, progress, log, **opts)
+    m = clean_mesh(m, keep_largest, min_component_faces, min_component_fraction)
+    n_faces = target_faces(res, faces)
     if n_faces > 0 and len(m.faces) > n_faces:
         m = decimate(m, n_faces)
-    if cfg.colors:
+    if colors:
         color_vertices(m, fld, eps=voxel, device=device)
     return m
 
@@ -618,92 +595,60 @@ def _train_frames(run):
         return None  # the dataset moved
 
 
-def _mc_from_run(run, cfg: MeshConfig, fld, device):
+def _mc_from_run(run, fld, res, level, occ, device, progress, log, *, chunk, pad, smooth, fill, level_transmittance):
     from scipy import ndimage
 
     model = run.model
-    occ = getattr(model, "occupancy", None) if cfg.use_occupancy else None
     aabb = _check_aabb(model.aabb)
-    grid, axes = density_grid(fld.density, aabb, cfg.res, cfg.chunk, occ, cfg.progress, device)
-    if cfg.smooth > 0:
+    grid, axes = density_grid(fld.density, aabb, res, chunk, occ, progress, device)
+    if smooth > 0:
         step = np.array([a[1] - a[0] for a in axes])  # extraction voxel per axis
         r = getattr(fld, "res_density", None)
         voxel = (aabb[1] - aabb[0]) / (r - 1) if r else step
-        grid = ndimage.gaussian_filter(grid, cfg.smooth * voxel / step, mode="constant", cval=0.0)
-    level = cfg.level
+        grid = ndimage.gaussian_filter(grid, smooth * voxel / step, mode="constant", cval=0.0)
     if level is None:
         frames = _train_frames(run)
         if frames is not None:
-            level = calibrated_level(model, GridDensity(grid, axes), frames, transmittance=cfg.level_transmittance)
+            level = calibrated_level(model, GridDensity(grid, axes), frames, transmittance=level_transmittance)
         if level is not None:
-            print(f"iso-level calibrated on the training views: {level:.4g}")
+            if log is not None:
+                log(f"iso-level calibrated on the training views: {level:.4g}")
         else:
-            level = default_level(aabb, cfg.res)
-    return marching_cubes_grid(grid, axes, level, pad=cfg.pad, fill=cfg.fill)
+            level = default_level(aabb, res)
+    return marching_cubes_grid(grid, axes, level, pad=pad, fill=fill)
 
 
-def _tsdf_from_run(run, cfg: MeshConfig):
+def _tsdf_from_run(run, res: int, min_opacity: float, progress: bool):
     from eval.tsdf import fuse_depth_maps, render_training_depths
 
     frames = _train_frames(run)
     if frames is None:
         raise FileNotFoundError(f"{run.data_dir}: tsdf needs the run's training views (dataset not found)")
-    views = render_training_depths(run, frames, cfg.min_opacity, progress=cfg.progress)
+    views = render_training_depths(run, frames, min_opacity, progress=progress)
     m = fuse_depth_maps(
         views["depths"],
         views["c2w"],
         views["intrinsics"],
         _check_aabb(run.model.aabb),
-        cfg.res,
+        res,
         depth_max=float(run.model.far),
-        progress=cfg.progress,
+        progress=progress,
     )
     if len(m.faces) == 0:
-        raise ValueError(f"no surface: no training pixel reaches opacity {cfg.min_opacity}")
+        raise ValueError(f"no surface: no training pixel reaches opacity {min_opacity}")
     return m
 
 
-def eval_mesh(cfg: MeshConfig) -> Path:
-    """Run ``eval mesh``: load the run, extract, clean, color, optionally convert units, export."""
-    if not cfg.run:
-        raise UserError("--run: required (a run directory)")
-    if cfg.res < 2:
-        raise UserError(f"--res: must be >= 2, got {cfg.res}")
-    if cfg.faces < -1:
-        raise UserError(f"--faces: must be -1 (auto), 0 (no decimation) or positive, got {cfg.faces}")
-    if not 0.0 < cfg.min_opacity <= 1.0:
-        raise UserError(f"--min-opacity: must be in (0, 1], got {cfg.min_opacity}")
-    if not 0.0 < cfg.level_transmittance < 1.0:
-        raise UserError(f"--level-transmittance: must be in (0, 1), got {cfg.level_transmittance}")
-    if cfg.smooth < 0:
-        raise UserError(f"--smooth: must be >= 0, got {cfg.smooth}")
-    from nerf.checkpoint import load_run_checked
-    from nerfkit.cli import flag_errors
-
-    run = load_run_checked(cfg.run)
-    out = Path(cfg.out) if cfg.out else Path(cfg.run) / "mesh.ply"
-    with flag_errors(f"--run {cfg.run}"):
-        m = mesh_from_run(run, cfg)
-    if cfg.units == "source":
-        ds = run.dataset()
-        m.apply_transform(np.asarray(ds.world_to_source, dtype=np.float64))
-    export_mesh(m, out)
-    print(f"wrote {out}: {len(m.vertices)} vertices, {len(m.faces)} faces")
-    return out
-
-
 __all__ = [
-    "MeshConfig",
     "clean_mesh",
     "color_vertices",
     "decimate",
     "default_level",
     "density_grid",
-    "eval_mesh",
     "extract_mesh",
     "fill_interior",
     "marching_cubes_grid",
-    "mesh_from_run",
+    "run_mesh",
     "occupancy_mask",
     "target_faces",
 ]

@@ -1,4 +1,7 @@
-"""``eval psnr``: score rendered views against a dataset split, or two image folders.
+"""Image metrics of rendered views against a dataset split, or of two image folders (library).
+
+The ``eval psnr`` command (its config, the two modes, printing, metrics.json) is in
+:mod:`eval.commands`; what it does:
 
 Run mode (``--run RUN``) renders every view of ``--split`` from the run's newest checkpoint,
 composites the ground-truth RGBA on the run's eval background (``rgb * a + bg * (1 - a)``) and
@@ -21,42 +24,17 @@ value is undefined.
 
 from __future__ import annotations
 
-import json
 import math
-import sys
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from eval import metrics
-from nerfkit.config import config_field
 from nerfkit.errors import UserError
-from nerfkit.image import PSNR_CAP_DB, background_rgb, composite, psnr_from_mse
-from nerfkit.meta import jsonable, versions
+from nerfkit.image import background_rgb, composite, psnr_from_mse
 
 ERROR_VMAX = 0.25
 """Per-pixel RGB error (L2 / sqrt 3) shown at the top of the error heat-map scale."""
-
-
-@dataclass
-class PsnrConfig:
-    """``eval psnr``: image metrics of a run's renders (or of two image folders)."""
-
-    run: str = config_field("", "run directory (newest checkpoint is used)")
-    data: str = config_field("", "dataset directory; default: the run's dataset")
-    split: str = config_field("test", "split to score", choices=["train", "val", "test"])
-    out: str = config_field("", "output folder; default RUN/eval_<split>/")
-    pred: str = config_field("", "folder of predicted images (folder mode)")
-    gt: str = config_field("", "folder of ground-truth images (folder mode)")
-    background: str = config_field(
-        "",
-        "folder mode: composite RGBA on white|black (default white)",
-        choices=["", "white", "black"],
-    )
-    chunk: int = config_field(8192, "rays per render chunk")
-    max_views: int = config_field(0, "score only the first N views (0: all)")
-    save_images: bool = config_field(True, "write a comparison PNG per view")
 
 
 def view_metrics(
@@ -94,7 +72,8 @@ def view_metrics(
     return out
 
 
-def _mean(views: list[dict]) -> dict:
+def mean_metrics(views: list[dict]) -> dict:
+    """Mean of each float metric over the views that define it (NaN where none does)."""
     keys = [k for k in views[0] if isinstance(views[0][k], float)]
     out = {}
     for k in keys:
@@ -128,47 +107,41 @@ def comparison_png(
     iio.imwrite(path, np.round(img * 255).astype(np.uint8))
 
 
-def _print_table(rows: list[tuple[str, dict]], mean: dict) -> None:
-    cols = [c for c in ("psnr", "ssim", "psnr_masked", "depth_mae_rel", "depth_median_mae_rel") if c in mean]
-    width = max([len(n) for n, _ in rows] + [4])
-    print(f"{'view':<{width}}  " + "  ".join(f"{c:>11}" for c in cols))
-    for name, r in rows + [("mean", mean)]:
-        vals = "  ".join(f"{r.get(c, float('nan')):>11.4f}" for c in cols)
-        print(f"{name:<{width}}  {vals}")
-
-
 # ----------------------------------------------------------------------------- folder mode
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
-def _images(folder: Path, flag: str) -> dict[str, Path]:
+def image_files(folder: Path) -> dict[str, Path]:
+    """The ``.png``/``.jpg`` images of ``folder`` by file name (FileNotFoundError / ValueError)."""
     if not folder.is_dir():
-        raise UserError(f"{flag} {folder}: not a folder")
+        raise FileNotFoundError("not a folder")
     files = {p.name: p for p in sorted(folder.iterdir()) if p.suffix.lower() in IMAGE_SUFFIXES}
     if not files:
-        raise UserError(f"{flag} {folder}: no .png/.jpg images")
+        raise ValueError("no .png/.jpg images")
     return files
 
 
-def compare_folders(pred_dir: Path, gt_dir: Path, background: str = "white") -> list[tuple[str, dict]]:
-    """Metrics of each image of ``pred_dir`` against the same-named one in ``gt_dir``."""
-    from datagen.dataset import read_image
-
-    pred, gt = _images(pred_dir, "--pred"), _images(gt_dir, "--gt")
+def check_same_names(pred: dict[str, Path], gt: dict[str, Path]) -> None:
+    """ValueError unless both image sets (:func:`image_files`) hold the same file names."""
     only_p, only_g = sorted(set(pred) - set(gt)), sorted(set(gt) - set(pred))
     if only_p or only_g:
-        raise UserError(
-            f"--pred {pred_dir} and --gt {gt_dir}: file names differ "
-            f"(only in pred: {only_p[:5]}, only in gt: {only_g[:5]})"
-        )
+        raise ValueError(f"file names differ (only in pred: {only_p[:5]}, only in gt: {only_g[:5]})")
+
+
+def compare_images(pred: dict[str, Path], gt: dict[str, Path], background: str = "white") -> list[tuple[str, dict]]:
+    """Metrics of each image of ``pred`` against the same-named one of ``gt`` (both
+    :func:`image_files`, same names); both composited on ``background`` where they have alpha.
+    An image of another size is a ``ValueError`` naming both files."""
+    from datagen.dataset import read_image
+
     bg = background_rgb(background or "white")
     rows = []
     for name in sorted(gt):
         g = read_image(gt[name], str(gt[name]))
         p = read_image(pred[name], str(pred[name]))
         if p.shape[:2] != g.shape[:2]:
-            raise UserError(
+            raise ValueError(
                 f"{pred[name]}: image size {p.shape[1]}x{p.shape[0]} differs from {gt[name]} {g.shape[1]}x{g.shape[0]}"
             )
         g_has_alpha = bool(np.any(g[..., 3] < 1))
@@ -193,76 +166,7 @@ def scene_diagonal(ds) -> float:
     return float(np.linalg.norm(a[1] - a[0]))
 
 
-def eval_run(cfg: PsnrConfig) -> dict:
-    """Render and score every view of ``cfg.split``; write metrics.json and the PNGs."""
-    import torch
-
-    from nerf.checkpoint import load_run_checked
-
-    run = load_run_checked(cfg.run)
-
-    data_dir = Path(cfg.data) if cfg.data else Path(run.data_dir)
-    ds = run.dataset(splits=(cfg.split,), load_depth=True, data_dir=data_dir)
-    if cfg.split not in ds.splits:
-        raise UserError(f"{data_dir}: split {cfg.split!r} not found")
-    frames = ds.splits[cfg.split]
-    out_dir = Path(cfg.out) if cfg.out else Path(cfg.run) / f"eval_{cfg.split}"
-    out_dir.mkdir(parents=True, exist_ok=True)
-    bg_t = torch.as_tensor(run.eval_background, dtype=torch.float32).reshape(3)
-    bg = bg_t.numpy()
-    diag = scene_diagonal(ds)
-    n = frames.n if cfg.max_views <= 0 else min(frames.n, cfg.max_views)
-    from tqdm import tqdm
-
-    masked = _has_mask(frames, n)
-    rows = []
-    for i in tqdm(range(n), desc=f"render {cfg.split}", leave=False):
-        out = _render_view(run, frames, i, bg_t, cfg.chunk)
-        gdepth = frames.depth[i] if frames.depth is not None else None
-        gt = frames.images[i] if masked else frames.images[i][..., :3]
-        r = view_metrics(out["rgb"], gt, bg, out["depth"], gdepth, diag, out["depth_median"])
-        for k in ("depth_mae", "depth_median_mae"):
-            if k in r:
-                r[k + "_source"] = r[k] * ds.scale_to_source
-        name = Path(frames.names[i]).name
-        r["name"] = frames.names[i]
-        rows.append((name, r))
-        if cfg.save_images:
-            hits = gdepth[gdepth > 0] if gdepth is not None else np.zeros(0)
-            rng = (float(hits.min()), float(hits.max())) if hits.size else (ds.near, ds.far)
-            gt_rgb = composite(frames.images[i], bg)
-            comparison_png(out_dir / f"{name}.png", gt_rgb, out["rgb"], out["depth_median"], out["opacity"], rng)
-    mean = _mean([r for _, r in rows])
-    result = {
-        "mean": mean,
-        "views": [r for _, r in rows],
-        "split": cfg.split,
-        "data": str(data_dir),
-        "run": str(cfg.run),
-        "checkpoint": str(getattr(run, "ckpt_path", "")),
-        "step": int(run.step),
-        "wall_time": float(run.wall_time),
-        "background": bg.tolist(),
-        "scene_diagonal": diag,
-        "psnr_cap_db": PSNR_CAP_DB,
-        "versions": versions("torch", "numpy", "scikit-image", "nerfkit"),
-    }
-    (out_dir / "metrics.json").write_text(json.dumps(jsonable(result), indent=2))
-    _print_table(rows, mean)
-    print(f"wrote {out_dir / 'metrics.json'}")
-    return result
-
-
-def _has_mask(frames, n: int) -> bool:
-    """Whether the first ``n`` views have a foreground mask (some transparent pixel); a capture
-    (every pixel opaque) has none, and its masked PSNR is left out with one line saying so."""
-    if frames.images[:n, ..., 3].min() < 1.0:
-        return True
-    print(f"{frames.json_path}: no transparent pixels: masked PSNR off", file=sys.stderr)
-    return False
-
-
-def _render_view(run, frames, i: int, background, chunk: int) -> dict[str, np.ndarray]:
+def render_view(run, frames, i: int, background, chunk: int) -> dict[str, np.ndarray]:
     """View ``i`` of ``frames`` rendered by the run: ``rgb (h, w, 3)`` float64 in [0, 1], and
     ``depth``, ``depth_median``, ``opacity`` (h, w)."""
     import torch
@@ -275,35 +179,3 @@ def _render_view(run, frames, i: int, background, chunk: int) -> dict[str, np.nd
     )
     rgb = np.clip(out["rgb"].cpu().numpy().astype(np.float64), 0, 1)
     return {"rgb": rgb, **{k: out[k].cpu().numpy() for k in ("depth", "depth_median", "opacity")}}
-
-
-def eval_psnr(cfg: PsnrConfig) -> dict:
-    """Run ``eval psnr`` in run mode or folder mode (see the module docstring)."""
-    folder = bool(cfg.pred or cfg.gt)
-    if folder and cfg.run:
-        raise UserError("give either --run RUN or --pred DIR --gt DIR, not both")
-    if folder:
-        if not (cfg.pred and cfg.gt):
-            raise UserError("folder mode needs both --pred DIR and --gt DIR")
-        rows = compare_folders(Path(cfg.pred), Path(cfg.gt), cfg.background or "white")
-        mean = _mean([r for _, r in rows])
-        result = {
-            "mean": mean,
-            "views": [dict(r, name=n) for n, r in rows],
-            "pred": cfg.pred,
-            "gt": cfg.gt,
-            "background": cfg.background or "white",
-            "psnr_cap_db": PSNR_CAP_DB,
-            "versions": versions("torch", "numpy", "scikit-image", "nerfkit"),
-        }
-        _print_table(rows, mean)
-        if cfg.out:
-            Path(cfg.out).mkdir(parents=True, exist_ok=True)
-            (Path(cfg.out) / "metrics.json").write_text(json.dumps(jsonable(result), indent=2))
-            print(f"wrote {Path(cfg.out) / 'metrics.json'}")
-        return result
-    if not cfg.run:
-        raise UserError("give --run RUN, or --pred DIR --gt DIR")
-    if cfg.background:
-        raise UserError("--background: only for --pred/--gt; runs use their eval background")
-    return eval_run(cfg)

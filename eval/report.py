@@ -1,4 +1,6 @@
-"""``eval report``: one self-contained HTML page per run (``RUN/report.html``).
+"""One self-contained HTML page per run (``RUN/report.html``): the page-building library.
+
+The ``eval report`` command (its config, checks and the atomic write) is in :mod:`eval.commands`.
 
 The page opens from disk with no network and no server: images are base64 ``data:`` URIs, the
 plots are PNGs made with matplotlib, and the 3D view is three.js r170 (vendored under
@@ -34,30 +36,15 @@ import math
 import re
 import shlex
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from nerfkit.atomic import write_text_atomic
-from nerfkit.config import config_field
 from nerfkit.errors import UserError
 from nerfkit.meta import versions
 
 ASSETS = Path(__file__).resolve().parent / "assets"
 THREE_VERSION = "0.170.0"
-
-
-@dataclass
-class ReportConfig:
-    """``eval report``: write one self-contained HTML page of a run (opens from disk, no network)."""
-
-    run: str = config_field("", "run directory")
-    out: str = config_field("", "output HTML file; default RUN/report.html")
-    spiral: str = config_field("", "folder of a spiral render (video.gif); default RUN/spiral, else RUN/*spiral*/")
-    max_faces: int = config_field(50_000, "mesh faces shown in the 3D view at most (decimated above)")
-    max_cameras: int = config_field(500, "training cameras drawn as frustums at most (evenly subsampled)")
-    progress: bool = config_field(True, "show a progress bar")
 
 
 # ----------------------------------------------------------------------------- reading the run
@@ -67,27 +54,12 @@ def _read_json(path: Path):
     try:
         return json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise UserError(f"{path}: not valid JSON ({e})") from None
-
-
-def check_run_dir(run_dir: str | Path) -> tuple[Path, dict]:
-    """The run's folder and its ``config.json``; UserError if it is not a run directory.
-
-    The report reads files only (no checkpoint is needed), so a run that has just started, with
-    a config and nothing else, is a run.
-    """
-    from nerf.checkpoint import read_run_json
-    from nerfkit.cli import flag_errors
-
-    if not str(run_dir):
-        raise UserError("--run: required (a run directory)")
-    with flag_errors("--run"):
-        return Path(run_dir), read_run_json(run_dir)
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
 
 
 def read_metrics_jsonl(path: Path) -> list[dict]:
     """Lines of ``metrics.jsonl`` as dicts; a truncated last line (training still writing) is
-    skipped, a bad line before it is a UserError with its line number."""
+    skipped, a bad line before it is a ValueError with its line number."""
     lines = path.read_text(errors="replace").splitlines()
     rows = []
     for i, line in enumerate(lines):
@@ -98,9 +70,9 @@ def read_metrics_jsonl(path: Path) -> list[dict]:
         except json.JSONDecodeError as e:
             if i == len(lines) - 1:
                 break
-            raise UserError(f"{path}: line {i + 1}: not valid JSON ({e})") from None
+            raise ValueError(f"{path}: line {i + 1}: not valid JSON ({e})") from None
         if not isinstance(r, dict):
-            raise UserError(f"{path}: line {i + 1}: expected a JSON object")
+            raise ValueError(f"{path}: line {i + 1}: expected a JSON object")
         rows.append(r)
     return rows
 
@@ -485,7 +457,7 @@ def _section_views(run: Path) -> tuple[str, dict]:
         m = _read_json(mpath)
         views = m.get("views") if isinstance(m, dict) else None
         if not isinstance(views, list) or not all(isinstance(v, dict) for v in views):
-            raise UserError(f"{mpath}: views: expected a list of objects")
+            raise ValueError(f"{mpath}: views: expected a list of objects")
         if isinstance(m.get("versions"), dict):
             versions[f"{d.name}/metrics.json"] = m["versions"]
         split = m.get("split", d.name[len("eval_") :])
@@ -564,7 +536,7 @@ def _section_geometry(run: Path) -> str:
         return "".join(parts)
     g = _read_json(gj)
     if not isinstance(g, dict):
-        raise UserError(f"{gj}: expected a JSON object")
+        raise ValueError(f"{gj}: expected a JSON object")
     scalars = {k: v for k, v in g.items() if not isinstance(v, (list, dict))}
     parts.append(_kv_table(scalars, "kv wide"))
     for k, v in g.items():
@@ -581,7 +553,7 @@ def _section_geometry(run: Path) -> str:
     return "".join(parts)
 
 
-def _section_3d(run: Path, cfg: dict, rcfg: ReportConfig) -> str:
+def _section_3d(run: Path, cfg: dict, max_faces: int, max_cameras: int) -> str:
     parts = ["<h2 id='view3d'>3D view</h2>"]
     mesh_path = run / "mesh.ply"
     if not mesh_path.is_file():
@@ -593,14 +565,14 @@ def _section_3d(run: Path, cfg: dict, rcfg: ReportConfig) -> str:
         mesh_path = None
     cams, note = None, ""
     data = cfg.get("data")
-    if rcfg.max_cameras == 0:
+    if max_cameras == 0:
         pass
     elif isinstance(data, str) and data:
         dd = Path(data)
         if not dd.is_absolute() and (run / dd).exists():
             dd = run / dd
         try:
-            cams = training_cameras(dd, rcfg.max_cameras)
+            cams = training_cameras(dd, max_cameras)
         except UserError as e:
             note = f"training cameras not shown: {e}"
     else:
@@ -609,7 +581,7 @@ def _section_3d(run: Path, cfg: dict, rcfg: ReportConfig) -> str:
         parts.append(f"<p class='note'>{E(note)}</p>")
     if mesh_path is None and cams is None:
         return "".join(parts)
-    payload = scene_payload(mesh_path, cams, rcfg.max_faces)
+    payload = scene_payload(mesh_path, cams, max_faces)
     m = payload["mesh"]
     desc = []
     if m:
@@ -774,14 +746,21 @@ def _scene_versions(run: Path, data) -> dict | None:
     return s.get("versions") if isinstance(s, dict) else None
 
 
-def build_html(run: Path, cfg: dict, rcfg: ReportConfig) -> str:
-    """The whole page as one string (see the module docstring)."""
+def build_html(
+    run: Path, cfg: dict, spiral: str = "", max_faces: int = 50_000, max_cameras: int = 500, progress: bool = True
+) -> str:
+    """The whole page of the run folder ``run`` with its ``config.json`` ``cfg``, as one string.
+
+    ``spiral``: folder (or file) of a spiral render, empty: searched in the run; ``max_faces``:
+    mesh faces shown at most (decimated above); ``max_cameras``: training cameras drawn at most.
+    A malformed file is a ``ValueError`` (or :class:`~nerfkit.errors.MeshError`) naming it.
+    """
     from tqdm import tqdm
 
     scene_versions = _scene_versions(run, cfg.get("data"))
     steps = ["views", "training", "spiral", "geometry", "3d", "config"]
     out: dict[str, str] = {}
-    bar = tqdm(steps, desc="report", leave=False, disable=not rcfg.progress)
+    bar = tqdm(steps, desc="report", leave=False, disable=not progress)
     for s in bar:
         bar.set_postfix_str(s)
         if s == "views":
@@ -789,11 +768,11 @@ def build_html(run: Path, cfg: dict, rcfg: ReportConfig) -> str:
         elif s == "training":
             out[s] = _section_training(run, cfg)
         elif s == "spiral":
-            out[s] = _section_spiral(run, rcfg.spiral)
+            out[s] = _section_spiral(run, spiral)
         elif s == "geometry":
             out[s] = _section_geometry(run)
         elif s == "3d":
-            out[s] = _section_3d(run, cfg, rcfg)
+            out[s] = _section_3d(run, cfg, max_faces, max_cameras)
         else:
             out[s] = _section_config(run, cfg, scene_versions, eval_versions)
     has3d = 'id="scene-data"' in out["3d"]
@@ -818,23 +797,3 @@ def build_html(run: Path, cfg: dict, rcfg: ReportConfig) -> str:
         "<p class='note'>three.js r170 (MIT licence, Copyright 2010-2024 three.js authors) is inlined "
         "for the 3D view.</p></body></html>"
     )
-
-
-def eval_report(cfg: ReportConfig) -> Path:
-    """Run ``eval report``: write the page to ``cfg.out`` (default ``RUN/report.html``) atomically."""
-    if cfg.max_faces < 1:
-        raise UserError(f"--max-faces: must be >= 1, got {cfg.max_faces}")
-    if cfg.max_cameras < 0:
-        raise UserError(f"--max-cameras: must be >= 0, got {cfg.max_cameras}")
-    t0 = time.perf_counter()
-    run, run_cfg = check_run_dir(cfg.run)
-    out = Path(cfg.out) if cfg.out else run / "report.html"
-    if out.is_dir():
-        raise UserError(f"--out {out}: is a directory")
-    if not out.parent.is_dir():
-        raise UserError(f"--out {out}: folder {out.parent} does not exist")
-    page = build_html(run, run_cfg, cfg)
-    write_text_atomic(out, page)
-    mb = out.stat().st_size / 2**20
-    print(f"wrote {out} ({mb:.2f} MB in {time.perf_counter() - t0:.1f} s)")
-    return out

@@ -43,6 +43,21 @@ def flag_errors(flag: str) -> Iterator[None]:
         raise UserError(f"{flag}: {e}") from e
 
 
+@contextmanager
+def file_errors() -> Iterator[None]:
+    """Like :func:`flag_errors` for library errors whose message already names their file.
+
+    A ``ValueError`` or ``FileNotFoundError`` raised inside becomes ``UserError(<message>)`` with
+    the message unchanged; a :class:`UserError` passes through unchanged.
+    """
+    try:
+        yield
+    except UserError:
+        raise
+    except (ValueError, FileNotFoundError) as e:
+        raise UserError(str(e)) from e
+
+
 def run_main(fn: Callable[[list[str]], int | None], argv: list[str] | None = None) -> int:
     """Run a CLI entry point: a :class:`UserError` becomes one line on stderr and exit status 2."""
     argv = list(sys.argv[1:] if argv is None else argv)

@@ -76,3 +76,42 @@ def test_debug_prints_the_traceback_on_every_command(module, argv, tmp_path):
     assert len(plain.stderr.strip().splitlines()) == 1 and "Traceback" not in plain.stderr
     assert "Traceback (most recent call last)" in debug.stderr
     assert debug.stderr.strip().splitlines()[-1] == plain.stderr.strip()
+
+
+EVAL_LIBRARIES = ("psnr", "mesh", "tsdf", "geometry", "report", "metrics")
+
+
+def _raised_text(node: ast.Raise) -> str:
+    return " ".join(str(c.value) for c in ast.walk(node) if isinstance(c, ast.Constant) and isinstance(c.value, str))
+
+
+def _command_code(n: ast.AST) -> str | None:
+    if isinstance(n, ast.Call) and getattr(n.func, "id", None) == "print":
+        return "print"
+    if isinstance(n, ast.ImportFrom) and n.module == "nerfkit.config":
+        return "imports nerfkit.config (a config class)"
+    if isinstance(n, ast.Raise) and " --" in " " + _raised_text(n):
+        return "a flag name in an error"
+    return None
+
+
+@pytest.mark.parametrize("name", EVAL_LIBRARIES)
+def test_eval_libraries_hold_no_command_code(name):
+    """eval's library modules: no config class, no print, no flag name in an error; the
+    commands live in eval/commands.py."""
+    tree = ast.parse((ROOT / "eval" / f"{name}.py").read_text())
+    bad = [f"line {n.lineno}: {_command_code(n)}" for n in ast.walk(tree) if _command_code(n)]
+    assert not bad, bad
+
+
+def test_mesh_config_defaults_are_run_mesh_defaults():
+    """eval mesh's flags and the library's run_mesh parameters have the same defaults."""
+    import dataclasses
+    import inspect
+
+    from eval.commands import MESH_COMMAND_FIELDS, MeshConfig
+    from eval.mesh import run_mesh
+
+    params = {k: p.default for k, p in inspect.signature(run_mesh).parameters.items() if k not in ("run", "log")}
+    fields = {f.name: f.default for f in dataclasses.fields(MeshConfig) if f.name not in MESH_COMMAND_FIELDS}
+    assert params == fields
