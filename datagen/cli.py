@@ -1,4 +1,9 @@
-"""``datagen`` command line: ``make-scene``, ``make-scenes`` and ``list-presets``. Parses, then calls the library."""
+"""``datagen`` command line: ``make-scene``, ``make-scenes`` and ``list-presets``. Parses, then calls the library.
+
+The command layer: flags and config files to :class:`~datagen.make_scene.MakeSceneConfig`, the
+library's :class:`~datagen.make_scene.SettingError` (by config field) to the one-line error of the
+flag, and the summary lines on stderr.
+"""
 
 from __future__ import annotations
 
@@ -40,6 +45,13 @@ def _build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def setting_flag_error(e) -> str:
+    """The one-line error of a :class:`~datagen.make_scene.SettingError`, by flag:
+    ``--val-views: must be >= 0, got -1``, ``--mesh and --preset: ...``, ``--size x --supersample: ...``."""
+    flags = ["--" + f.replace("_", "-") for f in e.fields]
+    return f"{(' x ' if e.product else ' and ').join(flags)}: {e.problem}"
+
+
 def _main(argv: list[str] | None) -> int:
     parser = _build_parser()
     args = parser.parse_args(argv)
@@ -53,11 +65,14 @@ def _main(argv: list[str] | None) -> int:
         return 0
     if args.command == "make-scenes":
         return _make_scenes(args)
-    from datagen.make_scene import MakeSceneConfig, describe_throughput, make_scene
+    from datagen.make_scene import MakeSceneConfig, SettingError, describe_throughput, make_scene
 
     cfg = config_from_args(MakeSceneConfig, args, config_file=args.config)
     stats: dict = {}
-    out = make_scene(cfg, progress=not args.quiet, stats=stats)
+    try:
+        out = make_scene(cfg, progress=not args.quiet, stats=stats)
+    except SettingError as e:
+        raise UserError(setting_flag_error(e)) from e
     if not args.quiet:
         print(f"{describe_throughput(stats)}; wrote {out}", file=sys.stderr)
     return 0

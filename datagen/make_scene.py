@@ -1,4 +1,10 @@
-"""``datagen make-scene``: render a posed NeRF-synthetic-style dataset from a mesh or a preset.
+"""Render a posed NeRF-synthetic-style dataset from a mesh or a preset (``datagen make-scene``).
+
+Layers: this module is the library. :class:`MakeSceneConfig` is the parameter object of
+:func:`make_scene` (``make-scenes``' Ray tasks call it with one per manifest line); its fields
+are also the command's ``--flags``. :func:`validate` raises :class:`SettingError` (a
+``ValueError``) naming the config field; the command layer (:mod:`datagen.cli`) parses the
+flags, turns a ``SettingError`` into the one-line error of the flag, and prints the summary line.
 
 The output folder follows :mod:`datagen.dataset`. Everything is written into a temporary folder
 ``.NAME.tmp-PID`` next to ``--out`` and moved into place only when complete; on any error (or
@@ -116,35 +122,51 @@ class MakeSceneConfig:
     )
 
 
+class SettingError(ValueError):
+    """An invalid setting of :class:`MakeSceneConfig`, by config field name (the library's error).
+
+    ``fields``: the field(s) at fault; ``problem``: what is wrong; ``product``: the problem is of
+    the fields' product (``size`` x ``supersample``). ``str()`` is ``"<field>: <problem>"``
+    (``"mesh, preset: ..."`` for two fields, the first field for a product), as a manifest line's
+    error names it; the command layer (:mod:`datagen.cli`) names the flags instead.
+    """
+
+    def __init__(self, fields: str | tuple[str, ...], problem: str, product: bool = False):
+        self.fields = (fields,) if isinstance(fields, str) else tuple(fields)
+        self.problem = problem
+        self.product = product
+        super().__init__(f"{self.fields[0] if product else ', '.join(self.fields)}: {problem}")
+
+
 def parse_outputs(text: str) -> tuple[str, ...]:
-    """``"rgb,depth"`` -> ``("rgb", "depth")``; unknown names or no rgb are a UserError."""
+    """``"rgb,depth"`` -> ``("rgb", "depth")``; unknown names or no rgb are a :class:`SettingError`."""
     items = [s.strip().lower() for s in str(text).split(",") if s.strip()]
     bad = [s for s in items if s not in OUTPUT_CHOICES]
     if bad:
-        raise UserError(f"--outputs: unknown output {bad[0]!r} (valid: {', '.join(OUTPUT_CHOICES)})")
+        raise SettingError("outputs", f"unknown output {bad[0]!r} (valid: {', '.join(OUTPUT_CHOICES)})")
     if "rgb" not in items:
-        raise UserError("--outputs: must include rgb (the dataset's images)")
+        raise SettingError("outputs", "must include rgb (the dataset's images)")
     return tuple(s for s in OUTPUT_CHOICES if s in items)
 
 
 def validate(cfg: MakeSceneConfig) -> None:
-    """Raise a :class:`UserError` naming the flag for any invalid setting."""
+    """Raise a :class:`SettingError` naming the config field for any invalid setting."""
     from datagen.presets import PRESETS
 
     def positive(name, value):
         if isinstance(value, bool) or not value > 0:
-            raise UserError(f"--{name.replace('_', '-')}: must be positive, got {value}")
+            raise SettingError(name, f"must be positive, got {value}")
 
     def non_negative(name, value):
         if not value >= 0:
-            raise UserError(f"--{name.replace('_', '-')}: must be >= 0, got {value}")
+            raise SettingError(name, f"must be >= 0, got {value}")
 
     def choice(name, value, choices):
         if value not in choices:
-            raise UserError(f"--{name.replace('_', '-')}: unknown value {value!r} (valid: {', '.join(choices)})")
+            raise SettingError(name, f"unknown value {value!r} (valid: {', '.join(choices)})")
 
     if cfg.mesh is not None and cfg.preset is not None:
-        raise UserError("--mesh and --preset: give one of them, not both")
+        raise SettingError(("mesh", "preset"), "give one of them, not both")
     if cfg.preset is not None:
         choice("preset", cfg.preset, tuple(PRESETS))
     for name in ("views", "size", "supersample", "workers"):
@@ -152,9 +174,9 @@ def validate(cfg: MakeSceneConfig) -> None:
     for name in ("val_views", "test_views", "ambient", "jitter", "radius"):
         non_negative(name, getattr(cfg, name))
     if not 0 < cfg.fov < 180:
-        raise UserError(f"--fov: must be between 0 and 180 degrees, got {cfg.fov}")
+        raise SettingError("fov", f"must be between 0 and 180 degrees, got {cfg.fov}")
     if cfg.size * cfg.supersample > 8192:
-        raise UserError(f"--size x --supersample: {cfg.size * cfg.supersample} px is over 8192")
+        raise SettingError(("size", "supersample"), f"{cfg.size * cfg.supersample} px is over 8192", product=True)
     choice("background", cfg.background, BACKGROUND_CHOICES)
     choice("sampling", cfg.sampling, SAMPLING_CHOICES)
     choice("lights", cfg.lights, LIGHT_CHOICES)
@@ -164,7 +186,7 @@ def validate(cfg: MakeSceneConfig) -> None:
         positive("path_views", cfg.path_views)
     parse_outputs(cfg.outputs)
     if not str(cfg.out).strip() or not Path(cfg.out).name or Path(cfg.out).name in (".", ".."):
-        raise UserError(f"--out: {cfg.out!r} is not a folder name")
+        raise SettingError("out", f"{cfg.out!r} is not a folder name")
 
 
 @contextmanager
@@ -325,8 +347,10 @@ def make_scene(cfg: MakeSceneConfig, progress: bool = True, stats: dict | None =
 
     Raises
     ------
+    SettingError
+        Invalid settings (naming the config field; ``datagen make-scene`` names the flag).
     UserError
-        Invalid settings (naming the flag), bad mesh files (:class:`MeshError`, naming the
+        Bad mesh files (:class:`MeshError`, naming the
         file), an existing ``--out`` without ``--overwrite``, or no OpenGL context.
     """
     from datagen import scene

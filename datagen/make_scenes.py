@@ -73,17 +73,6 @@ class SceneJob:
     detail: str = ""
 
 
-def _field_error(source: str, e: UserError) -> str:
-    """``--val-views: must be ...`` from ``validate`` -> ``SOURCE: val_views: must be ...``."""
-    msg = str(e)
-    m = re.match(r"^--([a-z0-9-]+)(?: x --[a-z0-9-]+)?: (.*)$", msg)
-    if m:
-        return f"{source}: {m.group(1).replace('-', '_')}: {m.group(2)}"
-    if msg.startswith("--mesh and --preset"):
-        return f"{source}: mesh, preset: {msg.split(': ', 1)[1]}"
-    return f"{source}: {msg}"
-
-
 def parse_manifest(path: Path, out: Path, overwrite: bool) -> list[SceneJob]:
     """Read and check every line of the manifest; bad lines carry their one-line error.
 
@@ -119,7 +108,7 @@ def parse_manifest(path: Path, out: Path, overwrite: bool) -> list[SceneJob]:
 
 def _read_line(job: SceneJob, line: str, path: Path, out: Path, overwrite: bool, seen: set[str]) -> None:
     """Fill ``job`` from one manifest line: its name and config, or its one-line error."""
-    from datagen.make_scene import MakeSceneConfig, validate
+    from datagen.make_scene import MakeSceneConfig, SettingError, validate
     from nerfkit.config import config_from_dict
 
     source = job.source
@@ -151,8 +140,11 @@ def _read_line(job: SceneJob, line: str, path: Path, out: Path, overwrite: bool,
         cfg = config_from_dict(MakeSceneConfig, values, source)
         cfg = dataclasses.replace(cfg, out=str(out.resolve() / name), overwrite=overwrite)
         validate(cfg)
+    except SettingError as e:  # "val_views: must be ..." -> "SOURCE: val_views: must be ..."
+        job.error = f"{source}: {e}"
+        return
     except UserError as e:
-        job.error = str(e) if str(e).startswith(source) else _field_error(source, e)
+        job.error = str(e) if str(e).startswith(source) else f"{source}: {e}"
         return
     if cfg.mesh is not None and not Path(cfg.mesh).is_file():
         job.error = f"{source}: mesh: {cfg.mesh}: file not found"
