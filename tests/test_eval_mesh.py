@@ -15,11 +15,11 @@ from eval.mesh import (
     color_vertices,
     default_level,
     density_grid,
-    export_mesh,
     extract_mesh,
     marching_cubes_grid,
 )
 from nerfkit.errors import UserError
+from nerfkit.mesh import export_mesh
 
 AABB = np.array([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
 CENTRE = (0.2, -0.1, 0.15)
