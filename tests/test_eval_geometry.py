@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import subprocess
 import sys
@@ -107,13 +109,25 @@ def test_depth_points_back_projects_plane():
 
 
 def _cli(*args):
+    """``python -m eval ARGS`` in a subprocess: the real process's exit status and stderr."""
     return subprocess.run([sys.executable, "-m", "eval", *args], cwd=REPO, capture_output=True, text=True, timeout=120)
+
+
+def _eval(*args):
+    """The same command line in this process (``eval.cli.main``): exit status and output, without
+    a fresh interpreter and torch import per call (the subprocess path is :func:`_cli`)."""
+    from eval.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        rc = main([str(a) for a in args])
+    return subprocess.CompletedProcess(["eval", *args], rc, out.getvalue(), err.getvalue())
 
 
 def test_geometry_cli(tmp_path):
     _sphere(1.0).export(tmp_path / "pred.ply")
     _sphere(1.1).export(tmp_path / "gt.ply")
-    p = _cli(
+    p = _eval(
         "geometry",
         "--mesh",
         str(tmp_path / "pred.ply"),
@@ -207,7 +221,7 @@ def test_run_mesh_tsdf_default(sphere_run, tmp_path):
     """The default extractor (TSDF of the rendered median depth) on a ball of the GT radius."""
     run, data, radius, centre = sphere_run
     out = tmp_path / "tsdf.ply"
-    p = _cli("mesh", "--run", str(run), "--res", "48", "--progress", "false", "--out", str(out))
+    p = _eval("mesh", "--run", str(run), "--res", "48", "--progress", "false", "--out", str(out))
     assert p.returncode == 0, p.stderr
     m = trimesh.load(out, process=False)
     d = np.linalg.norm(m.vertices - centre, axis=1)
@@ -217,17 +231,17 @@ def test_run_mesh_tsdf_default(sphere_run, tmp_path):
 
 def test_run_mesh_geometry_psnr(sphere_run):
     run, data, radius, centre = sphere_run
-    p = _cli("mesh", "--run", str(run), "--method", "mc", "--res", "48", "--progress", "false")
+    p = _eval("mesh", "--run", str(run), "--method", "mc", "--res", "48", "--progress", "false")
     assert p.returncode == 0, p.stderr
     m = trimesh.load(run / "mesh.ply", process=False)
     d = np.linalg.norm(m.vertices - centre, axis=1)
     assert abs(d.mean() - radius) < 0.05 * radius
     assert m.visual.kind == "vertex" and m.volume > 0
-    q = _cli("geometry", "--run", str(run), "--n-points", "5000")
+    q = _eval("geometry", "--run", str(run), "--n-points", "5000")
     assert q.returncode == 0, q.stderr
     res = json.loads((run / "geometry.json").read_text())
     assert res["chamfer_l1"] < 0.03 * res["gt_diagonal"]
-    s = _cli("psnr", "--run", str(run), "--split", "test")
+    s = _eval("psnr", "--run", str(run), "--split", "test")
     assert s.returncode == 0, s.stderr
     met = json.loads((run / "eval_test" / "metrics.json").read_text())
     assert met["step"] == 7 and met["wall_time"] == 1.5 and len(met["views"]) == 2
