@@ -12,8 +12,6 @@ from __future__ import annotations
 import json
 import math
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -33,32 +31,14 @@ SCALES = (1e-3, 1.0, 1e3)
 
 
 def _make_scene(mesh_path: Path, out: Path) -> None:
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "datagen",
-            "make-scene",
-            "--mesh",
-            str(mesh_path),
-            "--out",
-            str(out),
-            "--size",
-            "32",
-            "--views",
-            "16",
-            "--val-views",
-            "2",
-            "--test-views",
-            "2",
-            "--supersample",
-            "2",
-            "--quiet",
-        ],
-        check=True,
-        capture_output=True,
-        timeout=120,
+    """``datagen make-scene --mesh MESH --size 32 --views 16 ...`` through the library, in this
+    process (no interpreter start per scale; the command line has its own tests)."""
+    from datagen.make_scene import MakeSceneConfig, make_scene
+
+    cfg = MakeSceneConfig(
+        mesh=str(mesh_path), out=str(out), size=32, views=16, val_views=2, test_views=2, supersample=2
     )
+    make_scene(cfg, progress=False)
 
 
 @pytest.fixture(scope="module")
