@@ -11,6 +11,7 @@ against values computed by hand from PNGs written by an independent encoder.
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 
@@ -536,12 +537,15 @@ STRESS_CASES = {
     "resume_incompatible",
 }
 assert STRESS_CASES <= set(CASES)
+# the cases that read or edit the trained run (TMP/src_run)
+NEEDS_RUN = {n for n, case in CASES.items() if "src_run" in inspect.getsource(case)}
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.stress) if n in STRESS_CASES else n for n in CASES])
-def test_bad_input_fails_cleanly(name, cli_dataset, cli_run, tmp_path):
+def test_bad_input_fails_cleanly(name, cli_dataset, tmp_path, request):
     copy_tree(cli_dataset, tmp_path / "ds")
-    copy_tree(cli_run, tmp_path / "src_run")
+    if name in NEEDS_RUN:  # the 13 MB run is copied (and hashed twice) only where a case uses it
+        copy_tree(request.getfixturevalue("cli_run"), tmp_path / "src_run")
     module, argv, needles = CASES[name](tmp_path)
     before = snapshot(tmp_path)
     proc = run_cli(module, *argv)
