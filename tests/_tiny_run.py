@@ -42,6 +42,7 @@ TINY = dict(
     occ_every=8,
     occ_res=32,
     grow_steps=(50, 120),
+    n_fine_test=0,  # test renders as in training (tests of n_fine_test set it themselves)
     threads=1,
     device="cpu",
 )
