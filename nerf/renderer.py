@@ -267,8 +267,7 @@ def _composite_packed(field, pts, viewdirs, samples: PackedSamples, sigma, backg
     rgb = _color(field, pts[cm], viewdirs[ri[cm]], options.bf16)
     opacity = accumulate_packed(w, None, ri, n_rays)
     color = accumulate_packed(w[cm], rgb, ri[cm], n_rays) + (1.0 - opacity).clamp_min(0)[:, None] * background
-    edges = torch.stack([samples.t_starts, samples.t_ends], -1)
-    depth_sum = accumulate_packed(w * termination_depth(sigma[:, None], edges)[:, 0], None, ri, n_rays)
+    depth_sum = accumulate_packed(w * termination_depth(sigma, samples.t_starts, samples.t_ends), None, ri, n_rays)
     depth = torch.where(opacity > 1e-6, depth_sum / opacity.clamp_min(1e-6), torch.zeros_like(opacity))
     n_color = torch.bincount(ri[cm], minlength=n_rays)
     return w, {"rgb": color, "opacity": opacity, "depth": depth, "n_color": n_color}
@@ -284,7 +283,7 @@ def _fine_pass(field, origins, dirs, viewdirs, edges, background, options, with_
     cmask = w.detach() > options.color_min_weight
     ci, ck = cmask.nonzero(as_tuple=True)
     rgb = pts.new_zeros(m, k, 3).index_put((ci, ck), _color(field, pts[ci, ck], viewdirs[ci], options.bf16))
-    out = composite(w, rgb, termination_depth(sigma, edges), background)
+    out = composite(w, rgb, termination_depth(sigma, edges[:, :-1], edges[:, 1:]), background)
     if with_median:
         with torch.no_grad():
             out["depth_median"] = median_depth(sigma.detach(), edges)
@@ -348,7 +347,7 @@ def render_rays_sparse_reference(model, origins, dirs, options: RenderOptions, b
     sigma = model.coarse.density(pts.reshape(-1, 3)).view(tm.shape) * valid
     w_dense, _, _ = render_weights(sigma, (t1 - t0) * valid)
     rgb = model.coarse.color(pts.reshape(-1, 3), viewdirs[:, None].expand_as(pts).reshape(-1, 3)).view(*tm.shape, 3)
-    out_c = composite(w_dense, rgb, termination_depth(sigma[..., None], torch.stack([t0, t1], -1))[..., 0], background)
+    out_c = composite(w_dense, rgb, termination_depth(sigma, t0, t1), background)
     ri, ki = valid.nonzero(as_tuple=True)
     packed = PackedSamples(ri, t0[ri, ki], t1[ri, ki], tm[ri, ki], n_rays)
     w = w_dense[ri, ki]
@@ -482,7 +481,7 @@ def dense_pass(
         sigma, rgb = eval_field_masked(field, pts, viewdirs, mask, options.bf16)
         w, _, _ = render_weights(sigma, deltas)
         cmask = mask
-    out = composite(w, rgb, termination_depth(sigma, edges), background)
+    out = composite(w, rgb, termination_depth(sigma, edges[:, :-1], edges[:, 1:]), background)
     if with_median:
         with torch.no_grad():
             out["depth_median"] = median_depth(sigma.detach(), edges)
@@ -512,7 +511,7 @@ def render_rays_dense_reference(model, origins, dirs, options: RenderOptions, ba
     sigma, rgb = eval_field_masked(model.fine, pts, viewdirs, torch.ones_like(t, dtype=torch.bool))
     sigma = sigma * hit[:, None]
     w, _, _ = render_weights(sigma, edges[:, 1:] - edges[:, :-1])
-    out = composite(w, rgb, termination_depth(sigma, edges), background)
+    out = composite(w, rgb, termination_depth(sigma, edges[:, :-1], edges[:, 1:]), background)
     out["depth_median"] = median_depth(sigma, edges)
     return out
 

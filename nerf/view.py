@@ -114,7 +114,7 @@ class _Renderer:
         cam = client.camera
         return (tuple(np.round(cam.wxyz, 6)), tuple(np.round(cam.position, 6)), round(cam.fov, 6), round(cam.aspect, 4))
 
-    def _render(self, client, res: int) -> None:
+    def _render(self, client, res: int, preview: bool) -> None:
         import torch
 
         from nerf.renderer import render_image, render_options
@@ -124,7 +124,7 @@ class _Renderer:
         c2w = torch.from_numpy(camera_to_c2w_gl(cam.wxyz, cam.position)).to(self.run.model.aabb.device)
         t0 = time.perf_counter()
         options = render_options(self.run.config)
-        if res == self.cfg.preview_res:  # while the camera moves: the training's fine samples, for speed
+        if preview:  # while the camera moves: the training's fine samples, for speed
             options = dataclasses.replace(options, n_fine_test=0)
         out = render_image(self.run.model, c2w, K, w, h, options, self.run.eval_background)
         rgb = (out["rgb"].clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
@@ -149,10 +149,10 @@ class _Renderer:
                         moving = st["pose"] is not None
                         st.update(pose=pose, moved=now, full=False)
                         if moving:  # a preview while it moves; the first view waits to be still
-                            self._render(client, self.cfg.preview_res)
+                            self._render(client, self.cfg.preview_res, preview=True)
                             busy = True
                     elif not st["full"] and now - st["moved"] >= self.cfg.still_after:
-                        self._render(client, self.cfg.render_res)
+                        self._render(client, self.cfg.render_res, preview=False)
                         st["full"] = True
                         busy = True
                 except Exception as e:  # noqa: BLE001 - a client that went away mid-render

@@ -68,7 +68,7 @@ def render_weights(sigma: Tensor, deltas: Tensor) -> tuple[Tensor, Tensor, Tenso
     return weights, trans, alpha
 
 
-def termination_depth(sigma: Tensor, edges: Tensor) -> Tensor:
+def termination_depth(sigma: Tensor, t_starts: Tensor, t_ends: Tensor) -> Tensor:
     """Expected ray parameter of termination inside each interval, given termination there.
 
     With constant density ``sigma`` over ``[t_k, t_k + delta_k]`` the ray terminates at ``t`` with
@@ -79,15 +79,16 @@ def termination_depth(sigma: Tensor, edges: Tensor) -> Tensor:
     piecewise-constant density that the weights come from, without the midpoints' bias of up to
     half an interval behind an opaque surface. No gradient (depth is reported, not trained).
 
-    sigma : (..., n), edges : (..., n + 1) sorted -> (..., n)
+    sigma, t_starts, t_ends : (...) elementwise (a dense block ``(..., n)`` with
+    ``edges[..., :-1]`` and ``edges[..., 1:]``, or packed samples ``(n,)``) -> (...)
     """
     with torch.no_grad():
-        deltas = (edges[..., 1:] - edges[..., :-1]).clamp_min(0)
+        deltas = (t_ends - t_starts).clamp_min(0)
         tau = optical_thickness(sigma.detach(), deltas)
         small = tau < 1e-2
         big = torch.where(small, torch.ones_like(tau), tau)
         g = torch.where(small, 0.5 - tau / 12.0 + tau**3 / 720.0, 1.0 / big - 1.0 / torch.expm1(big))
-        return edges[..., :-1] + deltas * g.clamp(0.0, 0.5)
+        return t_starts + deltas * g.clamp(0.0, 0.5)
 
 
 def accumulate(weights: Tensor, values: Tensor | None = None) -> Tensor:
@@ -100,14 +101,14 @@ def accumulate(weights: Tensor, values: Tensor | None = None) -> Tensor:
     return (weights.unsqueeze(-1) * values).sum(dim=-2)
 
 
-def composite(weights: Tensor, rgb: Tensor, t_mid: Tensor, background: Tensor | None = None) -> dict[str, Tensor]:
+def composite(weights: Tensor, rgb: Tensor, t_depth: Tensor, background: Tensor | None = None) -> dict[str, Tensor]:
     """Colour, depth and opacity of rays.
 
     Parameters
     ----------
     weights : (n_rays, n_samples)
     rgb : (n_rays, n_samples, 3)
-    t_mid : (n_rays, n_samples)
+    t_depth : (n_rays, n_samples)
         Ray parameter that the depth gives each sample (z-depth, see ``nerf.rays``): the
         interval's midpoint, or :func:`termination_depth` (what the renderers pass).
     background : (3,) or (n_rays, 3), optional
@@ -122,7 +123,7 @@ def composite(weights: Tensor, rgb: Tensor, t_mid: Tensor, background: Tensor | 
     color = accumulate(weights, rgb)
     if background is not None:
         color = color + (1.0 - opacity).clamp_min(0).unsqueeze(-1) * background
-    depth_sum = (weights * t_mid).sum(dim=-1)
+    depth_sum = (weights * t_depth).sum(dim=-1)
     depth = torch.where(opacity > 1e-6, depth_sum / opacity.clamp_min(1e-6), torch.zeros_like(opacity))
     return {"rgb": color, "opacity": opacity, "depth": depth}
 

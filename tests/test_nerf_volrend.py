@@ -306,7 +306,7 @@ def _termination_mean_quadrature(sigma: float, t0: float, t1: float, n: int = 20
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_termination_depth_matches_quadrature(dtype):
     sigma, edges = _random_block(3, 12, torch.float64, seed=5, sigma_scale=80.0)
-    got = termination_depth(sigma.to(dtype), edges.to(dtype)).double()
+    got = termination_depth(sigma.to(dtype), edges[:, :-1].to(dtype), edges[:, 1:].to(dtype)).double()
     tol = 1e-9 if dtype == torch.float64 else 2e-5
     for r in range(3):
         for k in range(12):
@@ -318,7 +318,7 @@ def test_termination_depth_matches_quadrature(dtype):
 def test_termination_depth_limits_and_extremes(dtype):
     edges = torch.tensor([[1.0, 1.5, 2.0, 2.0, 3.0, 4.0, 5.0]], dtype=dtype)
     sigma = torch.tensor([[0.0, 1e-9, 7.0, 1e30, math.inf, 1e4]], dtype=dtype)
-    got = termination_depth(sigma, edges)[0]
+    got = termination_depth(sigma, edges[:, :-1], edges[:, 1:])[0]
     assert torch.isfinite(got).all()
     assert got[0] == 1.25  # transparent: the midpoint
     assert abs(float(got[1]) - 1.75) < 1e-6
@@ -342,7 +342,11 @@ def test_step_density_expected_depth_without_midpoint_bias(dtype, n):
     sigma = torch.zeros(2, n, dtype=torch.float64)
     sigma[:, k:] = sig
     w, _, _ = render_weights(sigma.to(dtype), (edges[:, 1:] - edges[:, :-1]).to(dtype))
-    out = composite(w, torch.ones(2, n, 3, dtype=dtype), termination_depth(sigma.to(dtype), edges.to(dtype)))
+    out = composite(
+        w,
+        torch.ones(2, n, 3, dtype=dtype),
+        termination_depth(sigma.to(dtype), edges[:, :-1].to(dtype), edges[:, 1:].to(dtype)),
+    )
     torch.testing.assert_close(
         out["depth"].double(), torch.full((2,), d + 1 / sig, dtype=torch.float64), atol=2e-5, rtol=0
     )
