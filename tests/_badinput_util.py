@@ -85,6 +85,37 @@ def run_cli(module: str, *args, timeout: float = TIMEOUT, cwd=None) -> subproces
     )
 
 
+def run_main(module: str, *args) -> subprocess.CompletedProcess:
+    """``module.cli.main(args)`` in this process, captured as :func:`run_cli` captures a child.
+
+    The same entry point as ``python -m module`` (whose ``__main__`` only calls it), without a
+    fresh interpreter importing torch (about 1.3 s a call on this machine). An exception that
+    escapes ``main`` is printed as a traceback with status 1, as Python would; torch's thread
+    count (which ``nerf train --threads`` sets) is restored afterwards."""
+    import contextlib
+    import importlib
+    import io
+    import traceback
+
+    import torch
+
+    main = importlib.import_module(f"{module}.cli").main
+    out, err = io.StringIO(), io.StringIO()
+    threads = torch.get_num_threads()
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                rc = main([str(a) for a in args])
+            except SystemExit as e:  # argparse, --help
+                rc = e.code if isinstance(e.code, int) else int(e.code is not None)
+            except Exception:  # what the interpreter would print, and its status
+                traceback.print_exc()
+                rc = 1
+    finally:
+        torch.set_num_threads(threads)
+    return subprocess.CompletedProcess([module, *map(str, args)], rc, out.getvalue(), err.getvalue())
+
+
 def popen_cli(module: str, *args, **kw) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, "-m", module, *map(str, args)],

@@ -1,6 +1,8 @@
 """End to end: every bad input through the REAL command line fails cleanly.
 
-Each case runs ``python -m datagen|nerf|eval ...`` in a subprocess and asserts: exit status 2,
+Each case runs the ``datagen|nerf|eval`` command line (``<module>.cli.main``, which is all that
+``python -m <module>`` runs; in-process, to spare each case a fresh interpreter importing torch,
+and in a real subprocess for ``SUBPROCESS_CASES``, one or more per module) and asserts: exit status 2,
 the last non-empty stderr line is ``error: ...`` naming the file (or flag) and the field, no
 ``Traceback`` anywhere in stderr, and nothing was created or overwritten (a snapshot of the whole
 case directory, inputs and intended output, with mtimes and bytes, is equal before and after).
@@ -24,6 +26,7 @@ from _badinput_util import (
     diff_snapshots,
     edit_json,
     run_cli,
+    run_main,
     snapshot,
     write_png,
 )
@@ -537,6 +540,10 @@ STRESS_CASES = {
     "resume_incompatible",
 }
 assert STRESS_CASES <= set(CASES)
+# the cases run through ``python -m`` in a child process (the exit status of the interpreter
+# itself); every other case calls the same ``main`` in this process
+SUBPROCESS_CASES = {"matrix_nan", "truncated_png", "mesh_empty", "eval_run_no_checkpoint", "unknown_flag"}
+assert SUBPROCESS_CASES <= set(CASES)
 # the cases that read or edit the trained run (TMP/src_run)
 NEEDS_RUN = {n for n, case in CASES.items() if "src_run" in inspect.getsource(case)}
 
@@ -548,7 +555,7 @@ def test_bad_input_fails_cleanly(name, cli_dataset, tmp_path, request):
         copy_tree(request.getfixturevalue("cli_run"), tmp_path / "src_run")
     module, argv, needles = CASES[name](tmp_path)
     before = snapshot(tmp_path)
-    proc = run_cli(module, *argv)
+    proc = (run_cli if name in SUBPROCESS_CASES else run_main)(module, *argv)
     assert_user_error(proc, *needles)
     changes = diff_snapshots(before, snapshot(tmp_path))
     assert not changes, f"{module} {' '.join(map(str, argv))} changed files: {changes}"

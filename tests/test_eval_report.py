@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _badinput_util import assert_user_error, diff_snapshots, run_cli, snapshot
+from _badinput_util import assert_user_error, diff_snapshots, run_cli, run_main, snapshot
 from _browser_util import chrome, console_errors, needs_browser, png_stats, requested_urls, wait_for
 
 from eval.cli import main as eval_main
@@ -136,7 +136,7 @@ def test_report_bad_input_fails_cleanly(case, report_run, tmp_path):
     shutil.copytree(report_run, tmp_path / "src", ignore=shutil.ignore_patterns("checkpoints", "report.html"))
     run, needles = case(tmp_path)
     before = snapshot(tmp_path)
-    proc = run_cli("eval", "report", "--run", run)
+    proc = run_main("eval", "report", "--run", run)
     assert_user_error(proc, *needles)
     assert not diff_snapshots(before, snapshot(tmp_path))
 

@@ -7,7 +7,7 @@ import ast
 from pathlib import Path
 
 import pytest
-from _badinput_util import ROOT, run_cli
+from _badinput_util import ROOT, run_cli, run_main
 
 # what each package may import, of the project's own packages
 ALLOWED = {
@@ -69,9 +69,10 @@ def test_python_m_nerf_eval_says_what_to_run():
         ("nerf", ["render", "--run", "no_such_run", "--out", "x"]),
     ],
 )
-def test_debug_prints_the_traceback_on_every_command(module, argv, tmp_path):
-    plain = run_cli(module, *argv, cwd=tmp_path)
-    debug = run_cli(module, *argv, "--debug", cwd=tmp_path)
+def test_debug_prints_the_traceback_on_every_command(module, argv, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    plain = run_main(module, *argv)
+    debug = run_main(module, *argv, "--debug")
     assert plain.returncode == debug.returncode == 2
     assert len(plain.stderr.strip().splitlines()) == 1 and "Traceback" not in plain.stderr
     assert "Traceback (most recent call last)" in debug.stderr

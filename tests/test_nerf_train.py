@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from _badinput_util import run_cli
+from _badinput_util import run_main
 from _tiny_run import LOG_EVERY, MLP_SMALL, TINY, TRAIN_STEPS, tiny_config, tiny_dataset, trained_run
 
 from datagen.dataset import load_dataset
@@ -165,7 +165,7 @@ def _help_segments(text: str) -> dict[str, str]:
 
 
 def _train_help() -> str:
-    p = run_cli("nerf", "train", "--help")
+    p = run_main("nerf", "train", "--help")
     assert p.returncode == 0, p.stderr
     return p.stdout
 
@@ -211,7 +211,7 @@ def test_train_cli_precedence(data_dir, tmp_path):
     cfg_file = tmp_path / "cfg.json"
     cfg_file.write_text(json.dumps(file_cfg))
     run = tmp_path / "run"
-    p = run_cli(
+    p = run_main(
         "nerf",
         "train",
         "--data",
@@ -265,7 +265,7 @@ def test_train_cli_preset_named_in_the_config_file(data_dir, tmp_path):
         )
     )
     run = tmp_path / "run"
-    p = run_cli(
+    p = run_main(
         "nerf", "train", "--data", data_dir, "--out", run, "--config", cfg_file, "--hidden-dir", "8", "--no-progress"
     )
     assert p.returncode == 0, p.stderr
