@@ -15,7 +15,8 @@ Two parts, one after the other on the same machine, same seeds and threads:
    dataset's ground-truth mesh (``eval geometry``'s ``compare_meshes``).
 2. **Ablations** on ``--ablation-scenes`` for ``--ablation-minutes``: the default with each
    geometry term switched off (opacity loss, distortion loss, random background) and with all
-   three off (the training of the previous release), measured the same way.
+   three off (the training of the previous release), and with the distortion weight decaying
+   to 0.3 of itself at ``lr_decay_steps`` (``--distortion-decay``), measured the same way.
 
 Writes ``--out``/results.json, results.md (the tables) and geometry.png (F-score against the
 threshold for both extractors on every scene, and the ablations' F-score and depth error).
@@ -52,6 +53,7 @@ ABLATIONS = {
     "no-distortion": {"distortion_weight": 0.0},
     "no-random-bg": {"random_background": False},
     "none (previous release)": {"opacity_weight": 0.0, "distortion_weight": 0.0, "random_background": False},
+    "distortion-decay-0.3": {"distortion_decay": 0.3},
 }
 
 

@@ -113,6 +113,11 @@ class TrainConfig:
         0.3,
         "weight of mip-NeRF 360's distortion loss on the fine weights (ray parameter in units of far - near; 0 = off)",
     )
+    distortion_decay: float = _f(
+        1.0,
+        "factor by which the distortion weight has decayed at lr_decay_steps (the learning rate's exponential "
+        "schedule; 1 = constant)",
+    )
     occupancy: bool = _f(True, "skip empty space with an occupancy grid")
     occ_res: int = _f(128, "occupancy grid resolution (cells per side; the default matches res_density)")
     occ_threshold: float = _f(0.01, "a cell is occupied when sigma * cell size exceeds this")
@@ -203,6 +208,12 @@ def preset_config(name: str) -> TrainConfig:
     if name not in PRESETS:
         raise UserError(f"--preset: unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
     return dataclasses.replace(TrainConfig(), preset=name, **PRESETS[name])
+
+
+def distortion_weight_at(cfg: TrainConfig, step: int, n_images: int = 1) -> float:
+    """``distortion_weight * distortion_decay ** (u / lr_decay_steps)``, ``u`` as in :func:`lr_at`."""
+    u = step if cfg.lr_decay_unit == "step" else step // max(1, n_images)
+    return cfg.distortion_weight * cfg.distortion_decay ** (u / max(1, cfg.lr_decay_steps))
 
 
 def lr_at(cfg: TrainConfig, step: int, n_images: int = 1) -> float:

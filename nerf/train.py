@@ -22,7 +22,7 @@ from nerf.checkpoint import (
     load_latest,
     save_checkpoint,
 )
-from nerf.config import TrainConfig, lr_at
+from nerf.config import TrainConfig, distortion_weight_at, lr_at
 from nerf.fields import GridField
 from nerf.model import NeRFModel, grid_resolutions
 from nerf.rays import camera_rays
@@ -222,6 +222,8 @@ def check_config(cfg: TrainConfig) -> None:
         raise UserError(f"--n-fine-test: must be >= 0 (0 = --n-fine), got {cfg.n_fine_test}")
     if not cfg.march_step > 0:
         raise UserError(f"--march-step: must be positive, got {cfg.march_step}")
+    if not cfg.distortion_decay > 0:
+        raise UserError(f"--distortion-decay: must be positive, got {cfg.distortion_decay}")
 
 
 def _check_run_dir(run: Path, resume: bool, overwrite: bool) -> None:
@@ -350,7 +352,7 @@ def _diverged(loop: _Loop, step: int, ok: bool, why) -> None:
 
 
 def training_loss(
-    out: dict, target: torch.Tensor, alpha: torch.Tensor, loop: _Loop
+    out: dict, target: torch.Tensor, alpha: torch.Tensor, loop: _Loop, step: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The fine colour MSE (what PSNR reports) and the total loss: colour of both passes, opacity
     against alpha, distortion of the fine weights, total variation of the density grids."""
@@ -362,7 +364,8 @@ def training_loss(
             opacity_loss(out["opacity"], alpha) + opacity_loss(out["opacity_coarse"], alpha)
         )
     if cfg.distortion_weight > 0:
-        loss = loss + cfg.distortion_weight * distortion_loss(out["weights"], out["edges"], loop.ray_scale)
+        w = distortion_weight_at(cfg, step, loop.src.n)
+        loss = loss + w * distortion_loss(out["weights"], out["edges"], loop.ray_scale)
     if isinstance(model.fine, GridField) and isinstance(model.coarse, GridField) and cfg.tv_weight > 0:
         loss = loss + cfg.tv_weight * (model.fine.tv_loss(32, loop.gen) + model.coarse.tv_loss(32, loop.gen))
     return mse, loss
@@ -386,7 +389,7 @@ def train_step(loop: _Loop, step: int) -> tuple[dict, torch.Tensor, torch.Tensor
     except FloatingPointError as e:
         err = e
     _diverged(loop, step, err is None, lambda: str(err or "the field returned NaN or Inf on another rank"))
-    mse, loss = training_loss(out, composite(rgba, bg), rgba[:, 3], loop)
+    mse, loss = training_loss(out, composite(rgba, bg), rgba[:, 3], loop, step)
     _diverged(loop, step, bool(torch.isfinite(loss.detach())), lambda: f"loss is {float(loss.detach())}")
     loop.opt.zero_grad(set_to_none=True)
     loss.backward()

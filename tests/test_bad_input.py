@@ -470,6 +470,7 @@ CASES = {
     "rays_neg": _flag_case("--rays", -5),
     "iters_0": _flag_case("--iters", 0),
     "iters_neg": _flag_case("--iters", -1),
+    "distortion_decay_0": _flag_case("--distortion-decay", 0.0),
     "make_scene_size_0": case_make_scene_size_0,
     "make_scene_views_neg": case_make_scene_views_neg,
     "make_scene_val_views_neg": case_make_scene_val_views_neg,
