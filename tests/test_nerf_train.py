@@ -280,8 +280,10 @@ def test_tiny_run_depth_on_the_sphere(run_dir):
     (datagen's depth maps of the unit sphere), finite everywhere.
 
     A regression guard at the measured error, not the 1% goal: this 200-step run on a 32^3 grid
-    measures 2.1% of the diagonal (the median depth sits about one voxel behind the surface;
-    3.1% without the random background, 2.1% with trunc_exp + 3x grid learning rate 1.3%)."""
+    measures 1.9% of the diagonal, nearly all of it a bias (+1.8%: the learned density rises over
+    about 1.5 voxels, so a frontal ray turns opaque inside the sphere). 600 steps give 1.3%; the one
+    setting measured under 1% (trunc_exp + 3x grid learning rate, 400 steps: 0.9%) costs 2.7 dB on
+    primitives, so it is not the default. README, "Side experiments on the depth bias"."""
     r = load_run(run_dir)
     ds = load_dataset(r.data_dir, splits=("test",), load_depth=True)
     fr = ds.splits["test"]
