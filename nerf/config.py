@@ -210,18 +210,23 @@ def preset_config(name: str) -> TrainConfig:
     return dataclasses.replace(TrainConfig(), preset=name, **PRESETS[name])
 
 
-def distortion_weight_at(cfg: TrainConfig, step: int, n_images: int = 1) -> float:
-    """``distortion_weight * distortion_decay ** (u / lr_decay_steps)``, ``u`` as in :func:`lr_at`."""
-    u = step if cfg.lr_decay_unit == "step" else step // max(1, n_images)
-    return cfg.distortion_weight * cfg.distortion_decay ** (u / max(1, cfg.lr_decay_steps))
-
-
-def lr_at(cfg: TrainConfig, step: int, n_images: int = 1) -> float:
-    """Exponential decay, a pure function of the step: ``lr * (lr_final / lr) ** (u / lr_decay_steps)``.
+def decay_at(cfg: TrainConfig, step: int, factor: float, n_images: int = 1) -> float:
+    """The training's exponential schedule: ``factor ** (u / lr_decay_steps)``.
 
     ``u`` is the step, or with ``lr_decay_unit="epoch"`` the number of whole epochs done,
     ``step // n_images`` (PyTorch3D's ``LambdaLR`` is stepped once per epoch, an epoch being one
     step per training image).
     """
     u = step if cfg.lr_decay_unit == "step" else step // max(1, n_images)
-    return cfg.lr * (cfg.lr_final / cfg.lr) ** (u / max(1, cfg.lr_decay_steps))
+    return factor ** (u / max(1, cfg.lr_decay_steps))
+
+
+def distortion_weight_at(cfg: TrainConfig, step: int, n_images: int = 1) -> float:
+    """``distortion_weight * distortion_decay ** (u / lr_decay_steps)`` (:func:`decay_at`)."""
+    return cfg.distortion_weight * decay_at(cfg, step, cfg.distortion_decay, n_images)
+
+
+def lr_at(cfg: TrainConfig, step: int, n_images: int = 1) -> float:
+    """Exponential decay, a pure function of the step: ``lr * (lr_final / lr) ** (u / lr_decay_steps)``
+    (:func:`decay_at`)."""
+    return cfg.lr * decay_at(cfg, step, cfg.lr_final / cfg.lr, n_images)
