@@ -54,6 +54,7 @@ ABLATIONS = {
     "no-random-bg": {"random_background": False},
     "none (previous release)": {"opacity_weight": 0.0, "distortion_weight": 0.0, "random_background": False},
     "distortion-decay-0.3": {"distortion_decay": 0.3},
+    "grow-100-250": {"grow_steps": (100, 250)},
 }
 
 
