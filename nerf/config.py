@@ -44,7 +44,7 @@ class TrainConfig:
         (),
         "grid: steps at which every grid doubles its resolution, from the configured ones halved once per step listed"
         " (DVGO's progressive scaling, e.g. 100,250: cheap early steps; empty = full resolution from the start, the"
-        " default: the surface forms at full resolution, sharper and 0.5 dB better after 5 minutes)",
+        " default: depth equal or closer on every benchmark scene after 5 minutes)",
     )
     grid_lr_scale: float = _f(100.0, "grid parameters' learning rate = lr * grid_lr_scale")
     field: str = _f(
