@@ -16,7 +16,8 @@ Two parts, one after the other on the same machine, same seeds and threads:
 2. **Ablations** on ``--ablation-scenes`` for ``--ablation-minutes``: the default with each
    geometry term switched off (opacity loss, distortion loss, random background) and with all
    three off (the training of the previous release), and with the distortion weight decaying
-   to 0.3 of itself at ``lr_decay_steps`` (``--distortion-decay``), measured the same way.
+   to 0.3 of itself at ``lr_decay_steps`` (``--distortion-decay``), and with the previous default's
+   grid growth (``grow-100-250``), measured the same way.
 
 Writes ``--out``/results.json, results.md (the tables) and geometry.png (F-score against the
 threshold for both extractors on every scene, and the ablations' F-score and depth error).
