@@ -20,6 +20,7 @@ from _badinput_util import run_main
 from _tiny_run import LOG_EVERY, MLP_SMALL, TINY, TRAIN_STEPS, tiny_config, tiny_dataset, trained_run
 
 from datagen.dataset import load_dataset
+from eval.psnr import mean_metrics, view_metrics
 from nerf.checkpoint import config_from_dict, list_checkpoints, load_run, read_checkpoint
 from nerf.config import PRESETS, TrainConfig
 from nerf.renderer import render_image
@@ -275,30 +276,62 @@ def test_train_cli_preset_named_in_the_config_file(data_dir, tmp_path):
     assert (c["hidden"], c["skips"], c["hidden_dir"]) == (16, [], 8)  # file, file, flag
 
 
-def test_tiny_run_depth_on_the_sphere(run_dir):
-    """The median depth of a short run on the built-in sphere against the analytic depth
-    (datagen's depth maps of the unit sphere), finite everywhere.
-
-    A regression guard at the measured error, not the 1% goal: this 200-step run on a 32^3 grid
-    measures 1.9% of the diagonal, nearly all of it a bias (+1.8%: the learned density rises over
-    about 1.5 voxels, so a frontal ray turns opaque inside the sphere). 600 steps give 1.3%; the one
-    setting measured under 1% (trunc_exp + 3x grid learning rate, 400 steps: 0.9%) costs 2.7 dB on
-    primitives, so it is not the default. README, "Side experiments on the depth bias"."""
-    r = load_run(run_dir)
+def _sphere_depth_metrics(run: Path) -> dict:
+    """``eval psnr``'s depth metrics (``eval.psnr.view_metrics``, averaged over the test views) of
+    ``run`` against datagen's analytic depth maps of the unit sphere, relative to the diagonal of
+    its bounding box: ``depth_mae_rel`` (expected depth, inside the mask), ``depth_median_mae_rel``
+    (where the median exists) and ``depth_median_miss`` (the share of the mask where it does not).
+    Every rendered depth is finite."""
+    r = load_run(run)
     ds = load_dataset(r.data_dir, splits=("test",), load_depth=True)
     fr = ds.splits["test"]
-    diag = 2.0 * math.sqrt(3.0)  # the unit sphere's bounding box
-    errs = []
+    views = []
     for i in range(fr.n):
-        out = render_image(
-            r.model, torch.from_numpy(fr.c2w[i]), fr.intrinsics(i), fr.width, fr.height, r.config, torch.ones(3)
-        )
+        bg = torch.ones(3)
+        out = render_image(r.model, torch.from_numpy(fr.c2w[i]), fr.intrinsics(i), fr.width, fr.height, r.config, bg)
         assert torch.isfinite(out["depth_median"]).all() and torch.isfinite(out["depth"]).all()
-        gt = torch.from_numpy(fr.depth[i])
-        mask = (torch.from_numpy(fr.images[i, ..., 3]) > 0.5) & (gt > 0)
-        errs.append((out["depth_median"] - gt)[mask].abs())
-    mae = float(torch.cat(errs).mean())
-    assert mae < 0.025 * diag, f"median depth MAE {mae:.4f} = {100 * mae / diag:.2f}% of the diagonal"
+        views.append(
+            view_metrics(
+                out["rgb"].double().numpy(),
+                fr.images[i].astype(np.float64),
+                bg.double().numpy(),
+                pred_depth=out["depth"].numpy(),
+                gt_depth=fr.depth[i],
+                diagonal=2.0 * math.sqrt(3.0),
+                pred_depth_median=out["depth_median"].numpy(),
+            )
+        )
+    return mean_metrics(views)
+
+
+def test_tiny_run_depth_on_the_sphere(run_dir):
+    """A regression guard for the tiny run (32^3 grid, 200 steps), at its measured error: 1.89%
+    (expected depth) and 1.92% (median) of the diagonal, nearly all of it a bias from a density
+    still growing at 200 steps, with a median everywhere in the mask. The 1% goal is checked on
+    the default config by ``test_default_run_depth_on_the_sphere``."""
+    m = _sphere_depth_metrics(run_dir)
+    assert m["depth_mae_rel"] < 0.025 and m["depth_median_mae_rel"] < 0.025, m
+    assert m["depth_median_miss"] < 0.05, m
+
+
+@pytest.mark.stress
+def test_default_run_depth_on_the_sphere(tmp_path):
+    """A short run of the default config (only the step count and the checkpoints set) on the
+    built-in sphere, 64x64, 50 views: its expected and median depth are within 1% of the diagonal
+    of the analytic depth. Measured (expected / median depth, share of the mask without a median):
+    1.07 / 1.09 / 0.9% after 300 steps, 0.84 / 0.86 / 1.1% after 600, 0.76 / 0.77 / 1.2% after
+    1200; about 3 steps/s on 2 cores."""
+    data = tmp_path / "sphere64"
+    p = run_main(
+        "datagen", "make-scene", "--preset", "sphere", "--size", "64", "--views", "50", "--val-views", "2",
+        "--test-views", "4", "--quiet", "--out", str(data),
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    cfg = TrainConfig(data=str(data), out=str(tmp_path / "run"), iters=600, val_every=0, ckpt_every=10**6, device="cpu")
+    assert train(cfg, overwrite=True, progress=False).step == 600
+    m = _sphere_depth_metrics(tmp_path / "run")
+    assert m["depth_mae_rel"] < 0.01 and m["depth_median_mae_rel"] < 0.01, m
+    assert m["depth_median_miss"] < 0.02, m
 
 
 def test_progress_bar_follows_the_limit_that_ends_the_run(data_dir, tmp_path, capsys):
