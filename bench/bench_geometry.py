@@ -9,7 +9,8 @@ Usage (see bench/README.md)::
 Two parts, one after the other on the same machine, same seeds and threads:
 
 1. **Default** on every scene for ``--minutes`` of training (wall clock, evaluation excluded):
-   test PSNR on all test views at ``--psnr-at`` seconds (clock stopped) and at the end, depth
+   test PSNR on all test views at ``--psnr-at`` seconds (clock stopped) and at the end (there
+   also with anti-aliased edges, ``eval psnr --supersample 4``), depth
    error inside the mask of the expected and the median depth, and both mesh extractors
    (``eval mesh --method mc`` and ``--method tsdf`` with their defaults) scored against the
    dataset's ground-truth mesh (``eval geometry``'s ``compare_meshes``).
@@ -105,6 +106,11 @@ def run_job(scene: str, data: Path, name: str, overrides: dict, minutes: float, 
     mean = ev["mean"]
     for k in ("psnr", "ssim", "psnr_masked", "depth_mae_rel", "depth_median_mae_rel", "depth_median_miss"):
         rec[k] = mean.get(k)
+    # the same views with anti-aliased edges (4 x 4 rays per edge pixel): how much of the error is
+    # thin-ray aliasing against the box-filtered images
+    rec["psnr_ss4"] = eval_run(PsnrConfig(run=str(run_dir), split="test", save_images=False, supersample=4))["mean"][
+        "psnr"
+    ]
     run = load_run(run_dir)
     gt = load_mesh(load_dataset(data, splits=("train",), load_depth=False).mesh_path)
     for method in ("mc", "tsdf"):
@@ -170,7 +176,8 @@ def _fmt(x, spec=".3f", scale=1.0):
 
 def table(rows: list[dict], psnr_key: str) -> str:
     head = (
-        "| scene | config | train | steps | PSNR@120s | PSNR end | depth MAE expected | depth MAE median "
+        "| scene | config | train | steps | PSNR@120s | PSNR end | PSNR end, 4x4 at edges | depth MAE expected "
+        "| depth MAE median "
         "| no median | extractor | F@0.5% | F@1% | Chamfer-L1 | vertices | extract s |"
     )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
@@ -188,6 +195,7 @@ def table(rows: list[dict], psnr_key: str) -> str:
                         str(r["steps"]) if first else "",
                         _fmt(r.get(psnr_key), ".2f") if first else "",
                         _fmt(r["psnr"], ".2f") if first else "",
+                        _fmt(r.get("psnr_ss4"), ".2f") if first else "",
                         (_fmt(r["depth_mae_rel"], ".2f", 100) + "%") if first else "",
                         (_fmt(r["depth_median_mae_rel"], ".2f", 100) + "%") if first else "",
                         (_fmt(r.get("depth_median_miss"), ".2f", 100) + "%") if first else "",

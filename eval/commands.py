@@ -46,6 +46,12 @@ class PsnrConfig:
         choices=["", "white", "black"],
     )
     chunk: int = config_field(8192, "rays per render chunk")
+    supersample: int = config_field(
+        1,
+        "K > 1: at edge pixels (silhouettes, depth steps) the colour is the mean of K x K rays over "
+        "the pixel, a box filter as datagen's images; 1: one ray through each pixel centre (the "
+        "usual NeRF evaluation). Depth is the centre ray's either way",
+    )
     max_views: int = config_field(0, "score only the first N views (0: all)")
     save_images: bool = config_field(True, "write a comparison PNG per view")
 
@@ -83,7 +89,7 @@ def eval_run(cfg: PsnrConfig) -> dict:
     masked = _has_mask(frames, n)
     rows = []
     for i in tqdm(range(n), desc=f"render {cfg.split}", leave=False):
-        out = render_view(run, frames, i, bg_t, cfg.chunk)
+        out = render_view(run, frames, i, bg_t, cfg.chunk, cfg.supersample)
         gdepth = frames.depth[i] if frames.depth is not None else None
         gt = frames.images[i] if masked else frames.images[i][..., :3]
         r = view_metrics(out["rgb"], gt, bg, out["depth"], gdepth, diag, out["depth_median"])
@@ -109,6 +115,7 @@ def eval_run(cfg: PsnrConfig) -> dict:
         "step": int(run.step),
         "wall_time": float(run.wall_time),
         "background": bg.tolist(),
+        "supersample": cfg.supersample,
         "scene_diagonal": diag,
         "psnr_cap_db": PSNR_CAP_DB,
         "versions": versions("torch", "numpy", "scikit-image", "nerfkit"),
@@ -172,6 +179,8 @@ def eval_psnr(cfg: PsnrConfig) -> dict:
         raise UserError("give --run RUN, or --pred DIR --gt DIR")
     if cfg.background:
         raise UserError("--background: only for --pred/--gt; runs use their eval background")
+    if cfg.supersample < 1:
+        raise UserError(f"--supersample: must be at least 1, got {cfg.supersample}")
     return eval_run(cfg)
 
 

@@ -172,16 +172,24 @@ def scene_diagonal(ds) -> float:
     return float(np.linalg.norm(a[1] - a[0]))
 
 
-def render_view(run, frames, i: int, background, chunk: int) -> dict[str, np.ndarray]:
+def render_view(run, frames, i: int, background, chunk: int, supersample: int = 1) -> dict[str, np.ndarray]:
     """View ``i`` of ``frames`` rendered by the run: ``rgb (h, w, 3)`` float64 in [0, 1], and
-    ``depth``, ``depth_median``, ``opacity`` (h, w)."""
+    ``depth``, ``depth_median``, ``opacity`` (h, w); ``supersample`` as ``nerf.renderer.render_image``."""
     import torch
 
     from nerf.renderer import render_image
 
     c2w = torch.from_numpy(np.asarray(frames.c2w[i], np.float32))
     out = render_image(
-        run.model, c2w, frames.intrinsics(i), frames.width, frames.height, run.config, background, chunk=chunk
+        run.model,
+        c2w,
+        frames.intrinsics(i),
+        frames.width,
+        frames.height,
+        run.config,
+        background,
+        chunk=chunk,
+        supersample=supersample,
     )
     rgb = np.clip(out["rgb"].cpu().numpy().astype(np.float64), 0, 1)
     return {"rgb": rgb, **{k: out[k].cpu().numpy() for k in ("depth", "depth_median", "opacity")}}

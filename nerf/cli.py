@@ -81,10 +81,18 @@ def _render(argv: list[str]) -> int:
     p.add_argument("--size", type=int, default=0, help="spiral: image size (0 = the dataset's)")
     p.add_argument("--fps", type=int, default=15)
     p.add_argument("--device", default="auto")
+    p.add_argument(
+        "--supersample",
+        type=int,
+        default=1,
+        help="K > 1: anti-aliased edges, the mean of K x K rays over each edge pixel (default 1)",
+    )
     args = p.parse_args(argv)
     from nerf.render_cli import render_run
 
-    n, video = render_run(args.run, args.path, args.out, args.frames, args.size, args.fps, args.device)
+    n, video = render_run(
+        args.run, args.path, args.out, args.frames, args.size, args.fps, args.device, args.supersample
+    )
     print(f"rendered {n} views -> {args.out} (video {video})")
     return 0
 

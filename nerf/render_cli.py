@@ -48,7 +48,14 @@ def orbit_c2w(
 
 
 def render_run(
-    run_dir: Path, path: str, out: Path, n_frames: int = 40, size: int = 0, fps: int = 15, device: str = "auto"
+    run_dir: Path,
+    path: str,
+    out: Path,
+    n_frames: int = 40,
+    size: int = 0,
+    fps: int = 15,
+    device: str = "auto",
+    supersample: int = 1,
 ):
     import imageio.v3 as iio
 
@@ -56,6 +63,8 @@ def render_run(
     from nerf.renderer import render_image
     from nerf.train import resolve_device
 
+    if supersample < 1:
+        raise UserError(f"--supersample: must be at least 1, got {supersample}")
     run = load_run_checked(run_dir, "--run", resolve_device(device))
     dev = cast(torch.Tensor, run.model.aabb).device
     if path in ("test", "val", "train"):
@@ -85,7 +94,7 @@ def render_run(
     frames = []
     bg = run.eval_background
     for i, (c2w, K, w, h) in enumerate(tqdm(cams, desc="render", unit="view")):
-        r = render_image(run.model, torch.as_tensor(c2w, device=dev), K, w, h, run.config, bg)
+        r = render_image(run.model, torch.as_tensor(c2w, device=dev), K, w, h, run.config, bg, supersample=supersample)
         near, far = float(cast(torch.Tensor, run.model.near)), float(cast(torch.Tensor, run.model.far))
         rgb = (r["rgb"].clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
         dep = colorize_depth(r["depth"].cpu().numpy(), r["opacity"].cpu().numpy(), near, far)

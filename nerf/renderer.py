@@ -52,7 +52,7 @@ from nerf.march import (
     sample_edges_packed,
     step_for_voxel,
 )
-from nerf.rays import image_rays, ray_aabb
+from nerf.rays import camera_rays, image_rays, ray_aabb
 from nerf.sampling import merge_samples, sample_pdf, stratified_samples
 from nerf.volrend import (
     composite,
@@ -529,22 +529,78 @@ def render_image(
     cfg,
     background: Tensor,
     chunk: int | None = None,
+    supersample: int = 1,
 ) -> dict[str, Tensor]:
     """Render a full image as a run's ``cfg`` (a ``TrainConfig`` or ``RenderOptions``) says, in
     chunks of rays (bounded memory for any size).
 
+    ``supersample = k > 1`` anti-aliases edges: at the pixels that :func:`edge_pixels` finds in the
+    pixel-centre render, ``rgb`` and ``opacity`` are the mean of a ``k x k`` grid of rays over the
+    pixel (a box filter, as datagen's ``--supersample`` makes its images); elsewhere the centre ray
+    stands for them. Depths stay the centre ray's (datagen's depth maps are too).
+
     Returns ``rgb (height, width, 3)``, ``depth (height, width)`` (expected z-depth, 0 where
     empty), ``depth_median (height, width)`` (z-depth where the transmittance crosses 0.5, 0 where
     the opacity stays below 0.5), ``opacity (height, width)``, ``n_evals (height, width)`` and
-    ``n_color (height, width)``, on the model's device.
+    ``n_color (height, width)`` (the edge pixels' subpixel rays added), on the model's device.
     """
     options = cfg if isinstance(cfg, RenderOptions) else render_options(cfg)
     chunk = chunk or options.chunk
     origins, dirs = image_rays(c2w.float(), intrinsics, width, height)
-    keys = ("rgb", "depth", "depth_median", "opacity", "n_evals", "n_color")
-    outs: dict[str, list[Tensor]] = {k: [] for k in keys}
+    out = _render_chunks(model, origins, dirs, options, background, chunk)
+    out = {k: v.view(height, width, *((3,) if k == "rgb" else ())) for k, v in out.items()}
+    if supersample > 1:
+        _supersample_edges(model, c2w.float(), intrinsics, out, options, background, chunk, supersample)
+    return out
+
+
+_IMAGE_KEYS = ("rgb", "depth", "depth_median", "opacity", "n_evals", "n_color")
+
+
+def _render_chunks(model, origins: Tensor, dirs: Tensor, options, background, chunk: int) -> dict[str, Tensor]:
+    """:func:`render_rays` over ``(n, 3)`` rays in chunks of ``chunk``: each key of ``_IMAGE_KEYS``
+    as ``(n, ...)``."""
+    outs: dict[str, list[Tensor]] = {k: [] for k in _IMAGE_KEYS}
     for i in range(0, origins.shape[0], chunk):
         o = render_rays(model, origins[i : i + chunk], dirs[i : i + chunk], options, background=background)
-        for k in keys:
+        for k in _IMAGE_KEYS:
             outs[k].append(o[k])
-    return {k: torch.cat(v).view(height, width, *((3,) if k == "rgb" else ())) for k, v in outs.items()}
+    return {k: torch.cat(v) for k, v in outs.items()}
+
+
+def edge_pixels(opacity: Tensor, depth_median: Tensor, opacity_tol: float = 0.02, depth_tol: float = 0.05) -> Tensor:
+    """Pixels whose footprint may straddle a silhouette or a depth step: ``(h, w) bool``.
+
+    A pixel is an edge pixel when, over its 3x3 neighbourhood, the opacity ranges over more than
+    ``opacity_tol``, or the median depth (where it exists) over more than ``depth_tol`` of its
+    own value. ``opacity, depth_median : (h, w)``.
+    """
+
+    def window_max(x: Tensor) -> Tensor:
+        return F.max_pool2d(x[None, None], 3, 1, 1)[0, 0]
+
+    has = depth_median > 0
+    top = float(depth_median.max()) + 1.0  # above every depth: ignored by the window's max of -d
+    d_range = window_max(torch.where(has, depth_median, 0.0)) + window_max(torch.where(has, -depth_median, -top))
+    step = has & (d_range > depth_tol * depth_median)
+    return (window_max(opacity) + window_max(-opacity) > opacity_tol) | step
+
+
+def _supersample_edges(model, c2w, intrinsics, out: dict, options, background, chunk: int, k: int) -> None:
+    """Replace ``rgb`` and ``opacity`` of :func:`edge_pixels` in ``out`` (an image render) by the
+    mean of ``k x k`` rays over each pixel, in place; count their evaluations."""
+    rows, cols = edge_pixels(out["opacity"], out["depth_median"]).nonzero(as_tuple=True)
+    if rows.numel() == 0:
+        return
+    offs = (torch.arange(k, device=c2w.device, dtype=c2w.dtype) + 0.5) / k
+    ou, ov = offs[None, :].expand(k, k).reshape(-1), offs[:, None].expand(k, k).reshape(-1)
+    u = (cols.to(c2w.dtype)[:, None] + ou[None]).reshape(-1)
+    v = (rows.to(c2w.dtype)[:, None] + ov[None]).reshape(-1)
+    fx, fy, cx, cy = (float(x) for x in intrinsics)
+    origins, dirs = camera_rays(c2w.unsqueeze(0), fx, fy, cx, cy, u, v)
+    sub = _render_chunks(model, origins, dirs, options, background, chunk)
+    n = rows.numel()
+    out["rgb"][rows, cols] = sub["rgb"].view(n, k * k, 3).mean(1)
+    out["opacity"][rows, cols] = sub["opacity"].view(n, k * k).mean(1)
+    for key in ("n_evals", "n_color"):
+        out[key][rows, cols] += sub[key].view(n, k * k).sum(1)

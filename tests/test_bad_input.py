@@ -373,6 +373,18 @@ def case_eval_unknown_flag(tmp):
     return "eval", ["psnr", "--run", tmp / "src_run", "--bogus"], ["--bogus"]
 
 
+def case_eval_supersample_0(tmp):
+    return "eval", ["psnr", "--run", tmp / "src_run", "--supersample", "0"], ["--supersample", "at least 1"]
+
+
+def case_render_supersample_neg(tmp):
+    return (
+        "nerf",
+        ["render", "--run", tmp / "src_run", "--out", tmp / "frames", "--supersample", "-2"],
+        ["--supersample", "at least 1"],
+    )
+
+
 def case_make_scene_out_exists(tmp):
     out = tmp / "out"
     out.mkdir()
@@ -500,6 +512,8 @@ CASES = {
     "eval_mesh_incompatible_config": case_eval_mesh_incompatible_config,
     "eval_run_config_bad_json": case_eval_run_config_bad_json,
     "eval_unknown_flag": case_eval_unknown_flag,
+    "eval_supersample_0": case_eval_supersample_0,
+    "render_supersample_neg": case_render_supersample_neg,
     "make_scene_out_exists": case_make_scene_out_exists,
     "make_scene_out_is_file": case_make_scene_out_is_file,
     "train_out_nonempty": case_train_out_nonempty,

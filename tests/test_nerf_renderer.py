@@ -6,7 +6,8 @@ chunking, the cameras' rays against the dataset's analytic depth, and extreme de
     view, each skip switched on alone and all together, on the trained sphere run and on an
     "opaque" copy of it (densities raised inside the sphere, so that early termination skips).
 (b) Rays that miss the box render exactly the background, with no network evaluation.
-(c) ``render_image`` is independent of the chunk size.
+(c) ``render_image`` is independent of the chunk size; its edge supersampling equals a full
+    supersampled render at the edges and matches a sharp ball's analytic pixel coverage.
 (d) The loader's cameras: the centre ray looks down the camera's -z axis, and every pixel's ray
     meets the world unit sphere at the z-depth the dataset stored.
 (e) Finite outputs and gradients for huge and very negative raw densities, every density
@@ -30,6 +31,7 @@ from nerf.config import TrainConfig
 from nerf.model import NeRFModel
 from nerf.rays import camera_rays, image_rays, ray_aabb
 from nerf.renderer import (
+    edge_pixels,
     render_image,
     render_options,
     render_rays,
@@ -401,6 +403,78 @@ def test_render_image_independent_of_chunk(run, sampler):
     assert torch.equal(a["n_evals"], b["n_evals"])
 
 
+def _sharp_unit_ball(sphere_dataset, res: int = 48):
+    """A fresh grid model whose density grids hold a sharp ball of radius 1 at the origin (the
+    sphere dataset's sphere): raw = 1000 (1 - |x|) / voxel - 5, so the density turns on within
+    0.01 voxel inside the sphere. Dense sampler with 256 + 128 samples and no occupancy, so that every
+    grazing ray's chord is sampled."""
+    model, cfg = _tiny_model(
+        sphere_dataset,
+        res_density=res,
+        coarse_res_density=res,
+        sampler="dense",
+        n_coarse=256,
+        n_fine=128,
+        n_fine_test=128,
+        occupancy=False,
+    )
+    lo, hi = model.aabb[0].double(), model.aabb[1].double()
+    with torch.no_grad():
+        for f in (model.coarse, model.fine):
+            n = f.density_grid.shape[-1]
+            ax = [lo[k] + (hi[k] - lo[k]) * torch.arange(n, dtype=torch.float64) / (n - 1) for k in range(3)]
+            z, y, x = torch.meshgrid(ax[2], ax[1], ax[0], indexing="ij")  # grid axes (z, y, x)
+            voxel = float((hi - lo).max()) / (n - 1)
+            raw = 1000.0 * (1.0 - torch.sqrt(x * x + y * y + z * z)) / voxel - 5.0
+            f.density_grid.copy_(raw.float()[None, None])  # unclamped: trilinear keeps the crossing
+    return model, cfg
+
+
+def test_supersampled_edges_equal_a_full_supersampled_render(run):
+    """Naive twin: ``supersample=k`` at the edge pixels equals rendering k times larger and
+    box-filtering; elsewhere (and for every depth) it is the pixel-centre render."""
+    fr = load_dataset(run.data_dir, splits=("val",), load_depth=False).splits["val"]
+    c2w, (fx, fy, cx, cy), w, h, k = torch.from_numpy(fr.c2w[0]), fr.intrinsics(0), fr.width, fr.height, 3
+    centre = render_image(run.model, c2w, (fx, fy, cx, cy), w, h, run.config, WHITE)
+    ss = render_image(run.model, c2w, (fx, fy, cx, cy), w, h, run.config, WHITE, supersample=k)
+    big = render_image(run.model, c2w, (k * fx, k * fy, k * cx, k * cy), k * w, k * h, run.config, WHITE)
+    edge = edge_pixels(centre["opacity"], centre["depth_median"])
+    assert 0.05 < float(edge.float().mean()) < 0.6  # the silhouette ring, not the whole image
+    box = {key: big[key].view(h, k, w, k, *big[key].shape[2:]).mean((1, 3)) for key in ("rgb", "opacity")}
+    for key in ("rgb", "opacity"):
+        assert float((ss[key] - box[key])[edge].abs().max()) <= 1e-5, key
+        assert torch.equal(ss[key][~edge], centre[key][~edge]), key
+    for key in ("depth", "depth_median"):
+        assert torch.equal(ss[key], centre[key]), key
+    assert (ss["n_evals"][edge] > centre["n_evals"][edge]).all()
+
+
+def test_supersampled_edges_match_the_analytic_coverage(sphere_dataset):
+    """A sharp unit ball seen by the sphere dataset's cameras: with ``supersample=4`` each pixel's
+    opacity is its coverage by the sphere's disc (from 16 x 16 analytic rays per pixel), where one
+    ray per pixel can only say 0 or 1; every partly covered pixel is an edge pixel."""
+    model, cfg = _sharp_unit_ball(sphere_dataset)
+    fr = sphere_dataset.splits["test"]
+    c2w, (fx, fy, cx, cy), w, h = torch.from_numpy(fr.c2w[0]), fr.intrinsics(0), fr.width, fr.height
+    n = 16  # rays through the centres of an n x n grid of subpixels
+    sub = [(torch.arange(m * n, dtype=torch.float64) + 0.5) / n for m in (h, w)]
+    v, u = torch.meshgrid(*sub, indexing="ij")
+    o, d = camera_rays(c2w.double(), fx, fy, cx, cy, u.reshape(-1), v.reshape(-1))
+    hit = np.isfinite(_first_hit_unit_sphere(o.numpy(), d.numpy())).reshape(h, n, w, n)
+    coverage = torch.from_numpy(hit.mean((1, 3))).float()
+    partial = (coverage > 0) & (coverage < 1)
+    assert int(partial.sum()) > 50
+    centre = render_image(model, c2w, (fx, fy, cx, cy), w, h, cfg, WHITE)
+    ss = render_image(model, c2w, (fx, fy, cx, cy), w, h, cfg, WHITE, supersample=4)
+    assert edge_pixels(centre["opacity"], centre["depth_median"])[partial].all()
+    err_ss = float((ss["opacity"] - coverage)[partial].abs().mean())
+    err_centre = float((centre["opacity"] - coverage)[partial].abs().mean())
+    # measured: 0.032 with 4 x 4 rays (0.009 with 8 x 8), 0.21 with one ray per pixel
+    assert err_ss < 0.05 and err_ss < err_centre / 3, (err_ss, err_centre)
+    full = coverage == 1
+    assert float((ss["opacity"][full] - 1).abs().max()) < 1e-3  # the interior stays opaque
+
+
 # ----------------------------------------------------------------------------- (d) cameras and depth
 
 
@@ -459,7 +533,7 @@ def test_rays_reproduce_the_datagen_depth(sphere_dataset):
 
 
 def _tiny_model(sphere_dataset, **kw):
-    cfg = TrainConfig(
+    small = dict(
         res_density=16,
         res_color=8,
         coarse_res_density=8,
@@ -468,8 +542,8 @@ def _tiny_model(sphere_dataset, **kw):
         n_fine=16,
         occ_res=16,
         grow_steps=(),
-        **kw,
     )
+    cfg = TrainConfig(**{**small, **kw})
     torch.manual_seed(0)
     return NeRFModel(cfg, sphere_dataset.aabb, sphere_dataset.near, sphere_dataset.far), cfg
 

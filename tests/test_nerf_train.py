@@ -344,3 +344,32 @@ def test_progress_bar_follows_the_limit_that_ends_the_run(data_dir, tmp_path, ca
     train(tiny_config(data_dir, tmp_path / "steps", iters=12), overwrite=True, progress=True)
     err = capsys.readouterr().err
     assert "12/12" in err, err[-500:]
+
+
+def test_supersampled_eval_and_render_of_the_sphere(run_dir, tmp_path):
+    """``eval psnr --supersample 4`` scores the same depths as the centre-ray evaluation and
+    other colours (this 200-step run's silhouettes are still soft, so the box filter blurs them
+    further: 30.2 dB against 31.3; a sharp run gains, see ``tests/test_nerf_renderer.py`` and the
+    README); ``nerf render --supersample 2`` changes only some pixels (the edges)."""
+    import imageio.v3 as iio
+
+    from eval.cli import main as eval_main
+    from nerf.cli import main as nerf_main
+
+    m = {}
+    for k in (1, 4):
+        out = tmp_path / f"eval{k}"
+        assert eval_main(["psnr", "--run", str(run_dir), "--supersample", str(k), "--out", str(out)]) == 0
+        m[k] = json.loads((out / "metrics.json").read_text())
+        assert m[k]["supersample"] == k
+    for key in ("depth_mae_rel", "depth_median_mae_rel", "depth_median_miss"):
+        assert m[4]["mean"][key] == m[1]["mean"][key], key
+    assert abs(m[4]["mean"]["psnr"] - m[1]["mean"]["psnr"]) > 0.1, (m[4]["mean"]["psnr"], m[1]["mean"]["psnr"])
+    frames = {}
+    for k in (1, 2):
+        out = tmp_path / f"render{k}"
+        argv = ["render", "--run", str(run_dir), "--path", "test", "--out", str(out), "--device", "cpu"]
+        assert nerf_main([*argv, "--supersample", str(k)]) == 0
+        frames[k] = iio.imread(out / "000.png").astype(int)
+    changed = (np.abs(frames[2] - frames[1]).max(-1) > 0).mean()
+    assert 0.0 < changed < 0.6, changed
