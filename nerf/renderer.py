@@ -592,6 +592,7 @@ def _supersample_edges(model, c2w, intrinsics, out: dict, options, background, c
     rows, cols = edge_pixels(out["opacity"], out["depth_median"]).nonzero(as_tuple=True)
     if rows.numel() == 0:
         return
+    c2w = c2w.to(rows.device)
     offs = (torch.arange(k, device=c2w.device, dtype=c2w.dtype) + 0.5) / k
     ou, ov = offs[None, :].expand(k, k).reshape(-1), offs[:, None].expand(k, k).reshape(-1)
     u = (cols.to(c2w.dtype)[:, None] + ou[None]).reshape(-1)
