@@ -180,7 +180,7 @@ def eval_psnr(cfg: PsnrConfig) -> dict:
     if cfg.background:
         raise UserError("--background: only for --pred/--gt; runs use their eval background")
     if cfg.supersample < 1:
-        raise UserError(f"--supersample: must be at least 1, got {cfg.supersample}")
+        raise UserError(f"--supersample: must be >= 1, got {cfg.supersample}")
     return eval_run(cfg)
 
 

@@ -64,7 +64,7 @@ def render_run(
     from nerf.train import resolve_device
 
     if supersample < 1:
-        raise UserError(f"--supersample: must be at least 1, got {supersample}")
+        raise UserError(f"--supersample: must be >= 1, got {supersample}")
     run = load_run_checked(run_dir, "--run", resolve_device(device))
     dev = cast(torch.Tensor, run.model.aabb).device
     if path in ("test", "val", "train"):

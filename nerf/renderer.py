@@ -580,8 +580,11 @@ def edge_pixels(opacity: Tensor, depth_median: Tensor, opacity_tol: float = 0.02
         return F.max_pool2d(x[None, None], 3, 1, 1)[0, 0]
 
     has = depth_median > 0
-    top = float(depth_median.max()) + 1.0  # above every depth: ignored by the window's max of -d
-    d_range = window_max(torch.where(has, depth_median, 0.0)) + window_max(torch.where(has, -depth_median, -top))
+    # max - min over the neighbours with a median (a pixel without one counts as 0 in the max and
+    # -inf in the max of -d); only pixels that have one themselves are tested
+    d_range = window_max(torch.where(has, depth_median, 0.0)) + window_max(
+        torch.where(has, -depth_median, float("-inf"))
+    )
     step = has & (d_range > depth_tol * depth_median)
     return (window_max(opacity) + window_max(-opacity) > opacity_tol) | step
 

@@ -374,14 +374,14 @@ def case_eval_unknown_flag(tmp):
 
 
 def case_eval_supersample_0(tmp):
-    return "eval", ["psnr", "--run", tmp / "src_run", "--supersample", "0"], ["--supersample", "at least 1"]
+    return "eval", ["psnr", "--run", tmp / "src_run", "--supersample", "0"], ["--supersample", "must be >= 1"]
 
 
 def case_render_supersample_neg(tmp):
     return (
         "nerf",
         ["render", "--run", tmp / "src_run", "--out", tmp / "frames", "--supersample", "-2"],
-        ["--supersample", "at least 1"],
+        ["--supersample", "must be >= 1"],
     )
 
 
