@@ -18,7 +18,7 @@ class TrainConfig:
     out: str = _f("", "run directory: config.json, metrics.jsonl, checkpoints/, val/")
     preset: str = _f(
         "default",
-        "base configuration: default (grid field, CPU-sized), vanilla (PyTorch3D lego MLP), mlp-small",
+        "base configuration: default (sdf or grid field, CPU-sized), vanilla (PyTorch3D lego MLP), mlp-small",
         choices=("default", "vanilla", "mlp-small"),
     )
     iters: int = _f(3000, "number of training steps (stops at iters or minutes, whichever first)")
@@ -48,9 +48,11 @@ class TrainConfig:
     )
     grid_lr_scale: float = _f(100.0, "grid parameters' learning rate = lr * grid_lr_scale")
     field: str = _f(
-        "grid",
-        "field type: grid (dense voxel grids + small MLP) or mlp (harmonic embedding MLP)",
-        choices=("grid", "mlp"),
+        "auto",
+        "field type: auto (sdf where the training images have alpha, grid where they do not), sdf (grid field whose"
+        " fine density grid is a signed distance, rendered as NeuS's unbiased surface and started from the visual"
+        " hull of the masks), grid (dense voxel density grids + small MLP) or mlp (harmonic embedding MLP)",
+        choices=("auto", "sdf", "grid", "mlp"),
     )
     n_layers: int = _f(8, "mlp: layers of the trunk")
     hidden: int = _f(256, "mlp: width of the trunk")
@@ -64,7 +66,19 @@ class TrainConfig:
     coarse_res_color: int = _f(32, "grid: resolution of the coarse colour-feature grid")
     color_channels: int = _f(12, "grid: feature channels of the colour grid")
     grid_hidden: int = _f(64, "grid: width of the colour MLP")
-    tv_weight: float = _f(1e-5, "grid: weight of the density grid's total-variation loss (0 = off)")
+    tv_weight: float = _f(
+        1e-5, "grid: weight of the density grids' total-variation loss (sdf: the coarse one; 0 = off)"
+    )
+    eikonal_weight: float = _f(0.1, "sdf: weight of the eikonal loss, (|grad sdf| - 1)^2 on the distance grid")
+    sdf_width_start: float = _f(1.0, "sdf: thickness of the surface (1 / NeuS's sharpness) at step 0, in voxels")
+    sdf_width_end: float = _f(0.2, "sdf: thickness of the surface from sdf_width_steps on, in voxels")
+    sdf_width_steps: int = _f(1000, "sdf: steps over which the thickness narrows linearly from start to end")
+    sdf_init: str = _f(
+        "hull",
+        "sdf: starting surface: hull (the visual hull of the training masks where the images have alpha, else"
+        " sphere) or sphere (0.8 of the box)",
+        choices=("hull", "sphere"),
+    )
     density_act: str = _f(
         "softplus",
         "density activation: relu, softplus or trunc_exp (exp clamped at e^15)",
@@ -225,6 +239,23 @@ def decay_at(cfg: TrainConfig, step: int, factor: float, n_images: int = 1) -> f
 def distortion_weight_at(cfg: TrainConfig, step: int, n_images: int = 1) -> float:
     """``distortion_weight * distortion_decay ** (u / lr_decay_steps)`` (:func:`decay_at`)."""
     return cfg.distortion_weight * decay_at(cfg, step, cfg.distortion_decay, n_images)
+
+
+def resolve_field(cfg: TrainConfig, has_alpha: bool) -> TrainConfig:
+    """``field="auto"`` made concrete for a dataset: ``sdf`` where its training images have alpha
+    (the SDF field starts from the masks' visual hull; from a sphere it cannot split into several
+    objects) and the sampler is the sparse one, ``grid`` otherwise. Other fields are returned as
+    they are."""
+    if cfg.field != "auto":
+        return cfg
+    return dataclasses.replace(cfg, field="sdf" if has_alpha and cfg.sampler == "sparse" else "grid")
+
+
+def sdf_width_at(cfg: TrainConfig, step: int) -> float:
+    """The SDF field's surface thickness at ``step``: linear from ``sdf_width_start`` to
+    ``sdf_width_end`` over ``sdf_width_steps``, then constant."""
+    f = min(1.0, step / cfg.sdf_width_steps) if cfg.sdf_width_steps > 0 else 1.0
+    return cfg.sdf_width_start + f * (cfg.sdf_width_end - cfg.sdf_width_start)
 
 
 def lr_at(cfg: TrainConfig, step: int, n_images: int = 1) -> float:

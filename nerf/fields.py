@@ -240,6 +240,91 @@ class GridField(nn.Module):
         return dx + dy + dz
 
 
+class SDFGridField(GridField):
+    """The grid field with a signed distance in its density grid, rendered as a NeuS surface.
+
+    ``density_grid`` holds the signed distance to the surface in voxels of the grid (negative
+    inside; the eikonal loss keeps its gradient at unit length). The renderer's fine pass takes
+    each interval's opacity from the distance at its two ends (:meth:`interval_thickness`, NeuS's
+    unbiased opacity) with ``sharpness = 1 / width``; ``width`` (a buffer, in voxels) is how thick
+    the surface is, narrowed by training (``TrainConfig.sdf_width_*``). :meth:`density` is what a
+    ray that crosses the surface head-on sees, ``sigmoid(-s / width) / width`` per voxel: the
+    occupancy grid, the coarse-to-fine bounds and marching cubes use it as any density. The colour
+    grid and MLP are :class:`GridField`'s. A new field holds a sphere of 0.8 of the box
+    (:meth:`set_distance` replaces it, e.g. with the visual hull of the training masks).
+    """
+
+    width: Tensor
+
+    def __init__(self, aabb: Tensor, *, width: float = 1.0, **kwargs):
+        super().__init__(aabb, **kwargs)
+        r = self.res_density
+        lin = torch.linspace(-1.0, 1.0, r)
+        z, y, x = torch.meshgrid(lin, lin, lin, indexing="ij")
+        with torch.no_grad():
+            self.density_grid.copy_(((x * x + y * y + z * z).sqrt() - 0.8) * (r - 1) / 2)
+        self.register_buffer("width", torch.tensor(float(width)))
+
+    def _per_world(self) -> float | Tensor:
+        return (self.res_density / 2.0) / _box_scale(self.aabb)
+
+    def _frontal_density(self, sdf: Tensor) -> Tensor:
+        return torch.sigmoid(-sdf / self.width) / self.width
+
+    def sdf(self, xyz_world: Tensor) -> Tensor:
+        """Signed distance (n,) in voxels at world points (n, 3)."""
+        return self._sample(self.density_grid, normalize_to_box(xyz_world, self.aabb)).squeeze(-1)
+
+    def density(self, xyz_world: Tensor) -> Tensor:
+        return self._frontal_density(self.sdf(xyz_world)) * self._per_world()
+
+    def interval_thickness(self, pts_edges: Tensor) -> Tensor:
+        """Optical thickness (m, k) of the intervals between the points ``pts_edges (m, k + 1, 3)``
+        along each ray (:func:`nerf.volrend.sdf_interval_thickness`)."""
+        from nerf.volrend import sdf_interval_thickness
+
+        m, k1, _ = pts_edges.shape
+        return sdf_interval_thickness(self.sdf(pts_edges.reshape(-1, 3)).view(m, k1), 1.0 / self.width)
+
+    @torch.no_grad()
+    def cell_max_density(self, resolution: int) -> Tensor:
+        """As :meth:`GridField.cell_max_density`: the density falls with the distance, so its
+        maximum over a cell is at the smallest distance, which trilinear reads take at a vertex."""
+        neg = -self.density_grid[0, 0]
+        for axis in range(3):
+            neg = _window_max(neg, axis, resolution)
+        return self._frontal_density(-neg.permute(2, 1, 0).contiguous()) * self._per_world()
+
+    @torch.no_grad()
+    def set_distance(self, sdf_voxels: Tensor) -> None:
+        """Replace the distance grid: ``sdf_voxels (r, r, r)`` indexed ``[z, y, x]``, in voxels."""
+        self.density_grid.copy_(sdf_voxels.to(self.density_grid).view_as(self.density_grid))
+
+    @torch.no_grad()
+    def resample(self, res_density: int, res_color: int) -> None:
+        """As :meth:`GridField.resample`, the distance rescaled to the new voxels."""
+        if res_density != self.res_density:
+            ratio = (res_density - 1) / (self.res_density - 1)
+            g = F.interpolate(self.density_grid, size=(res_density,) * 3, mode="trilinear", align_corners=True)
+            self.density_grid = nn.Parameter((g * ratio).contiguous())
+            self.res_density = res_density
+        super().resample(res_density, res_color)
+
+    def eikonal_loss(self, crop: int = 0, generator: torch.Generator | None = None) -> Tensor:
+        """Mean of ``(|grad s| - 1)^2`` over the grid's interior vertices (central differences, in
+        voxels); ``crop > 0``: on a random ``crop^3`` block, as :meth:`GridField.tv_loss`."""
+        g = self.density_grid[0, 0]
+        r = g.shape[0]
+        if 0 < crop < r:
+            o = torch.randint(0, r - crop + 1, (3,), generator=generator, device=g.device).tolist()
+            g = g[o[0] : o[0] + crop, o[1] : o[1] + crop, o[2] : o[2] + crop]
+        gz = 0.5 * (g[2:, 1:-1, 1:-1] - g[:-2, 1:-1, 1:-1])
+        gy = 0.5 * (g[1:-1, 2:, 1:-1] - g[1:-1, :-2, 1:-1])
+        gx = 0.5 * (g[1:-1, 1:-1, 2:] - g[1:-1, 1:-1, :-2])
+        norm = torch.sqrt(gx * gx + gy * gy + gz * gz + 1e-12)
+        return ((norm - 1.0) ** 2).mean()
+
+
 def grid_read(grid: Tensor, x: Tensor, split: int | None = None) -> Tensor:
     """Trilinear read of ``grid (1, c, d, h, w)`` at normalised coordinates ``x (n, 3)`` -> (n, c).
 

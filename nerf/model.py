@@ -6,7 +6,7 @@ import torch
 from torch import Tensor, nn
 
 from nerf.config import TrainConfig
-from nerf.fields import GridField, NeRFField
+from nerf.fields import GridField, NeRFField, SDFGridField
 from nerf.occupancy import OccupancyGrid
 
 
@@ -64,10 +64,14 @@ def make_field(cfg: TrainConfig, aabb, coarse: bool) -> GridField | NeRFField:
             density_act=cfg.density_act,
             view_dependent=cfg.view_dependent,
         )
-    if cfg.field == "grid":
+    if cfg.field in ("grid", "sdf"):
         res_density, res_color = grid_resolutions(cfg, 0, coarse)
-        return GridField(
+        sdf = cfg.field == "sdf" and not coarse  # the coarse field stays a density: the proposal
+        cls = SDFGridField if sdf else GridField
+        extra = {"width": cfg.sdf_width_start} if sdf else {}
+        return cls(
             aabb,
+            **extra,
             res_density=res_density,
             res_color=res_color,
             color_channels=cfg.color_channels,
@@ -76,4 +80,6 @@ def make_field(cfg: TrainConfig, aabb, coarse: bool) -> GridField | NeRFField:
             density_act=cfg.density_act,
             view_dependent=cfg.view_dependent,
         )
+    if cfg.field == "auto":
+        raise ValueError("field 'auto' depends on the dataset: resolve it first (nerf.config.resolve_field)")
     raise ValueError(f"unknown field {cfg.field!r}")

@@ -274,12 +274,21 @@ def _composite_packed(field, pts, viewdirs, samples: PackedSamples, sigma, backg
 
 
 def _fine_pass(field, origins, dirs, viewdirs, edges, background, options, with_median):
-    """Evaluate ``field`` at the midpoints of ``edges (m, k + 1)`` and composite: dense (m, k)."""
+    """Evaluate ``field`` at the midpoints of ``edges (m, k + 1)`` and composite: dense (m, k).
+
+    A field with ``interval_thickness`` (``SDFGridField``) gives each interval's optical thickness
+    from its two edges instead, as the constant density ``tau / delta`` over it."""
     t = 0.5 * (edges[:, 1:] + edges[:, :-1])
     pts = origins[:, None] + t[..., None] * dirs[:, None]
     m, k = t.shape
-    sigma = _density(field, pts.reshape(-1, 3)).view(m, k)
-    w, _, _ = render_weights(sigma, edges[:, 1:] - edges[:, :-1])
+    deltas = edges[:, 1:] - edges[:, :-1]
+    if hasattr(field, "interval_thickness"):
+        tau = field.interval_thickness(origins[:, None] + edges[..., None] * dirs[:, None])
+        _check_finite(tau, "density")
+        sigma = torch.where(deltas > 0, tau / deltas.clamp_min(1e-30), torch.zeros_like(tau))
+    else:
+        sigma = _density(field, pts.reshape(-1, 3)).view(m, k)
+    w, _, _ = render_weights(sigma, deltas)
     cmask = w.detach() > options.color_min_weight
     ci, ck = cmask.nonzero(as_tuple=True)
     rgb = pts.new_zeros(m, k, 3).index_put((ci, ck), _color(field, pts[ci, ck], viewdirs[ci], options.bf16))
@@ -317,7 +326,7 @@ def render_rays_sparse(
     out["edges"] = edges.new_zeros(n_rays, options.n_fine + 1).index_put((fr,), edges)
     if not train:
         out["depth_median"] = out_c["depth"].new_zeros(n_rays).index_put((fr,), out_f["depth_median"])
-    n_fine = has_mass.long() * options.n_fine
+    n_fine = has_mass.long() * (options.n_fine + int(hasattr(model.fine, "interval_thickness")))  # SDF: the edges
     out["n_evals"] = coarse.counts() + n_fine
     out["n_color"] = out_c["n_color"] + torch.zeros_like(n_fine).index_put((fr,), out_f["n_color"])
     return out

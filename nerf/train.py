@@ -22,8 +22,8 @@ from nerf.checkpoint import (
     load_latest,
     save_checkpoint,
 )
-from nerf.config import TrainConfig, distortion_weight_at, lr_at
-from nerf.fields import GridField
+from nerf.config import TrainConfig, distortion_weight_at, lr_at, resolve_field, sdf_width_at
+from nerf.fields import GridField, SDFGridField
 from nerf.model import NeRFModel, grid_resolutions
 from nerf.rays import camera_rays
 from nerf.renderer import RenderOptions, render_image, render_options, render_rays
@@ -224,6 +224,13 @@ def check_config(cfg: TrainConfig) -> None:
         raise UserError(f"--march-step: must be positive, got {cfg.march_step}")
     if not cfg.distortion_decay > 0:
         raise UserError(f"--distortion-decay: must be positive, got {cfg.distortion_decay}")
+    for name in ("sdf_width_start", "sdf_width_end"):
+        if not getattr(cfg, name) > 0:
+            raise UserError(f"--{name.replace('_', '-')}: must be positive, got {getattr(cfg, name)}")
+    if cfg.field == "sdf" and cfg.sampler != "sparse":
+        raise UserError(
+            "--sampler: the sdf field renders with the sparse sampler only (NeuS's opacity needs interval edges)"
+        )
 
 
 def _check_run_dir(run: Path, resume: bool, overwrite: bool) -> None:
@@ -274,6 +281,9 @@ def _prepare(cfg: TrainConfig, resume: bool, overwrite: bool, progress: bool) ->
     gen.manual_seed(distributed.rank_seed(cfg.seed, my_rank))
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
+    # a capture without alpha (every pixel opaque) says nothing about where the object ends
+    has_alpha = bool(frames.images[..., 3].min() < 1.0)
+    cfg = resolve_field(cfg, has_alpha)
     model = NeRFModel(cfg, ds.aabb, ds.near, ds.far).to(device)
     loop = _Loop(
         cfg,
@@ -289,8 +299,7 @@ def _prepare(cfg: TrainConfig, resume: bool, overwrite: bool, progress: bool) ->
         gen,
         _RaySource(frames, device),
         render_options(cfg),
-        # a capture without alpha (every pixel opaque) says nothing about where the object ends
-        bool(frames.images[..., 3].min() < 1.0),
+        has_alpha,
         max(float(ds.far - ds.near), 1e-6),
     )
     if resume:
@@ -316,6 +325,19 @@ def _carve_and_announce(loop: _Loop, verbose: bool) -> None:
         kept = occ.carve(src.c2w, src.K, src.rgba[:, 3].view(src.n, src.h, src.w), loop.ds.near)
         if verbose:
             print(f"space carving from the training masks: {100 * kept:.1f}% of the box kept", file=sys.stderr)
+    fine = loop.model.fine
+    if isinstance(fine, SDFGridField) and cfg.sdf_init == "hull" and loop.has_alpha and not loop.resumed:
+        from nerf.hull import visual_hull_sdf
+
+        alpha = src.rgba[:, 3].view(src.n, src.h, src.w)
+        sdf = visual_hull_sdf(src.c2w, src.K, alpha, loop.model.aabb, fine.res_density)
+        fine.set_distance(sdf)
+        if verbose:
+            inside = 100 * float((sdf < 0).float().mean())
+            print(
+                f"sdf field: starts from the visual hull of the training masks ({inside:.1f}% of the box)",
+                file=sys.stderr,
+            )
     if verbose and not loop.has_alpha and (cfg.opacity_weight > 0 or cfg.random_background):
         print("the training images have no transparent pixels: opacity loss and random background off", file=sys.stderr)
 
@@ -366,8 +388,12 @@ def training_loss(
     if cfg.distortion_weight > 0:
         w = distortion_weight_at(cfg, step, loop.src.n)
         loss = loss + w * distortion_loss(out["weights"], out["edges"], loop.ray_scale)
-    if isinstance(model.fine, GridField) and isinstance(model.coarse, GridField) and cfg.tv_weight > 0:
-        loss = loss + cfg.tv_weight * (model.fine.tv_loss(32, loop.gen) + model.coarse.tv_loss(32, loop.gen))
+    if cfg.tv_weight > 0:
+        for f in (model.coarse, model.fine):
+            if isinstance(f, GridField) and not isinstance(f, SDFGridField):
+                loss = loss + cfg.tv_weight * f.tv_loss(32, loop.gen)
+    if isinstance(model.fine, SDFGridField) and cfg.eikonal_weight > 0:
+        loss = loss + cfg.eikonal_weight * model.fine.eikonal_loss(32, loop.gen)
     return mse, loss
 
 
@@ -378,6 +404,8 @@ def train_step(loop: _Loop, step: int) -> tuple[dict, torch.Tensor, torch.Tensor
     cfg, model, gen = loop.cfg, loop.model, loop.gen
     for g in loop.opt.param_groups:
         g["lr"] = lr_at(cfg, step, loop.src.n) * g["scale"]
+    if isinstance(model.fine, SDFGridField):
+        model.fine.width.fill_(sdf_width_at(cfg, step))
     o, d, rgba = loop.src.sample(loop.local_rays, gen)
     if cfg.background == "random" or (cfg.random_background and loop.has_alpha):
         bg = torch.rand(loop.local_rays, 3, generator=gen, device=loop.device)

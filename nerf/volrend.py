@@ -68,6 +68,34 @@ def render_weights(sigma: Tensor, deltas: Tensor) -> tuple[Tensor, Tensor, Tenso
     return weights, trans, alpha
 
 
+def sdf_interval_thickness(sdf: Tensor, sharpness: float | Tensor) -> Tensor:
+    """NeuS's opacity of intervals whose ends have signed distances ``sdf``, as optical thickness.
+
+    With ``Phi(s) = sigmoid(sharpness s)`` (the distance positive outside), the interval between
+    edges ``k`` and ``k + 1`` has opacity ``max((Phi(s_k) - Phi(s_k+1)) / Phi(s_k), 0)`` (Wang et
+    al. 2021, eq. 13), so ``tau_k = max(log Phi(s_k) - log Phi(s_k+1), 0)``: on the way in the
+    optical depths telescope. A ray that crosses the zero level has ``T = Phi(0) / Phi(s_0) ~ 0.5``
+    there at any angle, and a ray that passes the surface at distance ``d`` ends with opacity
+    ``~ sigmoid(-sharpness d)``, however long its chord through the surface's skin: frontal and
+    grazing rays agree on where the surface is. A density profile has no such property: grazing
+    rays integrate its tail over a long chord, so silhouettes sit outside the depth of frontal
+    rays.
+
+    Parameters
+    ----------
+    sdf : (..., n + 1)
+        Signed distance at the interval edges, in units whose product with ``sharpness`` is
+        dimensionless.
+    sharpness : float or tensor broadcastable to ``(..., 1)``, > 0
+
+    Returns
+    -------
+    (..., n) in ``[0, MAX_TAU]``; 0 where the distance grows along the ray.
+    """
+    ls = torch.nn.functional.logsigmoid(sharpness * sdf)
+    return (ls[..., :-1] - ls[..., 1:]).clamp(0, MAX_TAU)
+
+
 def termination_depth(sigma: Tensor, t_starts: Tensor, t_ends: Tensor) -> Tensor:
     """Expected ray parameter of termination inside each interval, given termination there.
 

@@ -29,6 +29,7 @@ SCENE_ARGS = [
 ]
 # grids and samples small enough for 2 shared CPU cores
 TINY = dict(
+    field="grid",  # the density grid field (the SDF field's own tiny run: tests/test_nerf_sdf.py)
     rays=512,
     n_coarse=24,
     n_fine=24,

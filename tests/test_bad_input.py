@@ -246,6 +246,14 @@ def case_unknown_flag(tmp):
     return "nerf", _train(tmp, None, "--rayz", "3"), ["--rayz"]
 
 
+def case_sdf_dense_sampler(tmp):
+    return (
+        "nerf",
+        _train(tmp, None, "--field", "sdf", "--sampler", "dense"),
+        ["--sampler", "sdf", "sparse sampler only"],
+    )
+
+
 def _flag_case(flag, value):
     def build(tmp):
         return "nerf", _train(tmp, None, flag, value), [flag, "must be positive", str(value)]
@@ -483,6 +491,9 @@ CASES = {
     "iters_0": _flag_case("--iters", 0),
     "iters_neg": _flag_case("--iters", -1),
     "distortion_decay_0": _flag_case("--distortion-decay", 0.0),
+    "sdf_width_end_0": _flag_case("--sdf-width-end", 0.0),
+    "sdf_width_start_neg": _flag_case("--sdf-width-start", -1.0),
+    "sdf_dense_sampler": case_sdf_dense_sampler,
     "make_scene_size_0": case_make_scene_size_0,
     "make_scene_views_neg": case_make_scene_views_neg,
     "make_scene_val_views_neg": case_make_scene_val_views_neg,

@@ -172,12 +172,18 @@ def _rank_main(rank: int, world: int, port: int, cfg_kw: dict, out_dir: str) -> 
     distributed.cleanup()
 
 
-def test_two_ranks_match_one_rank_and_only_rank0_writes(data16, tmp_path):
-    """K steps of batch B on 2 gloo ranks = K steps of batch B on 1 process (float tolerance)."""
+@pytest.mark.parametrize("field", ["grid", "sdf"])
+def test_two_ranks_match_one_rank_and_only_rank0_writes(field, data16, tmp_path):
+    """K steps of batch B on 2 gloo ranks = K steps of batch B on 1 process (float tolerance).
+
+    The SDF field's grids get a looser bound: Adam (eps 1e-15) turns a rounding-level gradient
+    (NeuS's clamped interval thickness switching on or off) into a full step of either sign, so
+    after 8 steps about 0.7% of the distance and colour vertices differ (at most 0.05 voxel and
+    0.003 in the features, measured); the bound is 2% of the vertices, 0.1."""
     import torch.multiprocessing as mp
 
     # a fixed background: random background colours are drawn per rank from the local batch
-    kw = dict(TINY, data=str(data16), random_background=False)
+    kw = dict(TINY, data=str(data16), random_background=False, field=field)
     one = tmp_path / "one"
     one.mkdir()
     mp.spawn(_rank_main, args=(1, _free_port(), dict(kw, out=str(tmp_path / "run1")), str(one)), nprocs=1)
@@ -192,6 +198,10 @@ def test_two_ranks_match_one_rank_and_only_rank0_writes(data16, tmp_path):
         # the ranks hold one model: bit-identical parameters, buffers and occupancy grid
         assert torch.equal(r0["state"][k], r1["state"][k]), k
         if v.is_floating_point():
+            if field == "sdf" and k.startswith("fine.") and k.endswith("_grid"):  # see the docstring
+                diff = (r0["state"][k] - v).abs()
+                assert float((diff > 1e-4).float().mean()) < 0.02 and float(diff.max()) < 0.1, k
+                continue
             torch.testing.assert_close(r0["state"][k], v, rtol=1e-4, atol=1e-5, equal_nan=True, msg=k)
         else:
             assert torch.equal(r0["state"][k], v), k

@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from nerf.checkpoint import config_from_dict, config_to_dict
-from nerf.config import PRESETS, TrainConfig, lr_at, preset_config
+from nerf.config import PRESETS, TrainConfig, lr_at, preset_config, resolve_field
 from nerf.encoding import harmonic_dim
 from nerf.model import NeRFModel
 from nerfkit.errors import UserError
@@ -73,7 +73,8 @@ def test_every_preset_builds(name):
     assert config_from_dict(config_to_dict(cfg), "config.json") == cfg
     # the model builds and gives finite, non-negative densities and colours in [0, 1]
     torch.manual_seed(0)
-    if cfg.field == "grid":  # keep the dense grids small; the preset's other settings are used
+    cfg = resolve_field(cfg, has_alpha=True)  # "auto": what a dataset with alpha makes of it
+    if cfg.field in ("grid", "sdf"):  # keep the dense grids small; the preset's other settings are used
         cfg = dataclasses.replace(cfg, res_density=16, res_color=8, coarse_res_density=8, coarse_res_color=8)
     model = NeRFModel(cfg, AABB, 0.5, 4.0)
     assert (model.occupancy is not None) == cfg.occupancy

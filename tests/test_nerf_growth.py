@@ -61,8 +61,11 @@ def test_resample_keeps_the_density_at_the_old_vertices_and_the_colour(act):
     assert float((after - before).abs().mean()) < 0.02 * float(before.abs().mean())
 
 
-def test_model_loads_the_state_of_a_grown_run():
-    cfg = TrainConfig(res_density=16, res_color=8, coarse_res_density=8, coarse_res_color=4, grow_steps=(5,))
+@pytest.mark.parametrize("field", ["grid", "sdf"])
+def test_model_loads_the_state_of_a_grown_run(field):
+    cfg = TrainConfig(
+        field=field, res_density=16, res_color=8, coarse_res_density=8, coarse_res_color=4, grow_steps=(5,)
+    )
     grown = NeRFModel(cfg, AABB, 1.0, 5.0)
     for coarse, f in ((True, grown.coarse), (False, grown.fine)):
         f.resample(*grid_resolutions(cfg, 5, coarse))
@@ -75,10 +78,13 @@ def test_model_loads_the_state_of_a_grown_run():
     assert torch.equal(fresh.fine.density_grid, grown.fine.density_grid)
 
 
-def test_growing_keeps_the_adam_state_of_the_mlp(tmp_path):
+@pytest.mark.parametrize("field", ["grid", "sdf"])
+def test_growing_keeps_the_adam_state_of_the_mlp(field, tmp_path):
     from nerf.train import _Loop, grow_grids, make_optimizer
 
-    cfg = TrainConfig(res_density=16, res_color=8, coarse_res_density=8, coarse_res_color=4, grow_steps=(1,))
+    cfg = TrainConfig(
+        field=field, res_density=16, res_color=8, coarse_res_density=8, coarse_res_color=4, grow_steps=(1,)
+    )
     model = NeRFModel(cfg, AABB, 1.0, 5.0)
     opt = make_optimizer(model, cfg)
     x = torch.rand(100, 3) * 2 - 1

@@ -542,6 +542,7 @@ def _tiny_model(sphere_dataset, **kw):
         n_fine=16,
         occ_res=16,
         grow_steps=(),
+        field="grid",
     )
     cfg = TrainConfig(**{**small, **kw})
     torch.manual_seed(0)

@@ -314,6 +314,45 @@ def test_tiny_run_depth_on_the_sphere(run_dir):
     assert m["depth_median_miss"] < 0.05, m
 
 
+@pytest.fixture(scope="module")
+def sdf_run_dir(data_dir, tmp_path_factory) -> Path:
+    """The tiny run's data, grids and 200 steps with the SDF field (its surface narrowed over 150
+    steps, as a run of this length needs; the default 1000 leaves a halo one voxel wide)."""
+    out = tmp_path_factory.mktemp("sdf") / "run"
+    train(
+        tiny_config(data_dir, out, iters=TRAIN_STEPS, field="sdf", sdf_width_steps=150), overwrite=True, progress=False
+    )
+    return out
+
+
+def test_tiny_sdf_run_depth_on_the_sphere(sdf_run_dir):
+    """The SDF field on the tiny run's setting: measured 0.47% (expected) / 0.50% (median) of the
+    diagonal, against the density grid's 1.89 / 1.92% (its test above), at 30.0 dB (31.3). A
+    density profile's frontal rays cross T = 0.5 inside the surface that grazing rays see; NeuS's
+    opacity puts both on the zero level."""
+    m = _sphere_depth_metrics(sdf_run_dir)
+    assert m["depth_mae_rel"] < 0.008 and m["depth_median_mae_rel"] < 0.008, m
+    assert m["depth_median_miss"] < 0.01 and m["psnr"] > 27.0, m
+
+
+def test_tiny_sdf_run_sparse_render_matches_its_reference(sdf_run_dir):
+    """Every skip of the sparse sampler (occupancy, early stop, colour threshold) on the SDF
+    field against the slow twin that evaluates every step: mean colour difference <= 1e-2."""
+    from nerf.rays import image_rays
+    from nerf.renderer import render_options, render_rays, render_rays_sparse_reference
+
+    r = load_run(sdf_run_dir)
+    fr = load_dataset(r.data_dir, splits=("val",), load_depth=False).splits["val"]
+    o, d = image_rays(torch.from_numpy(fr.c2w[0]), fr.intrinsics(0), fr.width, fr.height)
+    opts = render_options(r.config)
+    with torch.no_grad():
+        fast = render_rays(r.model, o, d, opts, background=torch.ones(3))
+        ref = render_rays_sparse_reference(r.model, o, d, opts, torch.ones(3))
+    assert float((fast["rgb"] - ref["rgb"]).abs().mean()) <= 1e-2
+    hit = (fast["depth_median"] > 0) & (ref["depth_median"] > 0)
+    assert float((fast["depth_median"] - ref["depth_median"])[hit].abs().mean()) < 1e-2
+
+
 @pytest.mark.stress
 def test_default_run_depth_on_the_sphere(tmp_path):
     """A short run of the default config (only the step count and the checkpoints set) on the

@@ -1,0 +1,77 @@
+"""The visual hull of the training masks as a signed distance: the start of an SDF field.
+
+A grid vertex is inside the hull when every training view that sees it (it projects into the
+image, in front of the camera) has alpha above 0.5 there, read bilinearly between pixel centres
+so that the silhouette is placed to a fraction of a pixel; vertices no view sees are outside.
+The signed distance is the Euclidean distance transform of the inside and outside sets (in
+voxels, negative inside; its zero level lies half-way between inside and outside vertices). The
+hull contains every object the masks show, and concavities that no silhouette reveals are left
+for training to carve.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+from torch.nn import functional as F
+
+
+def grid_vertices(aabb: Tensor, res: int) -> Tensor:
+    """World positions (res^3, 3) of a ``res^3`` grid's vertices over ``aabb (2, 3)``, in the
+    order of a ``[z, y, x]``-indexed grid (``GridField``'s ``align_corners=True`` layout)."""
+    lin = torch.linspace(0.0, 1.0, res, dtype=aabb.dtype, device=aabb.device)
+    z, y, x = torch.meshgrid(lin, lin, lin, indexing="ij")
+    unit = torch.stack([x, y, z], dim=-1).reshape(-1, 3)
+    return aabb[0] + unit * (aabb[1] - aabb[0])
+
+
+def hull_inside(xyz: Tensor, c2w: Tensor, intrinsics: Tensor, alpha: Tensor) -> Tensor:
+    """Which world points (n, 3) lie inside the visual hull of the masks.
+
+    Parameters
+    ----------
+    c2w : (v, 4, 4) camera-to-world, OpenGL axes (the camera looks down -z)
+    intrinsics : (v, 4) fx, fy, cx, cy in pixels (pixel centres at integer + 0.5)
+    alpha : (v, h, w) in [0, 1]
+
+    Returns
+    -------
+    (n,) bool: seen by at least one view, and alpha > 0.5 in every view that sees it.
+    """
+    n_views, h, w = alpha.shape
+    inside = torch.ones(xyz.shape[0], dtype=torch.bool, device=xyz.device)
+    seen = torch.zeros_like(inside)
+    for i in range(n_views):
+        w2c = torch.linalg.inv(c2w[i].double()).to(xyz.dtype)
+        p = xyz @ w2c[:3, :3].T + w2c[:3, 3]
+        z = -p[:, 2]
+        fx, fy, cx, cy = intrinsics[i].tolist()
+        zs = z.clamp_min(1e-9)
+        u = fx * p[:, 0] / zs + cx
+        v = -fy * p[:, 1] / zs + cy
+        ok = (z > 1e-9) & (u >= 0) & (u <= w) & (v >= 0) & (v <= h)
+        grid = torch.stack([2 * u / w - 1, 2 * v / h - 1], dim=-1).to(alpha.dtype)
+        a = F.grid_sample(alpha[i][None, None], grid[None, None], align_corners=False, padding_mode="border")
+        inside &= ~ok | (a.view(-1) > 0.5)
+        seen |= ok
+    return inside & seen
+
+
+def visual_hull_sdf(c2w: Tensor, intrinsics: Tensor, alpha: Tensor, aabb: Tensor, res: int) -> Tensor:
+    """Signed distance to the visual hull at a ``res^3`` grid's vertices over ``aabb``.
+
+    Arguments as :func:`hull_inside`. Returns (res, res, res) float32 indexed ``[z, y, x]``, in
+    voxels of the grid (negative inside).
+    """
+    from scipy.ndimage import distance_transform_edt
+
+    aabb = torch.as_tensor(aabb, dtype=torch.float32, device=alpha.device)
+    inside = hull_inside(grid_vertices(aabb, res), c2w.float(), intrinsics.float(), alpha.float())
+    ins = inside.view(res, res, res).cpu().numpy()
+    if not ins.any() or ins.all():  # no boundary: everything one grid's width outside (inside)
+        return torch.full((res,) * 3, float(res) if not ins.any() else -float(res))
+    # distance to the nearest vertex of the other set, less half a voxel: +-0.5 on either side
+    # of the boundary, so the zero level is half-way and the gradient is one voxel per voxel
+    dist = np.where(ins, 0.5 - distance_transform_edt(ins), distance_transform_edt(~ins) - 0.5)
+    return torch.from_numpy(dist.astype(np.float32))

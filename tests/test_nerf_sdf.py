@@ -1,0 +1,264 @@
+"""The SDF field (NeuS's opacity on a distance grid) against closed forms, naive twins and its
+invariants: frontal and grazing rays agree on where the surface is."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from nerf.fields import GridField, SDFGridField
+from nerf.hull import grid_vertices, hull_inside, visual_hull_sdf
+from nerf.rays import camera_rays, pixel_centres
+from nerf.volrend import MAX_TAU, median_depth, render_weights, sdf_interval_thickness
+
+DTYPES = [torch.float32, torch.float64]
+
+
+def _naive_thickness(sdf, k):
+    """Slow twin in float64: NeuS's alpha = max((Phi_i - Phi_i+1) / Phi_i, 0), tau = -log(1 - alpha)."""
+    out = []
+    for row in sdf.double().tolist():
+        phi = [1.0 / (1.0 + math.exp(-k * s)) for s in row]
+        out.append([-math.log1p(-max((a - b) / a, 0.0)) for a, b in zip(phi[:-1], phi[1:])])
+    return torch.tensor(out, dtype=torch.float64)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_interval_thickness_matches_naive_twin(dtype):
+    g = torch.Generator().manual_seed(0)
+    sdf = (torch.rand(16, 33, generator=g, dtype=torch.float64) - 0.5) * 4
+    tau = sdf_interval_thickness(sdf.to(dtype), 3.0)
+    assert tau.dtype == dtype and tau.shape == (16, 32)
+    torch.testing.assert_close(tau.double(), _naive_thickness(sdf, 3.0), rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("t0", [1.0, 2.37])
+@pytest.mark.parametrize("k", [5.0, 50.0])
+def test_frontal_ray_is_half_opaque_at_the_zero_level(dtype, t0, k):
+    """A ray meeting a plane head-on (sdf = t0 - t): T = 1/2 exactly where the distance is 0,
+    and the median depth of the intervals is t0 however sharp the surface."""
+    edges = torch.cat([torch.linspace(0.0, t0, 41), torch.linspace(t0, 4.0, 41)[1:]]).to(dtype)[None]
+    tau = sdf_interval_thickness(t0 - edges, k)
+    sigma = tau / (edges[:, 1:] - edges[:, :-1])
+    _, trans, _ = render_weights(sigma, edges[:, 1:] - edges[:, :-1])
+    phi0 = 1.0 / (1.0 + math.exp(-k * t0))
+    assert float(trans[0, 40]) == pytest.approx(0.5 / phi0, rel=1e-5)
+    assert float(median_depth(sigma, edges)[0]) == pytest.approx(t0, abs=1e-5 * t0 + 2.0 / k * (1 - phi0) + 1e-6)
+
+
+@pytest.mark.parametrize("radius", [1.0, 10.0, 100.0])
+@pytest.mark.parametrize("miss", [-0.05, 0.0, 0.05, 0.2])
+def test_grazing_ray_opacity_does_not_depend_on_the_chord(radius, miss):
+    """A ray whose closest point is ``miss`` from a sphere's surface ends with opacity
+    1 - Phi(miss) / Phi(s_0) at any radius: the 10x and 100x longer chords through the surface's
+    skin add nothing (the distance grows again after the closest point)."""
+    k = 20.0
+    rho = radius + miss  # closest distance of the ray to the centre
+    half = math.sqrt(max((radius + 1.0) ** 2 - rho**2, 1e-12))
+    t = torch.linspace(-half, half, 20001, dtype=torch.float64)
+    sdf = torch.sqrt(t * t + rho * rho) - radius
+    tau = sdf_interval_thickness(sdf[None], k)
+    opacity = 1.0 - math.exp(-float(tau.sum()))
+    phi = lambda s: 1.0 / (1.0 + math.exp(-k * s))  # noqa: E731
+    expected = 1.0 - phi(miss) / phi(float(sdf[0]))
+    assert opacity == pytest.approx(expected, abs=1e-6)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_interval_thickness_extremes_are_finite(dtype):
+    sdf = torch.tensor([[1e30, 1e6, 0.0, -1e6, -1e30, -1e30, 1e30]], dtype=dtype, requires_grad=True)
+    for k in (1e-6, 1.0, 1e6):
+        tau = sdf_interval_thickness(sdf, k)
+        tau_d = tau.detach()
+        assert bool(torch.isfinite(tau_d).all()) and float(tau_d.min()) >= 0 and float(tau_d.max()) <= MAX_TAU
+        (g,) = torch.autograd.grad(tau.sum(), sdf)
+        assert bool(torch.isfinite(g).all())
+
+
+def test_interval_thickness_gradcheck():
+    g = torch.Generator().manual_seed(1)
+    sdf = ((torch.rand(3, 9, generator=g, dtype=torch.float64) - 0.5) * 2).requires_grad_()
+    sdf.data = torch.sort(sdf.data, dim=-1, descending=True).values + 1e-3 * torch.arange(9)  # no ties at the kink
+    assert torch.autograd.gradcheck(lambda s: sdf_interval_thickness(s, 2.5), (sdf,))
+
+
+# ---------------------------------------------------------------------------------------- field
+
+
+def _field(res=32, width=0.5):
+    aabb = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
+    return SDFGridField(aabb, width=width, res_density=res, res_color=8, color_channels=4, hidden=8)
+
+
+def test_new_field_is_a_sphere_of_unit_gradient():
+    f = _field(res=48)
+    # the sphere of 0.8 of the box: zero on it, in voxels elsewhere
+    x = torch.tensor([[0.8, 0.0, 0.0], [0.0, -0.8, 0.0], [0.0, 0.0, 0.4]])
+    s = f.sdf(x).detach()
+    assert abs(float(s[0])) < 0.05 and abs(float(s[1])) < 0.05  # trilinear between vertices of a curved surface
+    assert float(s[2]) == pytest.approx(-0.4 * 47 / 2, abs=0.05)
+    assert float(f.eikonal_loss().detach()) < 1e-3  # a true distance (the centre's few vertices aside)
+    f.set_distance(torch.zeros(48, 48, 48))
+    assert float(f.eikonal_loss().detach()) == pytest.approx(1.0, abs=1e-4)
+
+
+def test_cell_max_density_bounds_the_density_in_every_cell():
+    f = _field(res=20)
+    with torch.no_grad():
+        f.density_grid.add_(torch.randn(f.density_grid.shape, generator=torch.Generator().manual_seed(2)))
+    res = 8
+    bound = f.cell_max_density(res)  # [ix, iy, iz]
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(20000, 3, generator=g) * 2 - 1
+    cell = ((x + 1) / 2 * res).long().clamp(max=res - 1)
+    dens = f.density(x)
+    assert bool((dens <= bound[cell[:, 0], cell[:, 1], cell[:, 2]] * (1 + 1e-5)).all())
+
+
+def test_interval_thickness_of_the_field_is_that_of_its_distance():
+    f = _field()
+    g = torch.Generator().manual_seed(4)
+    pts = torch.rand(5, 7, 3, generator=g) * 1.6 - 0.8
+    expected = sdf_interval_thickness(f.sdf(pts.reshape(-1, 3)).view(5, 7), 1.0 / f.width)
+    torch.testing.assert_close(f.interval_thickness(pts), expected)
+
+
+def test_resample_keeps_the_surface_and_the_unit_gradient():
+    f = _field(res=24)
+    x = torch.tensor([[0.3, 0.2, 0.1], [0.79, 0.0, 0.05]])
+    before = f.sdf(x) / 23
+    f.resample(47, 8)
+    assert f.res_density == 47 and f.density_grid.shape[-1] == 47
+    torch.testing.assert_close(f.sdf(x) / 46, before, atol=2e-3, rtol=0)
+    assert float(f.eikonal_loss().detach()) < 2e-3
+
+
+def test_state_dict_carries_the_width():
+    f = _field(width=0.3)
+    f.width.fill_(0.25)
+    g = _field(width=1.0)
+    g.load_state_dict(f.state_dict())
+    assert float(g.width) == 0.25
+
+
+# ----------------------------------------------------------------------------- the visual hull
+
+
+def _ring_cameras(n=24, dist=4.0):
+    """Cameras on a tilted ring looking at the origin (OpenGL axes)."""
+    c2w = []
+    for i in range(n):
+        a = 2 * math.pi * i / n
+        eye = torch.tensor([dist * math.cos(a), dist * math.sin(a), 0.6 * dist * math.sin(3 * a)])
+        fwd = -eye / eye.norm()
+        right = torch.linalg.cross(fwd, torch.tensor([0.0, 0.0, 1.0]))
+        right = right / right.norm()
+        up = torch.linalg.cross(right, fwd)
+        m = torch.eye(4)
+        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, up, -fwd, eye
+        c2w.append(m)
+    return torch.stack(c2w)
+
+
+def _sphere_masks(c2w, radius, size=64, fov=0.7):
+    """Binary masks of a sphere at the origin: a pixel is inside when its centre ray hits it."""
+    f = 0.5 * size / math.tan(fov / 2)
+    u, v = pixel_centres(size, size)
+    masks = []
+    for m in c2w:
+        o, d = camera_rays(m[None], f, f, size / 2, size / 2, u, v)
+        d = d / d.norm(dim=-1, keepdim=True)
+        closest = torch.linalg.cross(o, d).norm(dim=-1)
+        masks.append((closest < radius).float().view(size, size))
+    K = torch.tensor([[f, f, size / 2, size / 2]]).expand(len(c2w), 4)
+    return torch.stack(masks), K
+
+
+def test_visual_hull_of_a_sphere_contains_it_tightly():
+    c2w = _ring_cameras()
+    radius, res = 0.6, 48
+    alpha, K = _sphere_masks(c2w, radius)
+    aabb = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
+    sdf = visual_hull_sdf(c2w, K, alpha, aabb, res)
+    assert sdf.shape == (res, res, res)
+    xyz = grid_vertices(aabb, res)
+    r = xyz.norm(dim=-1).view(res, res, res)
+    voxel = 2.0 / (res - 1)
+    inside = sdf < 0
+    # every vertex of the sphere (one pixel's margin) is in the hull, nothing far outside it is
+    pixel = 4.0 * math.tan(0.35) * 2 / 64
+    assert bool(inside[r < radius - pixel].all())
+    assert not bool(inside[r > radius + 0.35].any())  # the hull of a ring of views bulges a little
+    # distances in voxels, zero half-way between inside and outside vertices: unit gradient
+    assert float(sdf[inside].max()) == pytest.approx(-0.5) and float(sdf[~inside].min()) == pytest.approx(0.5)
+    # the deepest vertex: as far from the outside as the sphere (less a pixel) allows
+    assert -(radius + 0.35) / voxel <= float(sdf.min()) <= -(radius - pixel) / voxel + 1.5  # no vertex at the centre
+
+
+def test_unseen_points_are_outside_the_hull():
+    c2w = _ring_cameras(n=4)
+    alpha = torch.ones(4, 16, 16)  # every view is all object
+    K = torch.tensor([[8.0, 8.0, 8.0, 8.0]]).expand(4, 4)
+    pts = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, 50.0]])  # the second projects outside every image
+    assert hull_inside(pts, c2w, K, alpha).tolist() == [True, False]
+
+
+def test_grid_vertices_follow_the_fields_layout():
+    aabb = torch.tensor([[-1.0, -2.0, 0.0], [1.0, 2.0, 3.0]])
+    f = GridField(aabb, res_density=5, res_color=2, color_channels=2, hidden=4)
+    with torch.no_grad():
+        f.density_grid.copy_(torch.arange(125.0).view(1, 1, 5, 5, 5))
+    xyz = grid_vertices(aabb, 5)
+    raw = GridField._sample(f.density_grid, (xyz - aabb.mean(0)) / (0.5 * (aabb[1] - aabb[0])))
+    torch.testing.assert_close(raw.squeeze(-1), torch.arange(125.0))
+
+
+# ------------------------------------------------------------------------------ in the renderer
+
+
+def _sphere_model(radius: float, width: float):
+    """A model whose fine field is the distance to a sphere at the origin and whose coarse field
+    (the proposal) is a density ball one voxel larger; no occupancy grid."""
+    from nerf.config import TrainConfig
+    from nerf.model import NeRFModel
+
+    cfg = TrainConfig(
+        field="sdf", res_density=64, res_color=8, coarse_res_density=32, coarse_res_color=8,
+        color_channels=4, grid_hidden=8, occupancy=False,
+    )  # fmt: skip
+    aabb = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
+    model = NeRFModel(cfg, aabb, 0.5, 6.0)
+    voxel = 2.0 / 63
+    r = grid_vertices(aabb, 64).norm(dim=-1).view(64, 64, 64)
+    model.fine.set_distance((r - radius) / voxel)
+    model.fine.width.fill_(width)
+    rc = grid_vertices(aabb, 32).norm(dim=-1).view(1, 1, 32, 32, 32)
+    with torch.no_grad():
+        model.coarse.density_grid.copy_(torch.where(rc < radius + voxel, 5.0, -10.0))
+    return model.eval(), voxel, cfg
+
+
+@pytest.mark.parametrize("width", [0.1, 0.3])
+def test_frontal_depth_and_silhouette_agree_on_the_sphere(width):
+    """Rays down -z at lateral offsets rho: the median depth is the sphere's (z-depth
+    3 - sqrt(R^2 - rho^2)) and the opacity crosses 0.5 at rho = R, both to a fraction of a voxel."""
+    from nerf.renderer import render_options, render_rays
+
+    radius = 0.55
+    model, voxel, cfg = _sphere_model(radius, width)
+    rho = torch.cat([torch.linspace(0.0, 0.8 * radius, 9), radius + voxel * torch.linspace(-1.0, 1.0, 21)])
+    origins = torch.stack([rho, torch.zeros_like(rho), torch.full_like(rho, 3.0)], -1)
+    dirs = torch.tensor([0.0, 0.0, -1.0]).expand_as(origins)
+    with torch.no_grad():
+        out = render_rays(model, origins, dirs, render_options(cfg), background=torch.ones(3))
+    frontal = slice(0, 9)
+    truth = 3.0 - torch.sqrt(radius**2 - rho[frontal] ** 2)
+    err = (out["depth_median"][frontal] - truth).abs().max() / voxel
+    assert float(err) < 0.1
+    assert bool(torch.isfinite(out["depth"]).all()) and bool(torch.isfinite(out["rgb"]).all())
+    op = out["opacity"][9:]
+    crossing = rho[9:][int((op < 0.5).nonzero()[0])]  # the first offset whose opacity falls below 0.5
+    assert abs(float(crossing) - radius) / voxel <= 0.1 + 1e-6
