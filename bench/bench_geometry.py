@@ -57,6 +57,8 @@ ABLATIONS = {
     "none (previous release)": {"opacity_weight": 0.0, "distortion_weight": 0.0, "random_background": False},
     "distortion-decay-0.3": {"distortion_decay": 0.3},
     "grow-100-250": {"grow_steps": (100, 250)},
+    "grid-field": {"field": "grid"},  # the density grid fine field (the default before the SDF field)
+    "sdf-from-sphere": {"field": "sdf", "sdf_init": "sphere"},
 }
 
 
