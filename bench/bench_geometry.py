@@ -51,10 +51,15 @@ SCENES = {
 #: ablation name -> TrainConfig overrides of the default
 ABLATIONS = {
     "default": {},
-    "no-opacity": {"opacity_weight": 0.0},
+    "no-opacity": {"opacity_weight": 0.0},  # these three: of the default field (sdf where the images have alpha)
     "no-distortion": {"distortion_weight": 0.0},
     "no-random-bg": {"random_background": False},
-    "none (previous release)": {"opacity_weight": 0.0, "distortion_weight": 0.0, "random_background": False},
+    "none (previous release)": {
+        "field": "grid",
+        "opacity_weight": 0.0,
+        "distortion_weight": 0.0,
+        "random_background": False,
+    },
     "distortion-decay-0.3": {"distortion_decay": 0.3},
     "grow-100-250": {"grow_steps": (100, 250)},
     "grid-field": {"field": "grid"},  # the density grid fine field (the default before the SDF field)

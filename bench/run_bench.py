@@ -53,11 +53,13 @@ SCENES: dict[str, list[str]] = {
 CONFIGS: dict[str, tuple[str, dict]] = {
     "vanilla": ("vanilla", {}),
     "mlp-small": ("mlp-small", {}),
-    "default": ("default", {}),  # = grid-dense + occupancy + early stop + colour skip
-    "grid-dense": ("default", dict(occupancy=False, early_stop=0.0, color_min_weight=0.0)),
-    "+occupancy": ("default", dict(early_stop=0.0, color_min_weight=0.0)),
-    "+early-stop": ("default", dict(color_min_weight=0.0)),
-    "+bf16": ("default", dict(bf16=True)),
+    # the density grid field, as these were measured (the default now takes the SDF field where
+    # the images have alpha: bench/bench_geometry.py)
+    "default": ("default", dict(field="grid")),  # = grid-dense + occupancy + early stop + colour skip
+    "grid-dense": ("default", dict(field="grid", occupancy=False, early_stop=0.0, color_min_weight=0.0)),
+    "+occupancy": ("default", dict(field="grid", early_stop=0.0, color_min_weight=0.0)),
+    "+early-stop": ("default", dict(field="grid", color_min_weight=0.0)),
+    "+bf16": ("default", dict(field="grid", bf16=True)),
     "kornia": ("kornia", {}),
 }
 ALIASES = {"+color-skip": "default"}

@@ -606,6 +606,10 @@ def _mc_from_run(run, fld, res, level, occ, device, progress, log, *, chunk, pad
         r = getattr(fld, "res_density", None)
         voxel = (aabb[1] - aabb[0]) / (r - 1) if r else step
         grid = ndimage.gaussian_filter(grid, smooth * voxel / step, mode="constant", cval=0.0)
+    if level is None and hasattr(fld, "zero_level_density"):  # an SDF field: its zero level
+        level = fld.zero_level_density()
+        if log is not None:
+            log(f"iso-level: the SDF field's zero level (density {level:.4g})")
     if level is None:
         frames = _train_frames(run)
         if frames is not None:

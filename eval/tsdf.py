@@ -156,7 +156,11 @@ def render_training_depths(run, frames, min_opacity: float = 0.5, stride: int = 
     # depth maps from the dense sampler (64 stratified + 64 importance samples): its median depth
     # is placed more finely than by the 16 resampled intervals of the sparse one (measured on the
     # 2-minute demo run of primitives: tsdf F@1% 0.997 with it, 0.914 with the run's sparse sampler)
-    options = dataclasses.replace(render_options(run.config), sampler="dense", n_coarse=64, n_fine=64)
+    # The SDF field renders only through the sparse sampler's intervals (NeuS's opacity needs their
+    # edges; its test renders take n_fine_test, 64, intervals)
+    options = render_options(run.config)
+    if not hasattr(run.model.fine, "interval_thickness"):
+        options = dataclasses.replace(options, sampler="dense", n_coarse=64, n_fine=64)
     idx = list(range(0, frames.n, max(1, int(stride))))
     depths, colors = [], []
     for i in tqdm(idx, desc="render depth", unit="view", disable=not progress, leave=False):

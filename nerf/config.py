@@ -69,6 +69,11 @@ class TrainConfig:
     tv_weight: float = _f(
         1e-5, "grid: weight of the density grids' total-variation loss (sdf: the coarse one; 0 = off)"
     )
+    sdf_lr_scale: float = _f(
+        10.0,
+        "sdf: the distance grid's learning rate = lr * sdf_lr_scale (voxels per Adam step at the start; 100 as the"
+        " density grids: a noisier surface, see README)",
+    )
     eikonal_weight: float = _f(0.1, "sdf: weight of the eikonal loss, (|grad sdf| - 1)^2 on the distance grid")
     sdf_width_start: float = _f(1.0, "sdf: thickness of the surface (1 / NeuS's sharpness) at step 0, in voxels")
     sdf_width_end: float = _f(0.2, "sdf: thickness of the surface from sdf_width_steps on, in voxels")
@@ -241,13 +246,16 @@ def distortion_weight_at(cfg: TrainConfig, step: int, n_images: int = 1) -> floa
     return cfg.distortion_weight * decay_at(cfg, step, cfg.distortion_decay, n_images)
 
 
-def resolve_field(cfg: TrainConfig, has_alpha: bool) -> TrainConfig:
+def resolve_field(cfg: TrainConfig, has_alpha: bool, saved: str | None = None) -> TrainConfig:
     """``field="auto"`` made concrete for a dataset: ``sdf`` where its training images have alpha
     (the SDF field starts from the masks' visual hull; from a sphere it cannot split into several
-    objects) and the sampler is the sparse one, ``grid`` otherwise. Other fields are returned as
+    objects) and the sampler is the sparse one, ``grid`` otherwise; a resumed run keeps the
+    field it was trained with (``saved``, from its config.json). Other fields are returned as
     they are."""
     if cfg.field != "auto":
         return cfg
+    if saved in ("sdf", "grid", "mlp"):
+        return dataclasses.replace(cfg, field=saved)
     return dataclasses.replace(cfg, field="sdf" if has_alpha and cfg.sampler == "sparse" else "grid")
 
 

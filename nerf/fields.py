@@ -278,6 +278,10 @@ class SDFGridField(GridField):
     def density(self, xyz_world: Tensor) -> Tensor:
         return self._frontal_density(self.sdf(xyz_world)) * self._per_world()
 
+    def zero_level_density(self) -> float:
+        """:meth:`density` on the zero level (marching cubes' iso-level for this field)."""
+        return float(0.5 / self.width * self._per_world())
+
     def interval_thickness(self, pts_edges: Tensor) -> Tensor:
         """Optical thickness (m, k) of the intervals between the points ``pts_edges (m, k + 1, 3)``
         along each ray (:func:`nerf.volrend.sdf_interval_thickness`)."""
@@ -310,14 +314,20 @@ class SDFGridField(GridField):
             self.res_density = res_density
         super().resample(res_density, res_color)
 
-    def eikonal_loss(self, crop: int = 0, generator: torch.Generator | None = None) -> Tensor:
-        """Mean of ``(|grad s| - 1)^2`` over the grid's interior vertices (central differences, in
-        voxels); ``crop > 0``: on a random ``crop^3`` block, as :meth:`GridField.tv_loss`."""
+    def _block(self, crop: int, generator: torch.Generator | None) -> Tensor:
         g = self.density_grid[0, 0]
         r = g.shape[0]
         if 0 < crop < r:
             o = torch.randint(0, r - crop + 1, (3,), generator=generator, device=g.device).tolist()
             g = g[o[0] : o[0] + crop, o[1] : o[1] + crop, o[2] : o[2] + crop]
+        return g
+
+    def eikonal_loss(self, crop: int = 0, generator: torch.Generator | None = None) -> Tensor:
+        """Mean of ``(|grad s| - 1)^2`` over the grid's interior vertices (central differences, in
+        voxels); ``crop > 0``: on a random ``crop^3`` block, as :meth:`GridField.tv_loss`."""
+        g = self._block(crop, generator)
+        if min(g.shape) < 3:  # no interior vertex
+            return g.sum() * 0.0
         gz = 0.5 * (g[2:, 1:-1, 1:-1] - g[:-2, 1:-1, 1:-1])
         gy = 0.5 * (g[1:-1, 2:, 1:-1] - g[1:-1, :-2, 1:-1])
         gx = 0.5 * (g[1:-1, 1:-1, 2:] - g[1:-1, 1:-1, :-2])

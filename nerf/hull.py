@@ -58,19 +58,20 @@ def hull_inside(xyz: Tensor, c2w: Tensor, intrinsics: Tensor, alpha: Tensor) -> 
     return inside & seen
 
 
-def visual_hull_sdf(c2w: Tensor, intrinsics: Tensor, alpha: Tensor, aabb: Tensor, res: int) -> Tensor:
+def visual_hull_sdf(c2w: Tensor, intrinsics: Tensor, alpha: Tensor, aabb: Tensor, res: int) -> Tensor | None:
     """Signed distance to the visual hull at a ``res^3`` grid's vertices over ``aabb``.
 
     Arguments as :func:`hull_inside`. Returns (res, res, res) float32 indexed ``[z, y, x]``, in
-    voxels of the grid (negative inside).
+    voxels of the grid (negative inside), or None where the hull has no boundary on the grid (no
+    vertex inside, e.g. an object thinner than a voxel, or every vertex inside).
     """
     from scipy.ndimage import distance_transform_edt
 
     aabb = torch.as_tensor(aabb, dtype=torch.float32, device=alpha.device)
     inside = hull_inside(grid_vertices(aabb, res), c2w.float(), intrinsics.float(), alpha.float())
     ins = inside.view(res, res, res).cpu().numpy()
-    if not ins.any() or ins.all():  # no boundary: everything one grid's width outside (inside)
-        return torch.full((res,) * 3, float(res) if not ins.any() else -float(res))
+    if not ins.any() or ins.all():
+        return None
     # distance to the nearest vertex of the other set, less half a voxel: +-0.5 on either side
     # of the boundary, so the zero level is half-way and the gradient is one voxel per voxel
     dist = np.where(ins, 0.5 - distance_transform_edt(ins), distance_transform_edt(~ins) - 0.5)

@@ -75,12 +75,16 @@ class _RaySource:
 
 def make_optimizer(model: NeRFModel, cfg: TrainConfig) -> torch.optim.Optimizer:
     grid: list[torch.nn.Parameter] = []
+    sdf: list[torch.nn.Parameter] = []
     other: list[torch.nn.Parameter] = []
     for name, p in model.named_parameters():
-        (grid if name.endswith("_grid") else other).append(p)
+        is_sdf = name == "fine.density_grid" and isinstance(model.fine, SDFGridField)
+        (sdf if is_sdf else grid if name.endswith("_grid") else other).append(p)
     groups = []
     if grid:
         groups.append({"params": grid, "lr": cfg.lr * cfg.grid_lr_scale, "scale": cfg.grid_lr_scale})
+    if sdf:  # the distance grid, in voxels: its own scale
+        groups.append({"params": sdf, "lr": cfg.lr * cfg.sdf_lr_scale, "scale": cfg.sdf_lr_scale})
     if other:
         groups.append({"params": other, "lr": cfg.lr, "scale": 1.0})
     kw: dict[str, Any] = dict(betas=(0.9, 0.99), eps=1e-15 if grid else 1e-8)
@@ -224,6 +228,8 @@ def check_config(cfg: TrainConfig) -> None:
         raise UserError(f"--march-step: must be positive, got {cfg.march_step}")
     if not cfg.distortion_decay > 0:
         raise UserError(f"--distortion-decay: must be positive, got {cfg.distortion_decay}")
+    if cfg.eikonal_weight < 0:
+        raise UserError(f"--eikonal-weight: must be >= 0, got {cfg.eikonal_weight}")
     for name in ("sdf_width_start", "sdf_width_end"):
         if not getattr(cfg, name) > 0:
             raise UserError(f"--{name.replace('_', '-')}: must be positive, got {getattr(cfg, name)}")
@@ -231,6 +237,15 @@ def check_config(cfg: TrainConfig) -> None:
         raise UserError(
             "--sampler: the sdf field renders with the sparse sampler only (NeuS's opacity needs interval edges)"
         )
+
+
+def _saved_field(run: Path) -> str | None:
+    """The field a run directory's config.json was trained with (None where there is none)."""
+    try:
+        field = json.loads((run / "config.json").read_text()).get("field")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return field if isinstance(field, str) else None
 
 
 def _check_run_dir(run: Path, resume: bool, overwrite: bool) -> None:
@@ -283,7 +298,7 @@ def _prepare(cfg: TrainConfig, resume: bool, overwrite: bool, progress: bool) ->
     np.random.seed(cfg.seed)
     # a capture without alpha (every pixel opaque) says nothing about where the object ends
     has_alpha = bool(frames.images[..., 3].min() < 1.0)
-    cfg = resolve_field(cfg, has_alpha)
+    cfg = resolve_field(cfg, has_alpha, _saved_field(run) if resume else None)
     model = NeRFModel(cfg, ds.aabb, ds.near, ds.far).to(device)
     loop = _Loop(
         cfg,
@@ -331,8 +346,13 @@ def _carve_and_announce(loop: _Loop, verbose: bool) -> None:
 
         alpha = src.rgba[:, 3].view(src.n, src.h, src.w)
         sdf = visual_hull_sdf(src.c2w, src.K, alpha, loop.model.aabb, fine.res_density)
-        fine.set_distance(sdf)
-        if verbose:
+        if sdf is not None:
+            fine.set_distance(sdf)
+        if verbose and sdf is None:
+            print(
+                "sdf field: the masks' visual hull has no surface on the grid; starting from a sphere", file=sys.stderr
+            )
+        elif verbose and sdf is not None:
             inside = 100 * float((sdf < 0).float().mean())
             print(
                 f"sdf field: starts from the visual hull of the training masks ({inside:.1f}% of the box)",

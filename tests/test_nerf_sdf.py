@@ -198,6 +198,33 @@ def test_visual_hull_of_a_sphere_contains_it_tightly():
     assert -(radius + 0.35) / voxel <= float(sdf.min()) <= -(radius - pixel) / voxel + 1.5  # no vertex at the centre
 
 
+def test_visual_hull_of_an_off_centre_box_is_not_mirrored():
+    """Masks of an off-centre box from rays through the pixel centres (``nerf.rays``): the hull
+    holds the box (less a pixel) and none of its mirror images through the origin or the axes
+    (a flipped v, swapped u / v or a mirrored camera would put it there)."""
+    from nerf.rays import ray_aabb
+
+    c2w = _ring_cameras(n=32)
+    size, fov = 64, 0.7
+    f = 0.5 * size / math.tan(fov / 2)
+    box = torch.tensor([[0.15, -0.5, 0.1], [0.55, -0.1, 0.3]])
+    u, v = pixel_centres(size, size)
+    masks = []
+    for m in c2w:
+        o, d = camera_rays(m[None], f, f, size / 2, size / 2, u, v)
+        _, _, hit = ray_aabb(o, d, box, 0.0, 100.0)
+        masks.append(hit.float().view(size, size))
+    K = torch.tensor([[f, f, size / 2, size / 2]]).expand(len(c2w), 4)
+    pixel = 5.0 * math.tan(fov / 2) * 2 / size
+    lin = torch.linspace(0.0, 1.0, 7)
+    grid = torch.stack(torch.meshgrid(lin, lin, lin, indexing="ij"), -1).reshape(-1, 3)
+    inner = box[0] + pixel + grid * (box[1] - box[0] - 2 * pixel)
+    inside = hull_inside(inner, c2w, K, torch.stack(masks))
+    assert bool(inside.all())
+    for mirror in ([-1, -1, -1], [-1, 1, 1], [1, -1, 1], [1, 1, -1]):
+        assert not bool(hull_inside(inner * torch.tensor(mirror), c2w, K, torch.stack(masks)).any()), mirror
+
+
 def test_unseen_points_are_outside_the_hull():
     c2w = _ring_cameras(n=4)
     alpha = torch.ones(4, 16, 16)  # every view is all object

@@ -353,6 +353,21 @@ def test_tiny_sdf_run_sparse_render_matches_its_reference(sdf_run_dir):
     assert float((fast["depth_median"] - ref["depth_median"])[hit].abs().mean()) < 1e-2
 
 
+@pytest.mark.parametrize("method", ["mc", "tsdf"])
+def test_tiny_sdf_run_meshes_to_the_unit_sphere(sdf_run_dir, method):
+    """``eval mesh`` of the SDF run, both extractors: one closed surface whose vertices lie on
+    the unit sphere (the built-in scene) to a few per cent of its radius."""
+    from eval.mesh import run_mesh
+
+    m = run_mesh(load_run(sdf_run_dir), method=method, res=64, progress=False)
+    r = np.linalg.norm(np.asarray(m.vertices), axis=1)
+    assert len(m.faces) > 100 and np.isfinite(r).all()
+    assert abs(float(np.median(r)) - 1.0) < 0.02 and float(np.percentile(np.abs(r - 1.0), 95)) < 0.06, (
+        float(np.median(r)),
+        float(np.percentile(np.abs(r - 1.0), 95)),
+    )
+
+
 @pytest.mark.stress
 def test_default_run_depth_on_the_sphere(tmp_path):
     """A short run of the default config (only the step count and the checkpoints set) on the
