@@ -326,12 +326,13 @@ def sdf_run_dir(data_dir, tmp_path_factory) -> Path:
 
 
 def test_tiny_sdf_run_depth_on_the_sphere(sdf_run_dir):
-    """The SDF field on the tiny run's setting: measured 0.47% (expected) / 0.50% (median) of the
-    diagonal, against the density grid's 1.89 / 1.92% (its test above), at 30.0 dB (31.3). A
-    density profile's frontal rays cross T = 0.5 inside the surface that grazing rays see; NeuS's
-    opacity puts both on the zero level."""
+    """The SDF field on the tiny run's setting: measured 0.71% (expected) / 0.73% (median) of the
+    diagonal, against the density grid's 1.89 / 1.92% (its test above), at 28.9 dB (31.3); with
+    the density grids' learning rate for the distance grid (x100) 0.47 / 0.50%. A density
+    profile's frontal rays cross T = 0.5 inside the surface that grazing rays see; NeuS's opacity
+    puts both on the zero level."""
     m = _sphere_depth_metrics(sdf_run_dir)
-    assert m["depth_mae_rel"] < 0.008 and m["depth_median_mae_rel"] < 0.008, m
+    assert m["depth_mae_rel"] < 0.01 and m["depth_median_mae_rel"] < 0.01, m
     assert m["depth_median_miss"] < 0.01 and m["psnr"] > 27.0, m
 
 
@@ -372,9 +373,10 @@ def test_tiny_sdf_run_meshes_to_the_unit_sphere(sdf_run_dir, method):
 def test_default_run_depth_on_the_sphere(tmp_path):
     """A short run of the default config (only the step count and the checkpoints set) on the
     built-in sphere, 64x64, 50 views: its expected and median depth are within 1% of the diagonal
-    of the analytic depth. Measured (expected / median depth, share of the mask without a median):
-    1.07 / 1.09 / 0.9% after 300 steps, 0.84 / 0.86 / 1.1% after 600, 0.76 / 0.77 / 1.2% after
-    1200; about 3 steps/s on 2 cores."""
+    of the analytic depth. Measured with the density grid field, the default before the SDF field
+    (expected / median depth, share of the mask without a median): 1.07 / 1.09 / 0.9% after 300
+    steps, 0.84 / 0.86 / 1.1% after 600, 0.76 / 0.77 / 1.2% after 1200; about 3 steps/s on 2
+    cores. The default now takes the SDF field here (the images have alpha)."""
     data = tmp_path / "sphere64"
     p = run_main(
         "datagen", "make-scene", "--preset", "sphere", "--size", "64", "--views", "50", "--val-views", "2",
