@@ -409,7 +409,7 @@ def training_loss(
         w = distortion_weight_at(cfg, step, loop.src.n)
         loss = loss + w * distortion_loss(out["weights"], out["edges"], loop.ray_scale)
     if cfg.tv_weight > 0:
-        for f in (model.coarse, model.fine):
+        for f in (model.fine, model.coarse):  # the order of the random blocks as before the SDF field
             if isinstance(f, GridField) and not isinstance(f, SDFGridField):
                 loss = loss + cfg.tv_weight * f.tv_loss(32, loop.gen)
     if isinstance(model.fine, SDFGridField) and cfg.eikonal_weight > 0:
