@@ -224,16 +224,21 @@ class GridField(nn.Module):
             c = F.interpolate(self.color_grid.detach(), size=(res_color,) * 3, mode="trilinear", align_corners=True)
             self.color_grid = nn.Parameter(c.contiguous(memory_format=torch.channels_last_3d))
 
-    def tv_loss(self, crop: int = 0, generator: torch.Generator | None = None) -> Tensor:
-        """Total variation of the density grid: mean squared difference of neighbouring voxels.
-
-        ``crop > 0`` measures it on a random ``crop^3`` block (cheap, unbiased in expectation).
-        """
+    def _block(self, crop: int, generator: torch.Generator | None) -> Tensor:
+        """The density grid ``(r, r, r)``, or a random ``crop^3`` block of it (``0 < crop < r``)."""
         g = self.density_grid[0, 0]
         r = g.shape[0]
         if 0 < crop < r:
             o = torch.randint(0, r - crop + 1, (3,), generator=generator, device=g.device).tolist()
             g = g[o[0] : o[0] + crop, o[1] : o[1] + crop, o[2] : o[2] + crop]
+        return g
+
+    def tv_loss(self, crop: int = 0, generator: torch.Generator | None = None) -> Tensor:
+        """Total variation of the density grid: mean squared difference of neighbouring voxels.
+
+        ``crop > 0`` measures it on a random ``crop^3`` block (cheap, unbiased in expectation).
+        """
+        g = self._block(crop, generator)
         dz = (g[1:] - g[:-1]).pow(2).mean()
         dy = (g[:, 1:] - g[:, :-1]).pow(2).mean()
         dx = (g[:, :, 1:] - g[:, :, :-1]).pow(2).mean()
@@ -313,14 +318,6 @@ class SDFGridField(GridField):
             self.density_grid = nn.Parameter((g * ratio).contiguous())
             self.res_density = res_density
         super().resample(res_density, res_color)
-
-    def _block(self, crop: int, generator: torch.Generator | None) -> Tensor:
-        g = self.density_grid[0, 0]
-        r = g.shape[0]
-        if 0 < crop < r:
-            o = torch.randint(0, r - crop + 1, (3,), generator=generator, device=g.device).tolist()
-            g = g[o[0] : o[0] + crop, o[1] : o[1] + crop, o[2] : o[2] + crop]
-        return g
 
     def eikonal_loss(self, crop: int = 0, generator: torch.Generator | None = None) -> Tensor:
         """Mean of ``(|grad s| - 1)^2`` over the grid's interior vertices (central differences, in

@@ -16,6 +16,8 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
+from nerf.rays import world_to_pixels
+
 
 def grid_vertices(aabb: Tensor, res: int) -> Tensor:
     """World positions (res^3, 3) of a ``res^3`` grid's vertices over ``aabb (2, 3)``, in the
@@ -43,13 +45,7 @@ def hull_inside(xyz: Tensor, c2w: Tensor, intrinsics: Tensor, alpha: Tensor) -> 
     inside = torch.ones(xyz.shape[0], dtype=torch.bool, device=xyz.device)
     seen = torch.zeros_like(inside)
     for i in range(n_views):
-        w2c = torch.linalg.inv(c2w[i].double()).to(xyz.dtype)
-        p = xyz @ w2c[:3, :3].T + w2c[:3, 3]
-        z = -p[:, 2]
-        fx, fy, cx, cy = intrinsics[i].tolist()
-        zs = z.clamp_min(1e-9)
-        u = fx * p[:, 0] / zs + cx
-        v = -fy * p[:, 1] / zs + cy
+        u, v, z = world_to_pixels(xyz, c2w[i], intrinsics[i].tolist())
         ok = (z > 1e-9) & (u >= 0) & (u <= w) & (v >= 0) & (v <= h)
         grid = torch.stack([2 * u / w - 1, 2 * v / h - 1], dim=-1).to(alpha.dtype)
         a = F.grid_sample(alpha[i][None, None], grid[None, None], align_corners=False, padding_mode="border")

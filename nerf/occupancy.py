@@ -16,6 +16,8 @@ from collections.abc import Callable
 import torch
 from torch import Tensor, nn
 
+from nerf.rays import world_to_pixels
+
 
 class OccupancyGrid(nn.Module):
     aabb: Tensor  # (2, 3)
@@ -179,15 +181,8 @@ class OccupancyGrid(nn.Module):
             if bool((a > 0).all()):
                 continue
             a = F.max_pool2d(a[None, None].float(), k, stride=1, padding=r_px)[0, 0]
-            w2c = torch.linalg.inv(c2w[i].double()).float()
-            p = xyz @ w2c[:3, :3].T + w2c[:3, 3]
-            z = -p[:, 2]
-            fx, fy, cx, cy = intrinsics[i].tolist()
-            front = z > 1e-6
-            zs = torch.where(front, z, torch.ones_like(z))
-            u = fx * p[:, 0] / zs + cx
-            v = -fy * p[:, 1] / zs + cy
-            inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+            u, v, z = world_to_pixels(xyz, c2w[i], intrinsics[i].tolist())
+            inside = (z > 1e-6) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
             ui = u.clamp(0, w - 1).long()
             vi = v.clamp(0, h - 1).long()
             empty = inside & (a[vi, ui] <= 0)

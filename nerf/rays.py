@@ -57,6 +57,28 @@ def camera_rays(
     return origins, dirs
 
 
+def world_to_pixels(xyz: Tensor, c2w: Tensor, intrinsics) -> tuple[Tensor, Tensor, Tensor]:
+    """Project world points into one camera: the inverse of :func:`camera_rays`.
+
+    Parameters
+    ----------
+    xyz : (n, 3) world points
+    c2w : (4, 4) camera-to-world, OpenGL axes
+    intrinsics : fx, fy, cx, cy in pixels
+
+    Returns
+    -------
+    u, v : (n,) image coordinates (pixel centres at integer + 0.5); meaningless where z <= 0
+    z : (n,) z-depth (> 0 in front of the camera)
+    """
+    w2c = torch.linalg.inv(c2w.double()).to(xyz.dtype)
+    p = xyz @ w2c[:3, :3].T + w2c[:3, 3]
+    z = -p[:, 2]
+    fx, fy, cx, cy = (float(k) for k in intrinsics)
+    zs = torch.where(z > 0, z, torch.ones_like(z))
+    return fx * p[:, 0] / zs + cx, -fy * p[:, 1] / zs + cy, z
+
+
 def image_rays(c2w: Tensor, intrinsics, width: int, height: int) -> tuple[Tensor, Tensor]:
     """All rays of one image, row-major: origins and dirs of shape (height * width, 3)."""
     fx, fy, cx, cy = (float(x) for x in intrinsics)

@@ -302,3 +302,21 @@ def test_ray_aabb_matches_naive_slab(dtype, seed):
             assert abs(float(t_near[i]) - ref[0]) <= tol * (1 + abs(ref[0])), i
             assert abs(float(t_far[i]) - ref[1]) <= tol * (1 + abs(ref[1])), i
     assert 0.2 * n < n_hits < 0.9 * n
+
+
+def test_world_to_pixels_inverts_camera_rays():
+    """A point at z-depth t along the ray through (u, v) projects back to (u, v) at depth t."""
+    from nerf.rays import world_to_pixels
+
+    g = torch.Generator().manual_seed(7)
+    c2w = torch.eye(4)
+    c2w[:3, :3] = torch.linalg.qr(torch.randn(3, 3, generator=g))[0]
+    c2w[:3, 3] = torch.tensor([0.3, -1.0, 2.0])
+    u = torch.rand(50, generator=g) * 64
+    v = torch.rand(50, generator=g) * 48
+    t = 0.5 + torch.rand(50, generator=g) * 3
+    o, d = camera_rays(c2w, 60.0, 58.0, 31.0, 25.0, u, v)
+    pu, pv, z = world_to_pixels(o + t[:, None] * d, c2w, (60.0, 58.0, 31.0, 25.0))
+    torch.testing.assert_close(pu, u, atol=1e-3, rtol=0)
+    torch.testing.assert_close(pv, v, atol=1e-3, rtol=0)
+    torch.testing.assert_close(z, t, atol=1e-4, rtol=1e-4)
