@@ -443,6 +443,39 @@ def ngp_bounds(meta: dict, where: str, c2w: np.ndarray) -> tuple[np.ndarray, flo
     return np.stack([lo, hi]).astype(np.float32), near, far
 
 
+MAX_BOX_REACH = 100.0  # how many times the region that the rays reach a scene box may span
+
+
+def check_box_reach(aabb: np.ndarray, far: float, centres: np.ndarray, where: str) -> None:
+    """Refuse a scene box that no grid can cover usefully (a :class:`DatasetError` on ``aabb``).
+
+    Every ray ends within ``far`` of its camera, so all that the images see lies in the box of the
+    camera centres padded by ``far``. A scene box more than :data:`MAX_BOX_REACH` times that region
+    along an axis (``aabb`` corners of 1e12 on a scene seen from 4 units) would spend every voxel
+    of a grid on space no ray reaches, and its sizes overflow the grids' integer arithmetic.
+
+    Parameters
+    ----------
+    aabb : (2, 3) scene box
+    far : float
+    centres : (n, 3) camera centres, world frame
+    """
+    lo = np.min(centres, axis=0) - far
+    hi = np.max(centres, axis=0) + far
+    side = np.asarray(aabb[1], np.float64) - np.asarray(aabb[0], np.float64)
+    reach = hi - lo
+    ratio = side / np.maximum(reach, 1e-12)
+    if np.any(ratio > MAX_BOX_REACH) or not np.all(np.isfinite(side)):
+        axis = int(np.argmax(ratio))
+        raise DatasetError(
+            f"{where}: aabb: side {side[axis]:.3g} along {'xyz'[axis]} is {ratio[axis]:.3g} times the region the "
+            f"cameras' rays reach ({reach[axis]:.3g}: camera centres +- far {far:.3g}); no grid can cover it "
+            f"(at most {MAX_BOX_REACH:g} times)"
+        )
+    if np.any(np.asarray(aabb[0]) > hi) or np.any(np.asarray(aabb[1]) < lo):
+        raise DatasetError(f"{where}: aabb: the scene box lies beyond every camera's far distance ({far:.3g})")
+
+
 def detect_kind(root: Path) -> str:
     """'nerfkit' or 'blender' (per-split JSONs) or 'instant-ngp' (one transforms.json)."""
     root = Path(root)
@@ -481,6 +514,8 @@ def load_dataset(
     else:
         out, meta, where = _read_split_files(root, splits, load_depth, downscale)
         aabb, near, far = _scene_bounds(meta, where)
+    if out:
+        check_box_reach(aabb, far, np.concatenate([f.c2w for f in out.values()])[:, :3, 3], where)
     mesh_path = None
     if isinstance(meta.get("mesh_path"), str):
         mp = root / meta["mesh_path"]

@@ -389,8 +389,10 @@ def make_scene(cfg: MakeSceneConfig, progress: bool = True, stats: dict | None =
 
 def _fresh_tmp(out: Path) -> Path:
     """``.NAME.tmp-PID`` beside ``out`` (not yet made), after removing killed runs' leftovers:
-    their ``.NAME.tmp-PID`` and, once ``out`` exists, ``.NAME.old-PID`` (killed between the
-    two renames of :func:`~nerfkit.atomic.replace_dir`, the old dataset is all there is)."""
+    their ``.NAME.tmp-PID`` (a half-written dataset, or the old one that an atomic exchange of
+    :func:`~nerfkit.atomic.replace_dir` swapped out just before the kill) and, once ``out``
+    exists, ``.NAME.old-PID`` (only where the system has no atomic exchange: killed between its
+    two renames, the old dataset is all there is)."""
     tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
     try:
         out.parent.mkdir(parents=True, exist_ok=True)

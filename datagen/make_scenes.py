@@ -290,11 +290,16 @@ def _run_tasks(ray, cfg: MakeScenesConfig, todo: list[SceneJob], n_jobs: int, pr
 
 
 def summary(jobs: list[SceneJob]) -> list[str]:
-    """One line per scene: ``ok NAME: ...``, ``skipped NAME: ...`` or ``error: FILE:LINE: ...``."""
+    """One line per scene: ``ok NAME: ...``, ``skipped NAME: ...`` or ``error: FILE:LINE (scene
+    'NAME'): ...`` (the name where the line has a valid one)."""
     lines = []
     for job in jobs:
         if job.status == "failed":
-            lines.append(f"error: {job.error}")
+            error = str(job.error)
+            named = job.name != f"line {job.source.rsplit(':', 1)[-1]}"
+            if named and error.startswith(job.source):
+                error = f"{job.source} (scene {job.name!r}){error[len(job.source) :]}"
+            lines.append(f"error: {error}")
         else:
             lines.append(f"{job.status} {job.name}: {job.detail}")
     return lines

@@ -120,6 +120,8 @@ def _scene_meshes(loaded, path: Path) -> list:
 def _check_arrays(m, path: Path) -> None:
     v = np.asarray(m.vertices)
     f = np.asarray(m.faces)
+    if v.ndim != 2 or v.shape[1] != 3:  # an OBJ line with a missing coordinate parses so
+        raise MeshError(f"{path}: vertices: expected 3 coordinates per vertex, got an array of shape {v.shape}")
     bad = ~np.all(np.isfinite(v), axis=1) if len(v) else np.zeros(0, bool)
     if bad.any():
         raise MeshError(f"{path}: vertices: {int(bad.sum())} of {len(v)} have NaN or Inf coordinates")

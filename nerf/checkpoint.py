@@ -4,7 +4,9 @@
 time, the config, the scene bounds and every RNG state. A checkpoint is written to a temporary
 file in the same directory, flushed and fsynced, then renamed into place, so a crash mid-save never
 leaves a truncated file under a checkpoint's name; a truncated or unreadable file found anyway is
-skipped with a warning. After each save the newest ``keep`` checkpoints are kept, files under a
+skipped with a warning. A write that fails (disk full, a file-size limit) removes its temporary and
+raises :class:`CheckpointWriteError`, which names the file and the checkpoint kept. After each
+save the newest ``keep`` checkpoints are kept, files under a
 checkpoint's name with a higher step than the one just written are removed (strays, or what an
 ``--overwrite`` replaced), and so are the temporary files of writers that were killed.
 """
@@ -12,6 +14,7 @@ checkpoint's name with a higher step than the one just written are removed (stra
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import os
 import re
@@ -61,11 +64,17 @@ def save_checkpoint(run: Path, step: int, state: dict, keep: int = 3) -> Path:
     final = d / f"ckpt_{step:07d}.pt"
     tmp = d / f".ckpt_{step:07d}.pt.tmp{os.getpid()}"
     payload = {"format": FORMAT, "step": int(step), **state}
-    with open(tmp, "wb") as fh:
-        torch.save(payload, fh)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, final)
+    buf = io.BytesIO()  # serialised first: a failed write then raises the system's own error
+    torch.save(payload, buf)
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(buf.getbuffer())
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, final)
+    except OSError as e:  # disk full, a file-size limit, permissions
+        tmp.unlink(missing_ok=True)
+        raise CheckpointWriteError(final, e, list_checkpoints(run)) from e
     fsync_dir(d)
     # the checkpoint just written is the newest: a higher step is a stray or a leftover of the run
     # that --overwrite replaced (load_latest would pick it); then keep the newest ``keep``
@@ -76,6 +85,15 @@ def save_checkpoint(run: Path, step: int, state: dict, keep: int = 3) -> Path:
         old.unlink(missing_ok=True)
     remove_orphans(d, ".ckpt_*.pt.tmp*", sep=".tmp")  # of writers killed mid-save
     return final
+
+
+class CheckpointWriteError(UserError):
+    """A checkpoint could not be written: names the file, the reason, and the checkpoint kept."""
+
+    def __init__(self, path: Path, cause: BaseException, kept: list[Path]):
+        reason = getattr(cause, "strerror", None) or " ".join(str(cause).split())[:160] or type(cause).__name__
+        previous = f"the previous checkpoint {kept[0]} is kept" if kept else "no earlier checkpoint exists"
+        super().__init__(f"{path}: cannot write checkpoint ({reason}); training stopped, {previous}")
 
 
 def read_checkpoint(path: Path, device="cpu") -> dict:

@@ -17,6 +17,34 @@ from nerfkit.config import add_config_args, config_from_args
 from nerfkit.errors import UserError
 
 
+def _train_config(args) -> TrainConfig:
+    """defaults <- --preset (or the config file's preset) <- --config <- flags; resuming without
+    --preset or --config starts from the run's own config.json instead. A run's config.json
+    given as --config loads: its facts of the run (``world_size``, ``backend``) are dropped."""
+    from nerf.checkpoint import RUN_FACTS, config_from_dict, read_run_json
+    from nerfkit.cli import file_errors
+    from nerfkit.config import config_from_dict as fields_from_dict
+    from nerfkit.config import load_config_file
+
+    base = preset_config(args.preset or "default")
+    if args.config is not None:
+        values = {k: v for k, v in load_config_file(args.config).items() if k not in RUN_FACTS}
+        file_preset = values.get("preset")
+        if file_preset and not args.preset:
+            try:
+                base = preset_config(file_preset)
+            except UserError as e:
+                raise UserError(f"{args.config}: preset: {str(e).split(': ', 1)[-1]}") from None
+        base = fields_from_dict(TrainConfig, values, str(args.config), base=base)
+    cfg = config_from_args(TrainConfig, args, base=base)
+    if args.resume != "no" and Path(cfg.out, "config.json").is_file() and args.preset is None and args.config is None:
+        # resume with the run's own config unless told otherwise; flags still override
+        with file_errors():
+            saved = config_from_dict(read_run_json(cfg.out), str(Path(cfg.out, "config.json")))
+        cfg = config_from_args(TrainConfig, args, base=saved)
+    return cfg
+
+
 def _train(argv: list[str]) -> int:
     p = OneLineParser(
         prog="nerf train",
@@ -26,7 +54,16 @@ def _train(argv: list[str]) -> int:
         "(gloo on CPU, nccl on CUDA; --rays is the global batch; rank 0 writes the run).",
     )
     p.add_argument("--config", type=Path, default=None, help="JSON file of config fields")
-    p.add_argument("--resume", action="store_true", help="continue from the newest good checkpoint in --out")
+    p.add_argument(
+        "--resume",
+        nargs="?",
+        const="yes",
+        default="no",
+        choices=("yes", "auto"),
+        metavar="auto",
+        help="continue from the newest good checkpoint in --out (there must be one); --resume auto: "
+        "continue where there is one, else start (for jobs that torchrun --max-restarts or a scheduler restarts)",
+    )
     p.add_argument(
         "--overwrite",
         action="store_true",
@@ -35,32 +72,21 @@ def _train(argv: list[str]) -> int:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_config_args(p, TrainConfig)
     args = p.parse_args(argv)
-    base = preset_config(args.preset or "default")
-    if args.config is not None:
-        from nerfkit.config import load_config_file
-
-        file_preset = load_config_file(args.config).get("preset")
-        if file_preset and not args.preset:
-            try:
-                base = preset_config(file_preset)
-            except UserError as e:
-                raise UserError(f"{args.config}: preset: {str(e).split(': ', 1)[-1]}") from None
-    cfg = config_from_args(TrainConfig, args, base=base, config_file=args.config)
-    if args.resume and Path(cfg.out, "config.json").is_file() and args.preset is None and args.config is None:
-        # resume with the run's own config unless told otherwise; flags still override
-        import json
-
-        from nerf.checkpoint import config_from_dict
-
-        saved = config_from_dict(
-            json.loads(Path(cfg.out, "config.json").read_text()), str(Path(cfg.out, "config.json"))
-        )
-        cfg = config_from_args(TrainConfig, args, base=saved)
+    cfg = _train_config(args)
     from nerf import distributed
     from nerf.train import train
 
     # on an error the process exits without leaving the group; torchrun then stops the other ranks
-    res = train(cfg, resume=args.resume, progress=not args.no_progress, overwrite=args.overwrite)
+    try:
+        res = train(cfg, resume=args.resume, progress=not args.no_progress, overwrite=args.overwrite)
+    except RuntimeError as e:  # a collective whose peer died: one line, torchrun does the rest
+        msg = " ".join(str(e).split())
+        if not distributed.launched_by_torchrun() or not any(k in msg for k in ("gloo", "NCCL", "Connection")):
+            raise
+        raise UserError(
+            f"torchrun: rank {distributed.rank()}: lost the process group, another rank stopped ({msg[:160]}); "
+            "with --max-restarts N and --resume auto, torchrun restarts every rank from the newest checkpoint"
+        ) from e
     main = distributed.is_main()
     distributed.cleanup()
     if main:

@@ -54,10 +54,30 @@ def setup(device: torch.device) -> torch.device:
     if device.type == "cuda":
         torch.cuda.set_device(device)
     try:
-        dist.init_process_group(backend=backend_for(device))
+        _init_group(backend_for(device))
     except (RuntimeError, ValueError) as e:
         raise UserError(f"torchrun: cannot join the process group ({' '.join(str(e).split())[:200]})") from None
     return device
+
+
+def _init_group(backend: str) -> None:
+    """Join the group; after a torchrun restart, under keys of its own in the agent's store.
+
+    torchrun ``--max-restarts`` restarts every rank when one dies. With ``--rdzv-backend c10d``
+    each round has a fresh store, but the static rendezvous (``--master-addr``) keeps the first
+    round's store, whose gloo addresses are those of the dead processes: the restarted ranks
+    would connect to them. A prefix per restart (``TORCHELASTIC_RESTART_COUNT``) keeps the
+    rounds apart.
+    """
+    restart = int(os.environ.get("TORCHELASTIC_RESTART_COUNT", "0") or 0)
+    if restart == 0:
+        dist.init_process_group(backend=backend)
+        return
+    from torch.distributed import rendezvous
+
+    store, rank, world = next(rendezvous("env://"))
+    store = dist.PrefixStore(f"nerfkit/restart-{restart}", store)
+    dist.init_process_group(backend=backend, store=store, rank=rank, world_size=world)
 
 
 def local_device(device: torch.device) -> torch.device:

@@ -172,7 +172,10 @@ class OccupancyGrid(nn.Module):
 
         n, h, w = alpha.shape
         half_diag = float(self.cell_size.norm()) / 2.0
-        r_px = int(math.ceil(float(intrinsics[:, :2].max()) * half_diag / max(near, 1e-6))) + 1
+        reach_px = float(intrinsics[:, :2].max()) * half_diag / max(near, 1e-6)
+        if not reach_px < max(h, w):  # a cell's projection covers any image: nothing can be carved
+            return float(self.hull.float().mean())
+        r_px = int(math.ceil(reach_px)) + 1
         k = 2 * r_px + 1
         hull = self.hull.reshape(-1).clone()
         xyz = self.cell_centres().reshape(-1, 3)

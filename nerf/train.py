@@ -28,6 +28,7 @@ from nerf.model import NeRFModel, grid_resolutions
 from nerf.rays import camera_rays
 from nerf.renderer import RenderOptions, render_image, render_options, render_rays
 from nerf.volrend import distortion_loss, opacity_loss
+from nerfkit.atomic import write_text_atomic
 from nerfkit.errors import UserError
 from nerfkit.image import composite, psnr_from_mse
 
@@ -248,21 +249,41 @@ def _saved_field(run: Path) -> str | None:
     return field if isinstance(field, str) else None
 
 
-def _check_run_dir(run: Path, resume: bool, overwrite: bool) -> None:
-    if resume:
+RESUME_MODES = ("no", "yes", "auto")
+
+
+def resume_mode(resume: bool | str) -> str:
+    """``False``/``"no"``: a new run; ``True``/``"yes"``: continue from the newest good checkpoint
+    (there must be one); ``"auto"``: continue where there is one, else start (what a job that
+    torchrun or a scheduler restarts runs every time)."""
+    mode = {False: "no", True: "yes"}.get(resume, resume) if isinstance(resume, bool) else str(resume)
+    if mode not in RESUME_MODES:
+        raise UserError(f"--resume: unknown mode {resume!r} (leave it out, give it alone, or use --resume auto)")
+    return mode
+
+
+def _check_run_dir(run: Path, resume: str, overwrite: bool) -> None:
+    if resume == "yes":
         return
+    if resume == "auto" and (not run.exists() or (run / "config.json").is_file()):
+        return  # our own run (started before, perhaps killed before its first checkpoint) or none
     if run.exists() and any(run.iterdir()) and not overwrite:
         raise UserError(f"{run}: run directory exists and is not empty (use --resume or --overwrite)")
     if overwrite and run.exists() and not (run / "config.json").is_file() and any(run.iterdir()):
         raise UserError(f"{run}: --overwrite refuses to delete a non-empty folder that is not a run (no config.json)")
 
 
-def _restore(loop: _Loop) -> None:
-    """Load the newest checkpoint of the run into the model, optimiser and random streams."""
+def _restore(loop: _Loop, mode: str) -> None:
+    """Load the newest checkpoint of the run into the model, optimiser and random streams
+    (``mode``: see :func:`resume_mode`)."""
     cfg_path = loop.run / "config.json"
     if cfg_path.is_file():
         check_compatible(json.loads(cfg_path.read_text()), loop.cfg, str(cfg_path))
     found = load_latest(loop.run, loop.device)
+    if found is None and mode == "yes":
+        raise UserError(
+            f"{loop.run}: --resume: no checkpoint to resume from (--resume auto starts a run where there is none)"
+        )
     if found is None:
         return
     path, data = found
@@ -278,10 +299,12 @@ def _restore(loop: _Loop) -> None:
     if loop.rank > 0 and len(data.get("rng_ranks", ())) != loop.n_ranks:  # another world size
         loop.gen.manual_seed(distributed.rank_seed(loop.cfg.seed, loop.rank, loop.start_step))
     if loop.main:
-        print(f"resuming from {path} (step {loop.start_step})", file=sys.stderr)
+        restart = int(os.environ.get("TORCHELASTIC_RESTART_COUNT", "0"))
+        again = f"torchrun restart {restart}: " if restart > 0 else ""
+        print(f"{again}resuming from {path} (step {loop.start_step})", file=sys.stderr)
 
 
-def _prepare(cfg: TrainConfig, resume: bool, overwrite: bool, progress: bool) -> _Loop:
+def _prepare(cfg: TrainConfig, resume: str, overwrite: bool, progress: bool) -> _Loop:
     """Check the settings, join torchrun's group, load the data, build or restore the model and
     write the run's config; the run directory is touched by rank 0 only."""
     check_config(cfg)
@@ -298,7 +321,7 @@ def _prepare(cfg: TrainConfig, resume: bool, overwrite: bool, progress: bool) ->
     np.random.seed(cfg.seed)
     # a capture without alpha (every pixel opaque) says nothing about where the object ends
     has_alpha = bool(frames.images[..., 3].min() < 1.0)
-    cfg = resolve_field(cfg, has_alpha, _saved_field(run) if resume else None)
+    cfg = resolve_field(cfg, has_alpha, _saved_field(run) if resume != "no" else None)
     model = NeRFModel(cfg, ds.aabb, ds.near, ds.far).to(device)
     loop = _Loop(
         cfg,
@@ -317,21 +340,42 @@ def _prepare(cfg: TrainConfig, resume: bool, overwrite: bool, progress: bool) ->
         has_alpha,
         max(float(ds.far - ds.near), 1e-6),
     )
-    if resume:
-        _restore(loop)
+    if resume != "no":
+        _restore(loop, resume)
     distributed.broadcast_module(model)  # every rank starts from rank 0's parameters
     distributed.barrier()  # every rank has checked and read the run before rank 0 writes it
     if loop.main:
-        if overwrite and not resume and run.exists():
-            import shutil
-
-            shutil.rmtree(run)
-        run.mkdir(parents=True, exist_ok=True)
-        (run / "config.json").write_text(json.dumps(_run_config(cfg, n_ranks), indent=2) + "\n")
-        if not loop.resumed and (run / "metrics.jsonl").exists():
-            (run / "metrics.jsonl").unlink()
+        _write_run_start(loop, overwrite and resume == "no")
     _carve_and_announce(loop, progress and loop.main)
     return loop
+
+
+def _write_run_start(loop: _Loop, replace: bool) -> None:
+    """Rank 0: the run folder, its ``config.json`` (atomically) and ``metrics.jsonl`` as of the
+    start step: a new run starts it afresh; a resumed one drops the lines of steps after its
+    checkpoint (logged by the attempt that was killed after it), so every step is logged once."""
+    run = loop.run
+    if replace and run.exists():
+        import shutil
+
+        shutil.rmtree(run)
+    run.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(run / "config.json", json.dumps(_run_config(loop.cfg, loop.n_ranks), indent=2) + "\n")
+    metrics = run / "metrics.jsonl"
+    if not loop.resumed:
+        metrics.unlink(missing_ok=True)
+    elif metrics.is_file():
+        kept = [ln for ln in metrics.read_text().splitlines(keepends=True) if _logged_step(ln) <= loop.start_step]
+        write_text_atomic(metrics, "".join(kept))
+
+
+def _logged_step(line: str) -> float:
+    """The step of a ``metrics.jsonl`` line; a torn or foreign line counts as after every step."""
+    try:
+        step = json.loads(line).get("step")
+    except (ValueError, AttributeError):
+        return float("inf")
+    return float(step) if isinstance(step, (int, float)) and not isinstance(step, bool) else float("inf")
 
 
 def _carve_and_announce(loop: _Loop, verbose: bool) -> None:
@@ -565,22 +609,23 @@ def _finish(loop: _Loop, step: int, mse, shown: _Shown, mfh) -> None:
 
 def train(
     cfg: TrainConfig,
-    resume: bool = False,
+    resume: bool | str = False,
     progress: bool = True,
     overwrite: bool = False,
     callback=None,
 ) -> TrainResult:
     """Train a coarse/fine NeRF on ``cfg.data`` and write the run to ``cfg.out``.
 
-    ``callback(step, wall_time, model)``, if given, is called after every step, outside the
-    training clock (benchmarks evaluate there); the model is in train mode and must be left so.
+    ``resume``: see :func:`resume_mode`. ``callback(step, wall_time, model)``, if given, is
+    called after every step, outside the training clock (benchmarks evaluate there); the model
+    is in train mode and must be left so.
 
     Layout of the run: ``config.json``, ``metrics.jsonl`` (one JSON object per logged step:
     step, time (training seconds, validation excluded), loss, psnr, val_psnr, samples_per_ray
     (field evaluations per training ray, every pass counted), color_per_ray, lr, occupied),
     ``checkpoints/``, ``val/`` (PNG: ground truth | render).
     """
-    loop = _prepare(cfg, resume, overwrite, progress)
+    loop = _prepare(cfg, resume_mode(resume), overwrite, progress)
     budget = cfg.minutes * 60.0 if cfg.minutes > 0 else float("inf")
     bar = _Progress(cfg, loop.start_step, loop.wall, progress and loop.main)
     step, mse, shown = loop.start_step, None, _Shown()
@@ -590,16 +635,18 @@ def train(
         return budget < float("inf") and distributed.rank0_decides(loop.wall >= budget, loop.device)
 
     with open(loop.run / "metrics.jsonl" if loop.main else os.devnull, "a") as mfh:
-        while step < cfg.iters and not out_of_time():
-            t0 = time.perf_counter()
-            out, mse, loss = train_step(loop, step)
-            step += 1
-            dt = time.perf_counter() - t0
-            loop.wall += dt
-            _log_step(loop, step, out, mse, loss, dt, shown, bar, mfh)
-            if callback is not None:
-                callback(step, loop.wall, loop.model)
-        bar.close()
+        try:
+            while step < cfg.iters and not out_of_time():
+                t0 = time.perf_counter()
+                out, mse, loss = train_step(loop, step)
+                step += 1
+                dt = time.perf_counter() - t0
+                loop.wall += dt
+                _log_step(loop, step, out, mse, loss, dt, shown, bar, mfh)
+                if callback is not None:
+                    callback(step, loop.wall, loop.model)
+        finally:  # before any error line, so that the bar does not print after it
+            bar.close()
         _finish(loop, step, mse, shown, mfh)
     _checkpoint(loop, step)
     return TrainResult(loop.run, step, loop.wall, shown.psnr, shown.val_psnr)

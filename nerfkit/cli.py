@@ -1,7 +1,9 @@
 """What every command line shares: the argparse parser class and the entry-point wrapper.
 
 A :class:`~nerfkit.errors.UserError` becomes one ``error: <message>`` line on stderr and exit
-status 2; ``--debug`` anywhere on the command line also prints its traceback.
+status 2, and so does an ``OSError`` that no layer below named (``error: <file>: cannot write or
+read (<reason>)``: a full disk, a file-size limit); ``--debug`` anywhere on the command line also
+prints its traceback.
 """
 
 from __future__ import annotations
@@ -71,6 +73,15 @@ def run_main(fn: Callable[[list[str]], int | None], argv: list[str] | None = Non
         if debug:
             traceback.print_exc()
         msg = " ".join(str(e).split("\n"))
+        print(f"error: {msg}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a write the system refused: disk full, a file-size limit, permissions
+        if debug:
+            traceback.print_exc()
+        if e.strerror is None:  # raised with a message of its own
+            msg = " ".join(str(e).split()) or e.__class__.__name__
+        else:
+            msg = f"{e.filename}: cannot write or read ({e.strerror})" if e.filename else e.strerror
         print(f"error: {msg}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from nerfkit.atomic import write_bytes_atomic
 from nerfkit.errors import MeshError
 
 EXPORT_EXTS = (".ply", ".obj", ".glb")
@@ -33,6 +34,7 @@ def export_mesh(mesh, path: str | Path) -> Path:
     """Write ``mesh`` with vertex normals (and colours where set): PLY (binary), OBJ or GLB.
 
     The format follows the extension; anything but ``.ply``, ``.obj``, ``.glb`` is a MeshError.
+    The file is replaced atomically: a write that fails (``OSError``) leaves the previous one.
     """
     path = Path(path)
     ext = path.suffix.lower()
@@ -43,11 +45,12 @@ def export_mesh(mesh, path: str | Path) -> Path:
     if ext == ".ply":
         from trimesh.exchange.ply import export_ply
 
-        path.write_bytes(export_ply(mesh, encoding="binary", vertex_normal=True))
+        data = export_ply(mesh, encoding="binary", vertex_normal=True)
     elif ext == ".obj":
         from trimesh.exchange.obj import export_obj
 
-        path.write_text(export_obj(mesh, include_normals=True, include_color=True))
+        data = export_obj(mesh, include_normals=True, include_color=True).encode("utf-8")
     else:
-        mesh.export(path, file_type="glb")
+        data = mesh.export(file_type="glb")
+    write_bytes_atomic(path, data)  # a failed write keeps the previous file
     return path

@@ -110,8 +110,8 @@ def test_manifest_bad_lines_fail_alone_and_complete_scenes_are_skipped(tmp_path)
     p = run_cli("datagen", "make-scenes", "--manifest", man, "--out", out, "--workers", "2", "--quiet", timeout=300)
     assert_user_error(p, "3 of 5 scenes failed")
     err = p.stderr
-    assert f"error: {man}:3: views: must be positive, got 0" in err
-    assert f"error: {man}:4: mesh: " in err and "file not found" in err
+    assert f"error: {man}:3 (scene 'zero'): views: must be positive, got 0" in err
+    assert f"error: {man}:4 (scene 'nomesh'): mesh: " in err and "file not found" in err
     assert f"error: {man}:5: not valid JSON" in err
     assert "ok sphere: 8 views" in err and "ok teapot: 8 views" in err
     assert sorted(x.name for x in out.iterdir()) == ["sphere", "teapot"]
