@@ -1,4 +1,4 @@
-"""``datagen`` command line: ``make-scene``, ``make-scenes`` and ``list-presets``. Parses, then calls the library.
+"""``datagen`` command line: ``make-scene``, ``make-scenes``, ``export``, ``list-presets``. Parses, calls the library.
 
 The command layer: flags and config files to :class:`~datagen.make_scene.MakeSceneConfig`, the
 library's :class:`~datagen.make_scene.SettingError` (by config field) to the one-line error of the
@@ -41,6 +41,18 @@ def _build_parser() -> argparse.ArgumentParser:
     many.add_argument("--config", default=None, help="JSON file of config fields (flags win)")
     many.add_argument("--quiet", action="store_true", help="no progress bar")
     add_config_args(many, MakeScenesConfig)
+    from datagen.export import ExportConfig
+
+    ex = sub.add_parser(
+        "export",
+        help="write a dataset for COLMAP / 3DGS, NeuS or nerfstudio",
+        description="Write a dataset's splits (cameras in its own world frame, RGB on its background, "
+        "masks, depth, GT surface points) as a COLMAP text model, NeuS/IDR cameras_sphere.npz, or a "
+        "nerfstudio transforms.json (docs/export.md).",
+    )
+    ex.add_argument("--config", default=None, help="JSON file of config fields (flags win)")
+    ex.add_argument("--quiet", action="store_true", help="no summary line")
+    add_config_args(ex, ExportConfig)
     sub.add_parser("list-presets", help="list the built-in scenes")
     return parser
 
@@ -65,6 +77,8 @@ def _main(argv: list[str] | None) -> int:
         return 0
     if args.command == "make-scenes":
         return _make_scenes(args)
+    if args.command == "export":
+        return _export(args)
     from datagen.make_scene import MakeSceneConfig, SettingError, describe_throughput, make_scene
 
     cfg = config_from_args(MakeSceneConfig, args, config_file=args.config)
@@ -91,6 +105,24 @@ def _make_scenes(args) -> int:
     print(f"{done} made, {skipped} skipped, {failed} failed -> {cfg.out}", file=sys.stderr)
     if failed:
         raise UserError(f"{cfg.manifest}: {failed} of {len(jobs)} scenes failed (lines above)")
+    return 0
+
+
+def _export(args) -> int:
+    from datagen.export import ExportConfig, export
+    from datagen.make_scene import SettingError
+
+    cfg = config_from_args(ExportConfig, args, config_file=args.config)
+    try:
+        out, info = export(cfg)
+    except SettingError as e:
+        raise UserError(setting_flag_error(e)) from e
+    if not args.quiet:
+        points = f", {info['points']} surface points" if info["points"] else ""
+        if info["mesh"] is None and cfg.format != "neus":
+            points = ", no surface points (the dataset has no mesh: give --mesh; 3DGS needs points)"
+        files = f"{info['files']} files"
+        print(f"exported {info['views']} views as {cfg.format}{points} ({files}) -> {out}", file=sys.stderr)
     return 0
 
 

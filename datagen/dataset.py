@@ -551,6 +551,18 @@ def _world_to_source(root: Path) -> np.ndarray:
     return w2s
 
 
+def scene_background(root: str | Path) -> str | None:
+    """``scene.json``'s ``background`` (white, black or transparent: the RGB stored under alpha 0),
+    None where the dataset has no scene.json or it names none."""
+    scene_json = Path(root) / "scene.json"
+    if not scene_json.is_file():
+        return None
+    bg = _read_json(scene_json).get("background")
+    if bg is not None and bg not in ("white", "black", "transparent"):
+        raise DatasetError(f"{scene_json}: background: expected white, black or transparent, got {bg!r}")
+    return bg
+
+
 # ----------------------------------------------------------------------------- writing
 
 
