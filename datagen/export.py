@@ -107,6 +107,7 @@ def export_views(ds: Dataset, splits: tuple[str, ...]) -> tuple[list[View], dict
         seen[id(fr)] = split
         stems = [Path(n.replace("\\", "/")).name for n in fr.names]
         stems = [Path(s).stem if Path(s).suffix.lower() in (".png", ".jpg", ".jpeg", ".exr") else s for s in stems]
+        stems = [s.replace(" ", "_") for s in stems]  # COLMAP's images.txt ends each line with the name
         if len(set(stems)) < len(stems):  # file names repeat within the split (folders): number them
             stems = [f"{i:04d}" for i in range(fr.n)]
         names[split] = [f"{split}_{s}" for s in stems]
