@@ -132,3 +132,39 @@ def path_cameras(kind: str, n: int, radius: float, hemisphere: bool) -> np.ndarr
         raise ValueError(f"path: expected 'orbit' or 'spiral', got {kind!r}")
     dirs = np.stack([np.cos(elev) * np.cos(azimuth), np.cos(elev) * np.sin(azimuth), np.sin(elev)], -1)
     return look_at_c2w(radius * dirs)
+
+
+def axis_angle_matrix(axis: np.ndarray, angle: float) -> np.ndarray:
+    """Rotation by ``angle`` radians about the unit ``axis`` (3,) (Rodrigues), ``(3, 3) float64``."""
+    x, y, z = np.asarray(axis, np.float64)
+    k = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return np.eye(3) + math.sin(angle) * k + (1.0 - math.cos(angle)) * (k @ k)
+
+
+def perturb_poses(c2w: np.ndarray, rot_std_deg: float, centre_std_frac: float, rng: np.random.Generator) -> np.ndarray:
+    """Noisy copies of camera poses, for pose-robustness studies.
+
+    Each camera is turned about its centre by a normal angle of std ``rot_std_deg`` degrees
+    about a uniformly random axis (``R' = R_noise @ R``), and each coordinate of its centre moves
+    by a normal of std ``centre_std_frac`` times the camera's distance from the origin.
+
+    Parameters
+    ----------
+    c2w : (n, 4, 4) float
+    rot_std_deg, centre_std_frac : float
+        >= 0.
+    rng : numpy.random.Generator
+
+    Returns
+    -------
+    c2w_noisy : (n, 4, 4) float64, rigid
+    """
+    out = np.array(c2w, dtype=np.float64, copy=True)
+    n = len(out)
+    axes = random_directions(n, False, rng)
+    angles = np.radians(rot_std_deg) * rng.normal(size=n)
+    shifts = rng.normal(size=(n, 3)) * centre_std_frac
+    for i in range(n):
+        out[i, :3, :3] = axis_angle_matrix(axes[i], float(angles[i])) @ out[i, :3, :3]
+        out[i, :3, 3] += shifts[i] * np.linalg.norm(out[i, :3, 3])
+    return out

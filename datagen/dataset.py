@@ -6,6 +6,8 @@ Layout (NeRF-synthetic / "Blender" convention, read by every NeRF trainer)::
     DIR/{train,val,test}/r_000.png          RGBA, 8-bit, straight alpha
     DIR/{train,val,test}/r_000_depth.npy    float32 (H, W) z-depth, 0 where nothing was hit
     DIR/{train,val,test}/r_000_normal.png   optional, world-frame normals as (n + 1) / 2
+    DIR/{train,val,test}/r_000_instance.png optional, object ids: 0 = background, object i = i + 1;
+                                            8-bit grey up to 255 objects, 16-bit above
     DIR/mesh.ply                            ground-truth mesh in the cameras' world frame
     DIR/scene.json                          generator settings, seed, versions, normalisation
 
@@ -14,7 +16,10 @@ without extension, and ``transform_matrix``: the 4x4 camera-to-world ``c2w``, Op
 x right, y up, the camera looks down -z). Ours adds the intrinsics ``fl_x, fl_y, cx, cy, w, h``
 (pixels; pixel centres at integer + 0.5), the scene ``aabb`` ``[[xmin, ymin, zmin], [xmax, ymax,
 zmax]]``, ``near``, ``far``, ``depth_type`` ("z": distance along the camera's -z axis, not along
-the ray) and ``mesh_path``. Per frame, ``depth_path`` (and ``normal_path``) where written.
+the ray) and ``mesh_path``. Per frame, ``depth_path`` (and ``normal_path``, ``instance_path``)
+where written, and ``transform_matrix_true`` where ``transform_matrix`` is a perturbed pose (pose
+noise for robustness studies: the images were rendered from the true one). Images may be
+non-square and the principal point anywhere.
 
 The loader also reads the original NeRF-synthetic scenes (``camera_angle_x`` only, ``file_path``
 like ``./train/r_0``; aabb defaults to [-1.5, 1.5]^3, near 2, far 6) and the instant-ngp /
@@ -61,6 +66,11 @@ class Frames:
         z-depth (along the camera's -z axis), 0 where the pixel sees no surface.
     names : list of str
         ``file_path`` of each frame as written in the JSON.
+    instance : (n, h, w) int32 or None
+        Object ids (0 = background) where every frame has an ``instance_path``.
+    c2w_true : (n, 4, 4) float32 or None
+        The poses the images were rendered from, where every frame has ``transform_matrix_true``
+        (``c2w`` is then the perturbed one).
     """
 
     images: np.ndarray
@@ -72,6 +82,8 @@ class Frames:
     depth: np.ndarray | None
     names: list[str]
     json_path: Path
+    instance: np.ndarray | None = None
+    c2w_true: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -307,6 +319,36 @@ def _read_depth(root: Path, fr: dict, shape: tuple[int, int], where: str) -> np.
     return d
 
 
+def read_instance(path: Path, where: str = "") -> np.ndarray:
+    """An instance mask (8- or 16-bit grey PNG) as ``(h, w) int32`` object ids."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            im.load()
+            if im.mode not in ("L", "I;16", "I;16B", "I;16L", "I"):
+                raise DatasetError(f"{where}: {path}: expected an 8- or 16-bit grey PNG, got mode {im.mode}")
+            return np.asarray(im).astype(np.int32)
+    except FileNotFoundError:
+        raise DatasetError(f"{where}: file not found: {path}") from None
+    except (UnidentifiedImageError, OSError, ValueError, zlib.error) as e:
+        raise DatasetError(f"{where}: cannot read {path} ({e.__class__.__name__}: {e})") from None
+
+
+def write_instance(path: Path, ids: np.ndarray, n_objects: int) -> None:
+    """Write ``ids`` ``(h, w)`` (0 = background, 1..n_objects) as a grey PNG: 8-bit for
+    ``n_objects <= 255``, else 16-bit (so every frame of a dataset has the same depth)."""
+    from PIL import Image
+
+    ids = np.asarray(ids)
+    if n_objects > 65535 or ids.min() < 0 or ids.max() > n_objects:
+        raise ValueError(f"instance ids must lie in 0..{n_objects} (<= 65535), got {ids.min()}..{ids.max()}")
+    if n_objects <= 255:
+        Image.fromarray(ids.astype(np.uint8), "L").save(path)
+    else:
+        Image.fromarray(ids.astype(np.uint16), "I;16").save(path)
+
+
 def _check_frame(fr, where: str) -> None:
     if not isinstance(fr, dict):
         raise DatasetError(f"{where}: expected an object")
@@ -319,7 +361,7 @@ def _check_frame(fr, where: str) -> None:
 
 def _read_frames(root: Path, json_path: Path, meta: dict, frames: list, load_depth: bool, downscale: int = 1) -> Frames:
     """Read the images, poses and cameras of ``frames``; undistorted, then ``downscale``d."""
-    images, c2ws, cams, depths, names = [], [], [], [], []
+    images, c2ws, cams, depths, names, instances, c2ws_true = [], [], [], [], [], [], []
     size = None
     for i, fr in enumerate(frames):
         where = f"{json_path}: frames[{i}]"
@@ -341,6 +383,11 @@ def _read_frames(root: Path, json_path: Path, meta: dict, frames: list, load_dep
         names.append(fr["file_path"])
         if load_depth and "depth_path" in fr:
             depths.append(downscale_image(_read_depth(root, fr, (h, w), where), downscale, True))
+        if "instance_path" in fr:
+            ids = _read_instance_frame(root, fr, (h, w), where).astype(np.float32)  # exact up to 2**24
+            instances.append(downscale_image(ids, downscale, True).astype(np.int32))
+        if "transform_matrix_true" in fr:
+            c2ws_true.append(_matrix(fr["transform_matrix_true"], f"{where}.transform_matrix_true"))
     if not images or size is None:
         raise DatasetError(f"{json_path}: frames: empty list")
     # pixel-edge coordinates scale with the image: x_small = x * (w_small / w)
@@ -355,7 +402,18 @@ def _read_frames(root: Path, json_path: Path, meta: dict, frames: list, load_dep
         depth=np.stack(depths) if len(depths) == len(images) else None,
         names=names,
         json_path=json_path,
+        instance=np.stack(instances) if len(instances) == len(images) else None,
+        c2w_true=np.stack(c2ws_true).astype(np.float32) if len(c2ws_true) == len(images) else None,
     )
+
+
+def _read_instance_frame(root: Path, fr: dict, shape: tuple[int, int], where: str) -> np.ndarray:
+    if not isinstance(fr["instance_path"], str):
+        raise DatasetError(f"{where}.instance_path: expected a string")
+    ids = read_instance(root / fr["instance_path"], f"{where}.instance_path")
+    if ids.shape != shape:
+        raise DatasetError(f"{where}.instance_path: shape {ids.shape}, expected {shape}")
+    return ids
 
 
 def _frames_list(meta: dict, json_path: Path) -> list:
@@ -570,7 +628,8 @@ def split_json(
     """The transforms JSON of one split (see the module docstring for every key).
 
     ``frames`` items hold ``file_path`` (relative, no extension), ``transform_matrix`` (4x4 c2w,
-    OpenGL) and optionally ``depth_path`` / ``normal_path``.
+    OpenGL) and optionally ``depth_path`` / ``normal_path`` / ``instance_path`` and
+    ``transform_matrix_true`` (the rendered pose where ``transform_matrix`` is perturbed).
     """
     meta = {
         "camera_angle_x": 2.0 * math.atan(0.5 * width / fl_x),
@@ -592,7 +651,9 @@ def split_json(
         meta["mesh_path"] = mesh_path
     for fr in frames:
         item = dict(fr)
-        item["transform_matrix"] = np.asarray(fr["transform_matrix"], dtype=float).tolist()
+        for key in ("transform_matrix", "transform_matrix_true"):
+            if key in fr:
+                item[key] = np.asarray(fr[key], dtype=float).tolist()
         meta["frames"].append(item)
     return meta
 

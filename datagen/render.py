@@ -8,7 +8,10 @@ any number of views. Each view is rendered at ``supersample`` times the size and
   pixels with no coverage get the background colour;
 * depth = mean z-depth (distance along the camera's -z axis) over covered subsamples, 0 where
   nothing was hit;
-* normal = mean world-frame unit normal over covered subsamples (facing the camera), renormalised.
+* normal = mean world-frame unit normal over covered subsamples (facing the camera), renormalised;
+* instance = the object id seen by the pixel-centre subsample (for even ``supersample`` the
+  subsample just right of and below the centre), 0 for none: a flat, non-multisampled
+  segmentation pass (pyrender's ``RenderFlags.SEG``) whose colours encode the ids exactly.
 
 Lights are fixed in the world (not attached to the camera), so shading is consistent across views.
 """
@@ -25,7 +28,7 @@ from nerfkit.image import background_rgb
 
 LIGHTS = ("default", "flat", "single")
 BACKGROUNDS = ("white", "black", "transparent")
-OUTPUTS = ("rgb", "depth", "normal")
+OUTPUTS = ("rgb", "depth", "normal", "instance")
 
 # world-frame light directions (pointing from the light towards the scene) and intensities
 _LIGHT_SETS = {
@@ -235,6 +238,8 @@ class MeshRenderer:
     smooth : bool
         Split vertices at sharp edges for the normals (False: the meshes' own vertex normals;
         much faster for meshes of millions of faces).
+    instance_ids : list of int or None
+        The instance id (1 .. 2**24 - 1) of each mesh for the ``instance`` output; None: all 1.
     """
 
     def __init__(
@@ -249,6 +254,7 @@ class MeshRenderer:
         ambient: float = 0.35,
         background: str = "white",
         smooth: bool = True,
+        instance_ids: list | None = None,
     ):
         unknown = set(outputs) - set(OUTPUTS)
         if unknown:
@@ -273,6 +279,11 @@ class MeshRenderer:
             self._cam_node = self._scene.add(self._camera, pose=np.eye(4))
             if self._normal_scene is not None:
                 self._ncam_node = self._normal_scene.add(self._camera, pose=np.eye(4))
+            self._seg_scene, self._seg_map = None, None
+            if "instance" in outputs:
+                ids = [1] * len(meshes) if instance_ids is None else [int(i) for i in instance_ids]
+                self._seg_scene, self._seg_map = _seg_scene(meshes, ids)
+                self._scam_node = self._seg_scene.add(self._camera, pose=np.eye(4))
         except BaseException:
             self.close()
             raise
@@ -320,6 +331,11 @@ class MeshRenderer:
         out = {"rgba": np.concatenate([rgb, alpha[..., None]], -1).astype(np.float32)}
         if "depth" in self.outputs:
             out["depth"] = centre_sample(depth, s).astype(np.float32)
+        if "instance" in self.outputs:
+            self._seg_scene.set_pose(self._scam_node, c2w)
+            seg, _ = self._gl.render(self._seg_scene, flags=pyrender.RenderFlags.SEG, seg_node_map=self._seg_map)
+            seg = seg[s // 2 :: s, s // 2 :: s].astype(np.int32)  # the pixel-centre subsample
+            out["instance"] = seg[..., 0] + (seg[..., 1] << 8) + (seg[..., 2] << 16)
         if "normal" in self.outputs:
             self._normal_scene.set_pose(self._ncam_node, c2w)
             ncol, ndepth = self._gl.render(self._normal_scene, flags=pyrender.RenderFlags.FLAT)
@@ -341,6 +357,29 @@ class MeshRenderer:
         dirs = dirs_cam @ c2w[:3, :3].T
         flip = np.sum(n * dirs, -1, keepdims=True) > 0
         return np.where(flip, -n, n)
+
+
+def _seg_scene(meshes: list, ids: list):
+    """A pyrender scene for the segmentation pass and its ``seg_node_map``: mesh ``i`` with id
+    ``ids[i]`` as the colour ``(id & 255, id >> 8 & 255, id >> 16 & 255)``.
+
+    pyrender culls back faces in its segmentation pass; each mesh is added with both windings
+    of its faces so that it is seen from both sides, as in the colour pass.
+    """
+    import pyrender
+
+    scene = pyrender.Scene(ambient_light=[0.0] * 3, bg_color=[0.0, 0.0, 0.0, 0.0])
+    seg_map = {}
+    for i, (m, ident) in enumerate(zip(meshes, ids, strict=True)):
+        if not 0 < ident < 2**24:
+            raise ValueError(f"instance_ids[{i}]: must be in 1 .. 2**24 - 1, got {ident}")
+        faces = np.asarray(m.faces, np.uint32)
+        prim = pyrender.Primitive(
+            positions=np.asarray(m.vertices, np.float32), indices=np.concatenate([faces, faces[:, ::-1]])
+        )
+        node = scene.add(pyrender.Mesh(primitives=[prim]))
+        seg_map[node] = np.array([ident & 255, (ident >> 8) & 255, (ident >> 16) & 255])
+    return scene, seg_map
 
 
 def to_uint8(a: np.ndarray) -> np.ndarray:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import types
 import typing
 from pathlib import Path
 from typing import Any
@@ -31,7 +32,7 @@ def _field_type(cls, f: dataclasses.Field):
     hints = typing.get_type_hints(cls)
     t = hints[f.name]
     origin = typing.get_origin(t)
-    if origin is typing.Union or (origin is not None and str(origin) == "types.UnionType"):
+    if origin is typing.Union or origin is types.UnionType:  # Optional[X], X | None
         args = [a for a in typing.get_args(t) if a is not type(None)]
         t = args[0]
     return t
