@@ -346,7 +346,7 @@ def write_instance(path: Path, ids: np.ndarray, n_objects: int) -> None:
     if n_objects <= 255:
         Image.fromarray(ids.astype(np.uint8), "L").save(path)
     else:
-        Image.fromarray(ids.astype(np.uint16), "I;16").save(path)
+        Image.fromarray(ids.astype(np.uint16)).save(path)  # mode I;16
 
 
 def _check_frame(fr, where: str) -> None:

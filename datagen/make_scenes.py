@@ -133,9 +133,9 @@ def _read_line(job: SceneJob, line: str, path: Path, out: Path, overwrite: bool,
     if here:
         job.error = f"{source}: {here[0]}: set by make-scenes (OUT/<name>, --overwrite), not per line"
         return
-    mesh = values.get("mesh")
-    if isinstance(mesh, str) and not Path(mesh).is_absolute():
-        values["mesh"] = str((path.parent / mesh).resolve())
+    for key in ("mesh", "scene"):  # relative to the manifest
+        if isinstance(values.get(key), str) and not Path(values[key]).is_absolute():
+            values[key] = str((path.parent / values[key]).resolve())
     try:
         cfg = config_from_dict(MakeSceneConfig, values, source)
         cfg = dataclasses.replace(cfg, out=str(out.resolve() / name), overwrite=overwrite)
@@ -146,9 +146,10 @@ def _read_line(job: SceneJob, line: str, path: Path, out: Path, overwrite: bool,
     except UserError as e:
         job.error = str(e) if str(e).startswith(source) else f"{source}: {e}"
         return
-    if cfg.mesh is not None and not Path(cfg.mesh).is_file():
-        job.error = f"{source}: mesh: {cfg.mesh}: file not found"
-        return
+    for key in ("mesh", "scene"):
+        if getattr(cfg, key) is not None and not Path(getattr(cfg, key)).is_file():
+            job.error = f"{source}: {key}: {getattr(cfg, key)}: file not found"
+            return
     job.config = cfg
 
 
