@@ -1,4 +1,4 @@
-"""Render a posed NeRF-synthetic-style dataset from a mesh or a preset (``datagen make-scene``).
+"""Render a posed NeRF-synthetic-style dataset from a mesh, a preset or a scene file (``datagen make-scene``).
 
 Layers: this module is the library. :class:`MakeSceneConfig` is the parameter object of
 :func:`make_scene` (``make-scenes``' Ray tasks call it with one per manifest line); its fields
