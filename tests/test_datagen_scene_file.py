@@ -337,3 +337,75 @@ def test_bad_scene_input_one_line_nothing_written(tmp_path):
         assert len([ln for ln in p.stderr.splitlines() if ln.strip()]) == 1, (name, p.stderr)
         assert line.count("error:") == 1, name
         assert snapshot(tmp_path) == before, f"{name}: something was written"
+
+
+@pytest.mark.parametrize(
+    "flags, fl",
+    [
+        (["--fov-y", "30"], (0.5 * 40 / math.tan(math.radians(20)), 0.5 * 30 / math.tan(math.radians(15)))),
+        (["--focal", "50", "--cy", "4.5"], (50.0, 50.0)),
+    ],
+)
+def test_fov_y_and_focal_render_matches_ray_casting(tmp_path, flags, fl):
+    """Non-square pixels (--fov-y) and a focal length in pixels: the written intrinsics are the
+    formulas', and the renderer draws what rays through them see."""
+    import trimesh
+
+    out = tmp_path / "d"
+    _make("--preset", "sphere", "--width", 40, "--height", 30, *flags, "--views", 3, "--val-views", 0,
+          "--test-views", 0, "--outputs", "rgb,depth,instance", "--out", out)  # fmt: skip
+    meta = json.loads((out / "transforms_train.json").read_text())
+    np.testing.assert_allclose([meta["fl_x"], meta["fl_y"]], fl, rtol=1e-12)
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=1.0)  # the preset, scaled into [-1, 1]
+    sphere.apply_transform(np.asarray(json.loads((out / "scene.json").read_text())["objects"][0]["source_to_world"]))
+    for fr in meta["frames"]:
+        c2w = np.asarray(fr["transform_matrix"])
+        ref, z = cast_pixel_centres([sphere], c2w, meta["fl_x"], meta["fl_y"], meta["cx"], meta["cy"], 40, 30)
+        got = np.asarray(Image.open(out / fr["instance_path"]))
+        assert np.sum(got != ref) <= 2 and np.sum(ref) > 100
+        depth = np.load(out / fr["depth_path"])
+        hit = (ref > 0) & (depth > 0)
+        np.testing.assert_allclose(depth[hit], z[hit], rtol=1e-4)
+        alpha = np.asarray(Image.open(out / (fr["file_path"] + ".png")))[..., 3]
+        assert alpha[0].max() == alpha[-1].max() == alpha[:, 0].max() == alpha[:, -1].max() == 0  # framed
+
+
+def test_intrinsics_and_framing_fov():
+    from datagen.make_scene import MakeSceneConfig, SettingError, framing_fov, intrinsics, validate
+
+    cfg = MakeSceneConfig(size=64, width=80, fov=50.0, cx=-6.0, cy=2.0)
+    k = intrinsics(cfg)
+    f = 40 / math.tan(math.radians(25))
+    assert (k.width, k.height, k.fx, k.fy, k.cx, k.cy) == (80, 64, f, f, 34.0, 34.0)
+    # the narrowest half-angle: 30 px from the principal point to the top or bottom edge
+    assert framing_fov(cfg, k) == pytest.approx(2 * math.degrees(math.atan(30 / f)))
+    square = MakeSceneConfig(size=64, fov=50.0)
+    assert framing_fov(square, intrinsics(square)) == 50.0  # the datasets of earlier versions
+    for bad, name in [
+        (dict(width=0), "width"),
+        (dict(height=-2), "height"),
+        (dict(fov_y=180), "fov_y"),
+        (dict(focal=-1.0), "focal"),
+        (dict(cy=-64.0), "cy"),
+        (dict(pose_noise_frac=-0.1), "pose_noise_frac"),
+        (dict(width=3000, supersample=3), "width"),
+    ]:
+        with pytest.raises(SettingError) as e:
+            validate(MakeSceneConfig(**bad))
+        assert e.value.fields[0] == name, (bad, str(e.value))
+
+
+def test_optional_int_flags_parse_as_int():
+    """``width: int | None`` fields: a flag and a JSON config give an int (nerfkit.config)."""
+    import argparse
+
+    from datagen.make_scene import MakeSceneConfig
+    from nerfkit.config import add_config_args, config_from_args, config_from_dict
+
+    parser = argparse.ArgumentParser()
+    add_config_args(parser, MakeSceneConfig)
+    cfg = config_from_args(MakeSceneConfig, parser.parse_args(["--width", "50"]))
+    assert cfg.width == 50 and isinstance(cfg.width, int) and cfg.height is None
+    assert config_from_dict(MakeSceneConfig, {"height": 20}, "x.json").height == 20
+    with pytest.raises(Exception, match="height"):
+        config_from_dict(MakeSceneConfig, {"height": "tall"}, "x.json")
