@@ -8,7 +8,11 @@ each point keeping its face normal) and matched to their nearest neighbour on th
 * Chamfer-L1: (accuracy + completeness) / 2; Chamfer-L2: (mean d_pg^2 + mean d_gp^2) / 2.
 * precision(tau): fraction of pred points within tau of GT; recall(tau): GT points within tau of
   pred; F-score = 2 P R / (P + R) (0 when both are 0).
-* normal consistency: mean over both directions of ``|dot(n, n_nearest)|`` (orientation-free).
+* normal consistency: mean over both directions of ``|dot(n, n_nearest)|`` (orientation-free);
+  None for a point cloud without normals.
+
+A point cloud (:func:`compare_points`, ``eval geometry --points``) is scored the same way, its
+points (all, or a seeded subsample of ``n_points``) taking the place of the predicted samples.
 
 Thresholds default to fractions of the GT bounding-box diagonal: the headline ``tau`` is 1%, and
 the table holds 0.5%, 1%, 2% and 5%.
@@ -56,17 +60,21 @@ def _prf(d_pg: np.ndarray, d_gp: np.ndarray, tau: float) -> tuple[float, float, 
 def match_points(pred_pts, pred_nrm, gt_pts, gt_nrm) -> dict:
     """Nearest-neighbour distances and normal agreement both ways.
 
+    ``pred_nrm`` may be None (a point cloud without normals): the normal dots are then None.
+
     Returns
     -------
     dict with ``d_pg (n_pred,)``, ``d_gp (n_gt,)``, ``i_pg (n_pred,)`` (index of the nearest GT
-    point), ``dot_pg (n_pred,)``, ``dot_gp (n_gt,)`` (absolute normal dots).
+    point), ``dot_pg (n_pred,)``, ``dot_gp (n_gt,)`` (absolute normal dots, or None).
     """
     from scipy.spatial import cKDTree
 
     d_pg, i_pg = cKDTree(gt_pts).query(pred_pts, workers=-1)
     d_gp, i_gp = cKDTree(pred_pts).query(gt_pts, workers=-1)
-    dot_pg = np.abs(np.sum(pred_nrm * gt_nrm[i_pg], 1))
-    dot_gp = np.abs(np.sum(gt_nrm * pred_nrm[i_gp], 1))
+    dot_pg = dot_gp = None
+    if pred_nrm is not None:
+        dot_pg = np.abs(np.sum(pred_nrm * gt_nrm[i_pg], 1))
+        dot_gp = np.abs(np.sum(gt_nrm * pred_nrm[i_gp], 1))
     return dict(d_pg=d_pg, d_gp=d_gp, i_pg=i_pg, dot_pg=dot_pg, dot_gp=dot_gp)
 
 
@@ -107,11 +115,54 @@ def compare_meshes(
     -------
     dict of floats (and the ``thresholds`` list of dicts).
     """
+    pp, pn = sample_surface(pred, n_points, seed)
+    return compare_samples(pp, pn, gt, n_points, taus, seed, tau, gt_visible_points, visible_radius, return_samples)
+
+
+def compare_points(
+    points: np.ndarray,
+    normals: np.ndarray | None,
+    gt,
+    n_points: int = 200_000,
+    taus=None,
+    seed: int = 0,
+    tau: float | None = None,
+    gt_visible_points: np.ndarray | None = None,
+    visible_radius: float | None = None,
+    return_samples: bool = False,
+) -> dict:
+    """:func:`compare_meshes` of a point cloud (e.g. Gaussian splatting's centres) against ``gt``.
+
+    Accuracy is over the cloud's points (all of them, or a seeded subsample of ``n_points``
+    when there are more), completeness from ``n_points`` GT surface samples to the nearest
+    cloud point; the thresholds and the visible-only mode are those of :func:`compare_meshes`.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+        In the GT's frame and units.
+    normals : (n, 3) float or None
+        Unit normals; None: ``normal_consistency`` is None.
+
+    Returns
+    -------
+    dict as :func:`compare_meshes`, plus ``n_cloud_points`` (points in the cloud).
+    """
+    from eval.points import subsample
+
+    pp, pn = subsample(np.asarray(points, np.float64), normals, n_points, seed)
+    out = compare_samples(pp, pn, gt, n_points, taus, seed, tau, gt_visible_points, visible_radius, return_samples)
+    out["n_cloud_points"] = int(len(points))
+    return out
+
+
+def compare_samples(pp, pn, gt, n_points, taus, seed, tau, gt_visible_points, visible_radius, return_samples) -> dict:
+    """The scores of predicted surface points ``pp (n, 3)`` (normals ``pn`` or None) against
+    ``n_points`` samples of ``gt`` drawn with ``seed`` (the parameters of :func:`compare_meshes`)."""
     diag = float(np.linalg.norm(gt.bounds[1] - gt.bounds[0]))
     tau = 0.01 * diag if tau is None else float(tau)
     if taus is None:
         taus = [f * diag for f in DEFAULT_TAU_FRACTIONS]
-    pp, pn = sample_surface(pred, n_points, seed)
     gp, gn = sample_surface(gt, n_points, seed)
     mt = match_points(pp, pn, gp, gn)
     keep_p, keep_g = np.ones(len(pp), bool), np.ones(len(gp), bool)
@@ -151,14 +202,17 @@ def surface_scores(mt: dict, keep_p, keep_g, tau: float, taus, diag: float) -> d
     acc = float(dpg.mean()) if len(dpg) else float("nan")
     comp = float(dgp.mean())
     p, r, f = _prf(dpg, dgp, tau)
-    nc_p = float(mt["dot_pg"][keep_p].mean()) if keep_p.any() else 0.0
+    nc = None
+    if mt["dot_pg"] is not None:
+        nc_p = float(mt["dot_pg"][keep_p].mean()) if keep_p.any() else 0.0
+        nc = 0.5 * nc_p + 0.5 * float(mt["dot_gp"][keep_g].mean())
     keys = ("tau", "tau_fraction_of_diagonal", "precision", "recall", "fscore")
     return {
         "accuracy": acc,
         "completeness": comp,
         "chamfer_l1": 0.5 * (acc + comp),
         "chamfer_l2": 0.5 * (float(np.mean(dpg**2)) if len(dpg) else float("nan")) + 0.5 * float(np.mean(dgp**2)),
-        "normal_consistency": 0.5 * nc_p + 0.5 * float(mt["dot_gp"][keep_g].mean()),
+        "normal_consistency": nc,
         "tau": tau,
         "precision": p,
         "recall": r,
@@ -287,3 +341,49 @@ def vertex_distances(mesh, points: np.ndarray) -> np.ndarray:
 
     d, _ = cKDTree(points).query(np.asarray(mesh.vertices, np.float64), workers=-1)
     return d
+
+
+def render_points_comparison(points, dist, gt_points, path: str | Path, vmax: float, n_max: int = 20_000) -> Path:
+    """Picture of a point cloud coloured by its distance to the GT, beside GT surface samples.
+
+    Matplotlib 3-D scatter plots from the ``PICTURE_VIEWS`` (world z up): top row the cloud's
+    points (a seeded subsample of ``n_max``) coloured by ``dist`` on viridis from 0 to ``vmax``,
+    bottom row ``gt_points`` in grey.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    dist : (n,) float
+        Distance of each point to the GT surface.
+    gt_points : (m, 3) float
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from eval.points import subsample
+
+    pts, d = subsample(np.asarray(points), np.asarray(dist, np.float64)[:, None], n_max, seed=0)
+    gts, _ = subsample(np.asarray(gt_points), None, n_max, seed=0)
+    lo, hi = gts.min(0), gts.max(0)
+    centre, half = 0.5 * (lo + hi), 0.5 * float(np.max(hi - lo))
+    fig = plt.figure(figsize=(10, 7), dpi=100)
+    for row, (xyz, colour) in enumerate(((pts, d[:, 0]), (gts, None))):
+        for col, (azim, elev) in enumerate(PICTURE_VIEWS):
+            ax = fig.add_subplot(2, 3, 3 * row + col + 1, projection="3d")
+            kw = dict(c=colour, cmap="viridis", vmin=0, vmax=vmax) if colour is not None else dict(c="0.5")
+            sc = ax.scatter(*xyz.T, s=0.5, depthshade=False, **kw)
+            ax.view_init(elev=elev, azim=azim)
+            for set_lim, c in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), centre):
+                set_lim(c - half, c + half)
+            ax.set_box_aspect((1, 1, 1))
+            ax.set_axis_off()
+            if row == 0 and col == 2:
+                fig.colorbar(sc, ax=ax, shrink=0.7, label="distance to GT (world units)")
+    fig.suptitle("top: point cloud coloured by distance to the ground truth; bottom: ground truth", fontsize=9)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
