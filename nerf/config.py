@@ -162,6 +162,12 @@ class TrainConfig:
     keep_ckpts: int = _f(3, "number of newest checkpoints kept")
     chunk: int = _f(8192, "rays per chunk when rendering full images")
     log_every: int = _f(25, "write a metrics.jsonl line every N steps")
+    logger: str = _f(
+        "none",
+        "live training logs besides metrics.jsonl: none, or tensorboard (its scalars and the validation images as "
+        'event files in RUN/tensorboard/; pip install -e ".[tensorboard]")',
+        choices=("none", "tensorboard"),
+    )
     max_val_size: int = _f(0, "render validation images at most this wide (0 = full size)")
     downscale: int = _f(1, "load every image N times smaller (area average; intrinsics scaled to match)")
 

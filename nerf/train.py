@@ -24,6 +24,7 @@ from nerf.checkpoint import (
 )
 from nerf.config import TrainConfig, distortion_weight_at, lr_at, resolve_field, sdf_width_at
 from nerf.fields import GridField, SDFGridField
+from nerf.logger import NullLogger, check_logger, open_logger
 from nerf.model import NeRFModel, grid_resolutions
 from nerf.rays import camera_rays
 from nerf.renderer import RenderOptions, render_image, render_options, render_rays
@@ -123,8 +124,8 @@ def _write_png(path: Path, rgb: torch.Tensor) -> None:
     iio.imwrite(path, arr)
 
 
-def validate(model, frames: Frames, cfg: TrainConfig, device, out_dir: Path | None, step: int) -> float:
-    """Mean PSNR over the first ``cfg.val_views`` views; PNGs (GT | render) to ``out_dir``."""
+def validate(model, frames: Frames, cfg: TrainConfig, device, out_dir: Path | None, step: int, logger=None) -> float:
+    """Mean PSNR over the first ``cfg.val_views`` views; PNGs (GT | render) to ``out_dir`` (and ``logger``)."""
     bg = background_color(cfg.background, device)
     psnrs = []
     model.eval()
@@ -144,6 +145,8 @@ def validate(model, frames: Frames, cfg: TrainConfig, device, out_dir: Path | No
         if out_dir is not None:
             out_dir.mkdir(parents=True, exist_ok=True)
             _write_png(out_dir / f"step{step:07d}_view{i:02d}.png", torch.cat([gt, out["rgb"]], dim=1))
+        if logger is not None:
+            logger.image(f"val/view{i:02d}", torch.cat([gt, out["rgb"]], dim=1), step)
     model.train()
     return float(np.mean(psnrs)) if psnrs else float("nan")
 
@@ -209,6 +212,7 @@ class _Loop:
     start_step: int = 0
     wall: float = 0.0
     resumed: bool = False
+    logger: NullLogger = NullLogger()  # nerf.logger: opened with metrics.jsonl
 
 
 def check_config(cfg: TrainConfig) -> None:
@@ -217,6 +221,7 @@ def check_config(cfg: TrainConfig) -> None:
         raise UserError("--data: required")
     if not cfg.out:
         raise UserError("--out: required")
+    check_logger(cfg.logger)
     for name in ("iters", "rays", "n_coarse", "n_fine", "chunk", "keep_ckpts", "ckpt_every", "log_every", "occ_every"):
         if getattr(cfg, name) <= 0:
             raise UserError(f"--{name.replace('_', '-')}: must be positive, got {getattr(cfg, name)}")
@@ -542,12 +547,13 @@ def _log_step(loop: _Loop, step: int, out: dict, mse, loss, dt: float, shown: _S
     bar.update(step, dt, **({"loss": f"{shown.loss:.4f}", "psnr": f"{shown.psnr:.2f}"} if show else {}))
     rec = _log_record(loop, step, out, shown.loss, shown.psnr) if step % cfg.log_every == 0 else None
     if validating and val_frames is not None:
-        shown.val_psnr = validate(loop.model, val_frames, cfg, loop.device, loop.run / "val", step)
+        shown.val_psnr = validate(loop.model, val_frames, cfg, loop.device, loop.run / "val", step, loop.logger)
         rec = rec or {"step": step, "time": round(loop.wall, 3), "loss": shown.loss, "psnr": shown.psnr}
         rec["val_psnr"] = shown.val_psnr
     if rec is not None:
         mfh.write(json.dumps(rec) + "\n")
         mfh.flush()
+        loop.logger.scalars(rec)
     if step % cfg.ckpt_every == 0:
         _checkpoint(loop, step)
 
@@ -559,8 +565,10 @@ def _finish(loop: _Loop, step: int, mse, shown: _Shown, mfh) -> None:
         shown.psnr = psnr_from_mse(distributed.mean_over_ranks(mse.detach()).item())
     due = cfg.val_every > 0 and (shown.val_psnr is None or step % cfg.val_every != 0)
     if loop.main and val_frames is not None and due:
-        shown.val_psnr = validate(loop.model, val_frames, cfg, loop.device, loop.run / "val", step)
-        mfh.write(json.dumps({"step": step, "time": round(loop.wall, 3), "val_psnr": shown.val_psnr}) + "\n")
+        shown.val_psnr = validate(loop.model, val_frames, cfg, loop.device, loop.run / "val", step, loop.logger)
+        rec = {"step": step, "time": round(loop.wall, 3), "val_psnr": shown.val_psnr}
+        mfh.write(json.dumps(rec) + "\n")
+        loop.logger.scalars(rec)
 
 
 def train(
@@ -578,7 +586,8 @@ def train(
     Layout of the run: ``config.json``, ``metrics.jsonl`` (one JSON object per logged step:
     step, time (training seconds, validation excluded), loss, psnr, val_psnr, samples_per_ray
     (field evaluations per training ray, every pass counted), color_per_ray, lr, occupied),
-    ``checkpoints/``, ``val/`` (PNG: ground truth | render).
+    ``checkpoints/``, ``val/`` (PNG: ground truth | render), and with ``--logger tensorboard``
+    ``tensorboard/`` (the same scalars and images as event files, :mod:`nerf.logger`).
     """
     loop = _prepare(cfg, resume, overwrite, progress)
     budget = cfg.minutes * 60.0 if cfg.minutes > 0 else float("inf")
@@ -589,6 +598,7 @@ def train(
     def out_of_time() -> bool:  # rank 0's clock decides for every rank
         return budget < float("inf") and distributed.rank0_decides(loop.wall >= budget, loop.device)
 
+    loop.logger = open_logger(cfg.logger, loop.run, loop.main)
     with open(loop.run / "metrics.jsonl" if loop.main else os.devnull, "a") as mfh:
         while step < cfg.iters and not out_of_time():
             t0 = time.perf_counter()
@@ -601,5 +611,6 @@ def train(
                 callback(step, loop.wall, loop.model)
         bar.close()
         _finish(loop, step, mse, shown, mfh)
+    loop.logger.close()
     _checkpoint(loop, step)
     return TrainResult(loop.run, step, loop.wall, shown.psnr, shown.val_psnr)
