@@ -36,10 +36,27 @@ class PsnrConfig:
 
     run: str = config_field("", "run directory (newest checkpoint is used)")
     data: str = config_field("", "dataset directory; default: the run's dataset")
-    split: str = config_field("test", "split to score", choices=["train", "val", "test"])
+    split: str = config_field(
+        "test", "split to score (of the run's dataset, or of --gt DATASET)", choices=["train", "val", "test"]
+    )
     out: str = config_field("", "output folder; default RUN/eval_<split>/")
-    pred: str = config_field("", "folder of predicted images (folder mode)")
-    gt: str = config_field("", "folder of ground-truth images (folder mode)")
+    pred: str = config_field(
+        "", "folder of predicted images (folder mode), with depth maps NAME_depth.npy or NAME_depth.png beside them"
+    )
+    gt: str = config_field(
+        "",
+        "folder of ground-truth images, or a dataset folder: its --split's images, alpha (masked PSNR), depth and "
+        "cameras (folder mode)",
+    )
+    pred_depth_scale: float = config_field(
+        0.0, "folder mode: depth = value * S for 16-bit PNG depth maps (0: not given; a 0 pixel has no depth)"
+    )
+    pred_depth_type: str = config_field(
+        "z",
+        "folder mode: the predicted depth maps hold z (along the camera's -z axis, as ours) or ray (the distance "
+        "from the camera centre, converted with the GT cameras)",
+        choices=["z", "ray"],
+    )
     background: str = config_field(
         "",
         "folder mode: composite RGBA on white|black (default white)",
@@ -136,24 +153,96 @@ def _has_mask(frames, n: int) -> bool:
 
 
 def _eval_folders(cfg: PsnrConfig) -> dict:
-    """Folder mode of ``eval psnr``: ``--pred`` against ``--gt``, matched by file name."""
-    from eval.psnr import check_same_names, compare_images, image_files, mean_metrics
-    from nerfkit.image import PSNR_CAP_DB
+    """Folder mode of ``eval psnr``: ``--pred`` against ``--gt``, matched by file name (or against
+    the ``--split`` of the dataset ``--gt``)."""
+    from eval.depthmaps import depth_files
+    from eval.psnr import check_same_names, compare_images, image_files
 
     with flag_errors(f"--pred {cfg.pred}"):
         pred = image_files(Path(cfg.pred))
+        pred_depth = depth_files(pred)
+    if _is_dataset(Path(cfg.gt)):
+        return _eval_against_dataset(cfg, pred, pred_depth)
+    if pred_depth:
+        print(f"--gt {cfg.gt}: an image folder, no GT depth or cameras: depth maps not scored", file=sys.stderr)
     with flag_errors(f"--gt {cfg.gt}"):
         gt = image_files(Path(cfg.gt))
     with flag_errors(f"--pred {cfg.pred} and --gt {cfg.gt}"):
         check_same_names(pred, gt)
     with file_errors():
         rows = compare_images(pred, gt, cfg.background or "white")
+    return _folder_result(cfg, rows, {})
+
+
+def _is_dataset(folder: Path) -> bool:
+    return (folder / "transforms_train.json").is_file() or (folder / "transforms.json").is_file()
+
+
+def _eval_against_dataset(cfg: PsnrConfig, pred: dict[str, Path], pred_depth: dict[str, Path]) -> dict:
+    """``--pred DIR --gt DATASET``: the images and depth maps of ``DIR`` against ``--split``."""
+    from datagen.dataset import load_dataset
+    from eval.psnr import check_same_names, compare_to_dataset, frame_key, scene_diagonal
+
+    ds = load_dataset(cfg.gt, splits=(cfg.split,), load_depth=True)
+    if cfg.split not in ds.splits:
+        raise UserError(f"--gt {cfg.gt}: split {cfg.split!r} not found")
+    frames = ds.splits[cfg.split]
+    by_key = {Path(name).stem: path for name, path in pred.items()}
+    with flag_errors(f"--pred {cfg.pred} and --gt {cfg.gt} (split {cfg.split})"):
+        check_same_names(by_key, {frame_key(n): Path(n) for n in frames.names})
+    depth = _pred_depth(cfg, pred, pred_depth, frames)
+    diag = scene_diagonal(ds)
+    with file_errors():
+        rows = compare_to_dataset(
+            by_key,
+            frames,
+            cfg.background or "white",
+            depth,
+            cfg.pred_depth_scale,
+            cfg.pred_depth_type,
+            diag,
+            _has_mask(frames, frames.n),
+        )
+    for _, r in rows:
+        for k in ("depth_mae", "depth_median_mae"):
+            if k in r:
+                r[k + "_source"] = r[k] * ds.scale_to_source
+    scored = {"type": cfg.pred_depth_type, "scale": cfg.pred_depth_scale} if depth else None
+    return _folder_result(cfg, rows, {"split": cfg.split, "scene_diagonal": diag, "pred_depth": scored})
+
+
+def _pred_depth(cfg: PsnrConfig, pred: dict[str, Path], pred_depth: dict[str, Path], frames) -> dict | None:
+    """The depth maps to score, by frame key, or None (one line says why), checked as a set:
+    every view has one or none does; PNG maps need ``--pred-depth-scale``."""
+    if not pred_depth:
+        if cfg.pred_depth_scale > 0:
+            raise UserError(f"--pred-depth-scale: given, but {cfg.pred} has no NAME_depth.png beside its images")
+        print(f"{cfg.pred}: no NAME_depth.npy or NAME_depth.png beside the images: depth not scored", file=sys.stderr)
+        return None
+    missing = sorted(set(pred) - set(pred_depth))
+    if missing:
+        raise UserError(f"--pred {cfg.pred}: no depth map beside {missing[:5]} (other views have one: all or none)")
+    if any(p.suffix.lower() == ".png" for p in pred_depth.values()) and not cfg.pred_depth_scale > 0:
+        raise UserError("--pred-depth-scale: required for 16-bit PNG depth maps (depth = value * S, in scene units)")
+    if frames.depth is None:
+        print(f"{frames.json_path}: no GT depth maps: depth not scored", file=sys.stderr)
+        return None
+    return {Path(name).stem: path for name, path in pred_depth.items()}
+
+
+def _folder_result(cfg: PsnrConfig, rows: list[tuple[str, dict]], extra: dict) -> dict:
+    """Folder mode's result: the table, and ``OUT/metrics.json`` when ``--out`` is given."""
+    from eval.psnr import mean_metrics
+    from nerfkit.atomic import write_text_atomic
+    from nerfkit.image import PSNR_CAP_DB
+
     mean = mean_metrics([r for _, r in rows])
     result = {
         "mean": mean,
         "views": [dict(r, name=n) for n, r in rows],
         "pred": cfg.pred,
         "gt": cfg.gt,
+        **extra,
         "background": cfg.background or "white",
         "psnr_cap_db": PSNR_CAP_DB,
         "versions": versions("torch", "numpy", "scikit-image", "nerfkit"),
@@ -161,7 +250,7 @@ def _eval_folders(cfg: PsnrConfig) -> dict:
     _print_table(rows, mean)
     if cfg.out:
         Path(cfg.out).mkdir(parents=True, exist_ok=True)
-        (Path(cfg.out) / "metrics.json").write_text(json.dumps(jsonable(result), indent=2))
+        write_text_atomic(Path(cfg.out) / "metrics.json", json.dumps(jsonable(result), indent=2))
         print(f"wrote {Path(cfg.out) / 'metrics.json'}")
     return result
 
@@ -174,9 +263,13 @@ def eval_psnr(cfg: PsnrConfig) -> dict:
     if folder:
         if not (cfg.pred and cfg.gt):
             raise UserError("folder mode needs both --pred DIR and --gt DIR")
+        if not cfg.pred_depth_scale >= 0:
+            raise UserError(f"--pred-depth-scale: must be >= 0 (0: not given), got {cfg.pred_depth_scale}")
         return _eval_folders(cfg)
     if not cfg.run:
         raise UserError("give --run RUN, or --pred DIR --gt DIR")
+    if cfg.pred_depth_scale or cfg.pred_depth_type != "z":
+        raise UserError("--pred-depth-scale, --pred-depth-type: only for --pred/--gt (another method's depth maps)")
     if cfg.background:
         raise UserError("--background: only for --pred/--gt; runs use their eval background")
     if cfg.supersample < 1:

@@ -10,7 +10,10 @@ writes ``OUT/metrics.json`` and one PNG per view (GT | render | error | depth), 
 
 Folder mode (``--pred DIR --gt DIR``) matches images by file name; both are composited on
 ``--background`` (white unless given) where they have alpha. Writes ``metrics.json`` only when
-``--out`` is given.
+``--out`` is given. With ``--gt`` a dataset folder, the GT is its ``--split``
+(:func:`compare_to_dataset`): images matched by the frames' names, masked PSNR from the GT
+alpha, and the depth maps beside the predicted images (:mod:`eval.depthmaps`) scored against the
+GT depth as a run's depth is.
 
 Per view: MSE, PSNR (capped at 100 dB for identical images, see :mod:`eval.metrics`), SSIM,
 PSNR inside the GT foreground (alpha > 0.5) and, where the dataset has depth, the mean absolute
@@ -119,10 +122,15 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
 def image_files(folder: Path) -> dict[str, Path]:
-    """The ``.png``/``.jpg`` images of ``folder`` by file name (FileNotFoundError / ValueError)."""
+    """The ``.png``/``.jpg`` images of ``folder`` by file name, depth maps (``*_depth.png``,
+    :mod:`eval.depthmaps`) left out (FileNotFoundError / ValueError)."""
+    from eval.depthmaps import is_depth_file
+
     if not folder.is_dir():
         raise FileNotFoundError("not a folder")
-    files = {p.name: p for p in sorted(folder.iterdir()) if p.suffix.lower() in IMAGE_SUFFIXES}
+    files = {
+        p.name: p for p in sorted(folder.iterdir()) if p.suffix.lower() in IMAGE_SUFFIXES and not is_depth_file(p.name)
+    }
     if not files:
         raise ValueError("no .png/.jpg images")
     return files
@@ -152,6 +160,64 @@ def compare_images(pred: dict[str, Path], gt: dict[str, Path], background: str =
             )
         g_has_alpha = bool(np.any(g[..., 3] < 1))
         rows.append((name, view_metrics(composite(p, bg), g if g_has_alpha else g[..., :3], bg)))
+    return rows
+
+
+def frame_key(file_path: str) -> str:
+    """A dataset frame's ``file_path`` as predicted images are named: the file name without its
+    folder and image extension (``./test/r_000`` -> ``r_000``; pred ``r_000.png`` matches)."""
+    p = Path(file_path)
+    return p.stem if p.suffix.lower() in IMAGE_SUFFIXES else p.name
+
+
+def compare_to_dataset(
+    pred: dict[str, Path],
+    frames,
+    background: str = "white",
+    depth: dict[str, Path] | None = None,
+    depth_scale: float = 0.0,
+    depth_type: str = "z",
+    diagonal: float | None = None,
+    masked: bool = True,
+) -> list[tuple[str, dict]]:
+    """Metrics of another method's images (and depth maps) against a dataset split, as a run's.
+
+    Parameters
+    ----------
+    pred : :func:`frame_key` of each frame -> its predicted image (same keys as the frames)
+    frames : datagen.dataset.Frames
+        The GT: RGBA images (composited on ``background``; the alpha > 0.5 foreground is the mask
+        of the masked PSNR and of the depth errors when ``masked``), z-depth, cameras.
+    depth : :func:`frame_key` -> depth map (:mod:`eval.depthmaps`), or None: images only
+    depth_scale, depth_type : the PNG scale, and ``"z"`` or ``"ray"`` (converted with the
+        frame's intrinsics)
+    diagonal : scene size for the relative depth errors
+
+    The one depth map is scored as both of a run's depths (:func:`view_metrics`): as the
+    expected depth (``depth_mae``: every foreground pixel with a GT hit, a missing value counting
+    as 0) and as the median depth (``depth_median_mae`` where it has a value,
+    ``depth_median_miss`` the fraction where it has none).
+    """
+    from datagen.dataset import read_image
+    from eval.depthmaps import ray_to_z, read_depth_map
+
+    bg = background_rgb(background or "white")
+    rows = []
+    for i, name in enumerate(frames.names):
+        path = pred[frame_key(name)]
+        p = read_image(path, str(path))
+        if p.shape[:2] != (frames.height, frames.width):
+            raise ValueError(
+                f"{path}: image size {p.shape[1]}x{p.shape[0]} differs from {frames.json_path} view {name} "
+                f"{frames.width}x{frames.height}"
+            )
+        gt = frames.images[i] if masked else frames.images[i][..., :3]
+        pd = gd = None
+        if depth is not None and frames.depth is not None:
+            pd = read_depth_map(depth[frame_key(name)], (frames.height, frames.width), depth_scale)
+            pd = ray_to_z(pd, *frames.intrinsics(i)) if depth_type == "ray" else pd
+            gd = frames.depth[i]
+        rows.append((path.name, view_metrics(composite(p, bg), gt, bg, pd, gd, diagonal, pd)))
     return rows
 
 
