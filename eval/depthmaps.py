@@ -3,8 +3,8 @@
 Beside each predicted image ``NAME.png`` (or ``.jpg``) lies at most one of:
 
 * ``NAME_depth.npy``: float (h, w) depth in scene units; 0, NaN or Inf = no depth there;
-* ``NAME_depth.png``: a 16-bit greyscale PNG, depth = value * ``scale`` (the
-  ``--pred-depth-scale``); 0 = no depth there.
+* ``NAME_depth.png``: a 16-bit greyscale PNG, depth = value * ``scale`` (scene units per
+  step); 0 = no depth there.
 
 Depth is either z-depth (along the camera's -z axis, as ours and the datasets': ``"z"``) or the
 distance along the ray from the camera centre (``"ray"``); :func:`ray_to_z` converts the latter
@@ -82,7 +82,7 @@ def read_depth_map(path: Path, shape: tuple[int, int], scale: float = 0.0) -> np
         if bits != 16 or colour != 0:
             raise ValueError(f"{path}: a {bits}-bit PNG of colour type {colour}; expected 16-bit greyscale depth")
         if not scale > 0:
-            raise ValueError(f"{path}: a 16-bit PNG depth map needs --pred-depth-scale S (depth = value * S)")
+            raise ValueError(f"{path}: a 16-bit PNG depth map needs a scale S > 0 (depth = value * S)")
         from PIL import Image
 
         try:

@@ -50,7 +50,7 @@ def test_nerf_eval_runs_the_eval_command_line(capsys):
     from entrypoints import nerf_main
 
     assert nerf_main(["eval", "geometry"]) == 2
-    assert capsys.readouterr().err.strip() == "error: give exactly one of --mesh MESH or --run RUN"
+    assert capsys.readouterr().err.strip() == "error: give exactly one of --mesh MESH, --run RUN or --points CLOUD"
 
 
 def test_python_m_nerf_eval_says_what_to_run():
@@ -79,7 +79,7 @@ def test_debug_prints_the_traceback_on_every_command(module, argv, tmp_path, mon
     assert debug.stderr.strip().splitlines()[-1] == plain.stderr.strip()
 
 
-EVAL_LIBRARIES = ("psnr", "mesh", "tsdf", "geometry", "report", "metrics")
+EVAL_LIBRARIES = ("psnr", "mesh", "tsdf", "geometry", "report", "metrics", "points", "depthmaps")
 
 
 def _raised_text(node: ast.Raise) -> str:
