@@ -122,14 +122,17 @@ def _bad_cases(tmp: Path, frames) -> dict:
         "bad scale": (lambda i: frames.depth[i], "png", ["--pred-depth-scale", "-1"], "--pred-depth-scale: must be"),
         "8-bit png": (lambda i: frames.depth[i], "png8", ["--pred-depth-scale", "0.01"], "expected 16-bit greyscale"),
         "partial": (lambda i: frames.depth[i], "partial", [], "no depth map beside"),
+        "scale, no maps": (None, "none", ["--pred-depth-scale", "0.01"], "--pred-depth-scale: given, but"),
     }
 
 
-@pytest.mark.parametrize("case", ["wrong size", "no scale", "negative", "bad scale", "8-bit png", "partial"])
+@pytest.mark.parametrize(
+    "case", ["wrong size", "no scale", "negative", "bad scale", "8-bit png", "partial", "scale, no maps"]
+)
 def test_bad_depth_is_one_error_line(cli_dataset, frames, tmp_path, case):
     fn, fmt, extra, needle = _bad_cases(tmp_path, frames)[case]
     pred = _pred(tmp_path, frames, fn, fmt="npy" if fmt in ("npy", "partial") else "png", scale=0.01)
-    first = sorted(pred.glob("*_depth.*"))[0]
+    first = min(pred.glob("*_depth.*"), default=None)
     if fmt == "png8":
         write_png(first, np.zeros(frames.depth.shape[1:], np.uint8), "L")
     if fmt == "partial":
