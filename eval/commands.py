@@ -36,10 +36,27 @@ class PsnrConfig:
 
     run: str = config_field("", "run directory (newest checkpoint is used)")
     data: str = config_field("", "dataset directory; default: the run's dataset")
-    split: str = config_field("test", "split to score", choices=["train", "val", "test"])
+    split: str = config_field(
+        "test", "split to score (of the run's dataset, or of --gt DATASET)", choices=["train", "val", "test"]
+    )
     out: str = config_field("", "output folder; default RUN/eval_<split>/")
-    pred: str = config_field("", "folder of predicted images (folder mode)")
-    gt: str = config_field("", "folder of ground-truth images (folder mode)")
+    pred: str = config_field(
+        "", "folder of predicted images (folder mode), with depth maps NAME_depth.npy or NAME_depth.png beside them"
+    )
+    gt: str = config_field(
+        "",
+        "folder of ground-truth images, or a dataset folder: its --split's images, alpha (masked PSNR), depth and "
+        "cameras (folder mode)",
+    )
+    pred_depth_scale: float = config_field(
+        0.0, "folder mode: depth = value * S for 16-bit PNG depth maps (0: not given; a 0 pixel has no depth)"
+    )
+    pred_depth_type: str = config_field(
+        "z",
+        "folder mode: the predicted depth maps hold z (along the camera's -z axis, as ours) or ray (the distance "
+        "from the camera centre, converted with the GT cameras)",
+        choices=["z", "ray"],
+    )
     background: str = config_field(
         "",
         "folder mode: composite RGBA on white|black (default white)",
@@ -136,24 +153,96 @@ def _has_mask(frames, n: int) -> bool:
 
 
 def _eval_folders(cfg: PsnrConfig) -> dict:
-    """Folder mode of ``eval psnr``: ``--pred`` against ``--gt``, matched by file name."""
-    from eval.psnr import check_same_names, compare_images, image_files, mean_metrics
-    from nerfkit.image import PSNR_CAP_DB
+    """Folder mode of ``eval psnr``: ``--pred`` against ``--gt``, matched by file name (or against
+    the ``--split`` of the dataset ``--gt``)."""
+    from eval.depthmaps import depth_files
+    from eval.psnr import check_same_names, compare_images, image_files
 
     with flag_errors(f"--pred {cfg.pred}"):
         pred = image_files(Path(cfg.pred))
+        pred_depth = depth_files(pred)
+    if _is_dataset(Path(cfg.gt)):
+        return _eval_against_dataset(cfg, pred, pred_depth)
+    if pred_depth:
+        print(f"--gt {cfg.gt}: an image folder, no GT depth or cameras: depth maps not scored", file=sys.stderr)
     with flag_errors(f"--gt {cfg.gt}"):
         gt = image_files(Path(cfg.gt))
     with flag_errors(f"--pred {cfg.pred} and --gt {cfg.gt}"):
         check_same_names(pred, gt)
     with file_errors():
         rows = compare_images(pred, gt, cfg.background or "white")
+    return _folder_result(cfg, rows, {})
+
+
+def _is_dataset(folder: Path) -> bool:
+    return (folder / "transforms_train.json").is_file() or (folder / "transforms.json").is_file()
+
+
+def _eval_against_dataset(cfg: PsnrConfig, pred: dict[str, Path], pred_depth: dict[str, Path]) -> dict:
+    """``--pred DIR --gt DATASET``: the images and depth maps of ``DIR`` against ``--split``."""
+    from datagen.dataset import load_dataset
+    from eval.psnr import check_same_names, compare_to_dataset, frame_key, scene_diagonal
+
+    ds = load_dataset(cfg.gt, splits=(cfg.split,), load_depth=True)
+    if cfg.split not in ds.splits:
+        raise UserError(f"--gt {cfg.gt}: split {cfg.split!r} not found")
+    frames = ds.splits[cfg.split]
+    by_key = {Path(name).stem: path for name, path in pred.items()}
+    with flag_errors(f"--pred {cfg.pred} and --gt {cfg.gt} (split {cfg.split})"):
+        check_same_names(by_key, {frame_key(n): Path(n) for n in frames.names})
+    depth = _pred_depth(cfg, pred, pred_depth, frames)
+    diag = scene_diagonal(ds)
+    with file_errors():
+        rows = compare_to_dataset(
+            by_key,
+            frames,
+            cfg.background or "white",
+            depth,
+            cfg.pred_depth_scale,
+            cfg.pred_depth_type,
+            diag,
+            _has_mask(frames, frames.n),
+        )
+    for _, r in rows:
+        for k in ("depth_mae", "depth_median_mae"):
+            if k in r:
+                r[k + "_source"] = r[k] * ds.scale_to_source
+    scored = {"type": cfg.pred_depth_type, "scale": cfg.pred_depth_scale} if depth else None
+    return _folder_result(cfg, rows, {"split": cfg.split, "scene_diagonal": diag, "pred_depth": scored})
+
+
+def _pred_depth(cfg: PsnrConfig, pred: dict[str, Path], pred_depth: dict[str, Path], frames) -> dict | None:
+    """The depth maps to score, by frame key, or None (one line says why), checked as a set:
+    every view has one or none does; PNG maps need ``--pred-depth-scale``."""
+    if not pred_depth:
+        if cfg.pred_depth_scale > 0:
+            raise UserError(f"--pred-depth-scale: given, but {cfg.pred} has no NAME_depth.png beside its images")
+        print(f"{cfg.pred}: no NAME_depth.npy or NAME_depth.png beside the images: depth not scored", file=sys.stderr)
+        return None
+    missing = sorted(set(pred) - set(pred_depth))
+    if missing:
+        raise UserError(f"--pred {cfg.pred}: no depth map beside {missing[:5]} (other views have one: all or none)")
+    if any(p.suffix.lower() == ".png" for p in pred_depth.values()) and not cfg.pred_depth_scale > 0:
+        raise UserError("--pred-depth-scale: required for 16-bit PNG depth maps (depth = value * S, in scene units)")
+    if frames.depth is None:
+        print(f"{frames.json_path}: no GT depth maps: depth not scored", file=sys.stderr)
+        return None
+    return {Path(name).stem: path for name, path in pred_depth.items()}
+
+
+def _folder_result(cfg: PsnrConfig, rows: list[tuple[str, dict]], extra: dict) -> dict:
+    """Folder mode's result: the table, and ``OUT/metrics.json`` when ``--out`` is given."""
+    from eval.psnr import mean_metrics
+    from nerfkit.atomic import write_text_atomic
+    from nerfkit.image import PSNR_CAP_DB
+
     mean = mean_metrics([r for _, r in rows])
     result = {
         "mean": mean,
         "views": [dict(r, name=n) for n, r in rows],
         "pred": cfg.pred,
         "gt": cfg.gt,
+        **extra,
         "background": cfg.background or "white",
         "psnr_cap_db": PSNR_CAP_DB,
         "versions": versions("torch", "numpy", "scikit-image", "nerfkit"),
@@ -161,7 +250,7 @@ def _eval_folders(cfg: PsnrConfig) -> dict:
     _print_table(rows, mean)
     if cfg.out:
         Path(cfg.out).mkdir(parents=True, exist_ok=True)
-        (Path(cfg.out) / "metrics.json").write_text(json.dumps(jsonable(result), indent=2))
+        write_text_atomic(Path(cfg.out) / "metrics.json", json.dumps(jsonable(result), indent=2))
         print(f"wrote {Path(cfg.out) / 'metrics.json'}")
     return result
 
@@ -174,9 +263,13 @@ def eval_psnr(cfg: PsnrConfig) -> dict:
     if folder:
         if not (cfg.pred and cfg.gt):
             raise UserError("folder mode needs both --pred DIR and --gt DIR")
+        if not cfg.pred_depth_scale >= 0:
+            raise UserError(f"--pred-depth-scale: must be >= 0 (0: not given), got {cfg.pred_depth_scale}")
         return _eval_folders(cfg)
     if not cfg.run:
         raise UserError("give --run RUN, or --pred DIR --gt DIR")
+    if cfg.pred_depth_scale or cfg.pred_depth_type != "z":
+        raise UserError("--pred-depth-scale, --pred-depth-type: only for --pred/--gt (another method's depth maps)")
     if cfg.background:
         raise UserError("--background: only for --pred/--gt; runs use their eval background")
     if cfg.supersample < 1:
@@ -283,14 +376,21 @@ def eval_mesh(cfg: MeshConfig) -> Path:
 
 @dataclass
 class GeometryConfig:
-    """``eval geometry``: compare a predicted mesh with the ground truth."""
+    """``eval geometry``: compare a predicted mesh (or point cloud) with the ground truth."""
 
-    mesh: str = config_field("", "predicted mesh file (or use --run)")
+    mesh: str = config_field("", "predicted mesh file (or use --run or --points)")
     gt: str = config_field("", "ground-truth mesh; default: the dataset's mesh_path")
     run: str = config_field("", "run directory: uses RUN/mesh.ply, extracting it if absent")
     data: str = config_field("", "dataset directory; default: the run's dataset")
     out: str = config_field("", "output folder; default: the run dir or the mesh's folder")
-    n_points: int = config_field(200_000, "surface samples per mesh")
+    points: str = config_field(
+        "",
+        "predicted point cloud instead of a mesh, in the GT's frame: .ply (3D Gaussian splatting's point_cloud.ply "
+        "too; normals from nx, ny, nz), .npy (n, 3), .xyz/.txt (x y z columns)",
+    )
+    n_points: int = config_field(
+        200_000, "surface samples per mesh; a point cloud's points used at most (a seeded subsample)"
+    )
     seed: int = config_field(0, "sampling seed")
     tau_fraction: float = config_field(0.01, "headline F-score tau as a fraction of the GT bbox diagonal")
     tau_fractions: tuple[float, ...] = config_field(
@@ -302,44 +402,63 @@ class GeometryConfig:
 
 
 def eval_geometry(cfg: GeometryConfig) -> dict:
-    """Run ``eval geometry``: resolve meshes, compare, write ``geometry.json`` and ``geometry.png``."""
-    from eval.geometry import compare_meshes, depth_points, render_comparison, sample_surface, vertex_distances
+    """Run ``eval geometry``: resolve the prediction (a mesh or a point cloud) and the GT mesh,
+    compare, write ``geometry.json`` and ``geometry.png``."""
+    from eval.geometry import compare_meshes, compare_points, depth_points
+    from eval.points import load_points
+    from nerfkit.atomic import write_text_atomic
     from nerfkit.mesh import load_mesh
 
-    if bool(cfg.mesh) == bool(cfg.run):
-        raise UserError("give exactly one of --mesh MESH or --run RUN")
+    if sum(map(bool, (cfg.mesh, cfg.run, cfg.points))) != 1:
+        raise UserError("give exactly one of --mesh MESH, --run RUN or --points CLOUD")
     if cfg.n_points < 1:
         raise UserError(f"--n-points: must be >= 1, got {cfg.n_points}")
-    mesh_path, gt_path, out_dir, ds = _resolve_inputs(cfg)
-    pred, gt = load_mesh(mesh_path), load_mesh(gt_path)
+    pred_path, gt_path, out_dir, ds = _resolve_inputs(cfg)
+    gt = load_mesh(gt_path)
+    if cfg.points:
+        with file_errors():
+            cloud = load_points(pred_path)
+        if cloud[1] is None:
+            print(f"{pred_path}: no normals: normal consistency omitted (null)", file=sys.stderr)
+    else:
+        pred = load_mesh(pred_path)
     diag = float(np.linalg.norm(gt.bounds[1] - gt.bounds[0]))
+    kw = dict(n_points=cfg.n_points, taus=[f * diag for f in cfg.tau_fractions], seed=cfg.seed)
     with flag_errors("--visible-only"):
-        vis = depth_points(ds.splits["train"], cfg.depth_stride) if cfg.visible_only else None
-        res = compare_meshes(
-            pred,
-            gt,
-            n_points=cfg.n_points,
-            taus=[f * diag for f in cfg.tau_fractions],
-            seed=cfg.seed,
-            tau=cfg.tau_fraction * diag,
-            gt_visible_points=vis,
-        )
-    res.update(pred_mesh=str(mesh_path), gt_mesh=str(gt_path))
+        kw["gt_visible_points"] = depth_points(ds.splits["train"], cfg.depth_stride) if cfg.visible_only else None
+        if cfg.points:
+            res = compare_points(*cloud, gt, tau=cfg.tau_fraction * diag, return_samples=True, **kw)
+        else:
+            res = compare_meshes(pred, gt, tau=cfg.tau_fraction * diag, **kw)
+    samples = res.pop("samples", None)
+    res.update({"pred_points" if cfg.points else "pred_mesh": str(pred_path), "gt_mesh": str(gt_path)})
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "geometry.json").write_text(json.dumps(jsonable(res), indent=2))
-    gt_pts, _ = sample_surface(gt, cfg.n_points, cfg.seed)
-    render_comparison(pred, gt, vertex_distances(pred, gt_pts), out_dir / "geometry.png", vmax=2 * res["tau"])
+    write_text_atomic(out_dir / "geometry.json", json.dumps(jsonable(res), indent=2))
+    _geometry_picture(out_dir / "geometry.png", pred if not cfg.points else samples, gt, cfg, 2 * res["tau"])
+    nc = res["normal_consistency"]
     print(
         f"accuracy {res['accuracy']:.5f}  completeness {res['completeness']:.5f}  "
         f"chamfer-L1 {res['chamfer_l1']:.5f}  F@{res['tau']:.4g} {res['fscore']:.4f}  "
-        f"normal consistency {res['normal_consistency']:.4f}"
+        f"normal consistency {'n/a' if nc is None else f'{nc:.4f}'}"
     )
     print(f"wrote {out_dir / 'geometry.json'} and {out_dir / 'geometry.png'}")
     return res
 
 
+def _geometry_picture(path: Path, pred, gt, cfg: GeometryConfig, vmax: float) -> None:
+    """``geometry.png``: the predicted mesh (or the cloud's ``(points, distances)``) coloured by
+    its distance to the GT, beside the GT."""
+    from eval.geometry import render_comparison, render_points_comparison, sample_surface, vertex_distances
+
+    gt_pts, _ = sample_surface(gt, cfg.n_points, cfg.seed)
+    if isinstance(pred, tuple):
+        render_points_comparison(pred[0], pred[1], gt_pts, path, vmax=vmax)
+    else:
+        render_comparison(pred, gt, vertex_distances(pred, gt_pts), path, vmax=vmax)
+
+
 def _resolve_inputs(cfg: GeometryConfig):
-    """The predicted mesh (extracted from the run where it has none), the GT mesh, the output
+    """The predicted mesh (extracted from the run where it has none) or point cloud, the GT mesh, the output
     folder and the dataset (None where neither --data nor --run names one or none is needed)."""
     data_dir = Path(cfg.data) if cfg.data else None
     if cfg.run:
@@ -357,7 +476,7 @@ def _resolve_inputs(cfg: GeometryConfig):
                     export_mesh(mesh_from_run(run, MeshConfig(run=str(run_dir), res=cfg.res)), mesh_path)
         out_dir = Path(cfg.out) if cfg.out else run_dir
     else:
-        mesh_path = Path(cfg.mesh)
+        mesh_path = Path(cfg.mesh or cfg.points)
         out_dir = Path(cfg.out) if cfg.out else mesh_path.parent
     ds = None
     if data_dir is not None and (not cfg.gt or cfg.visible_only):
