@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 from nerfkit.config import config_field as _f
 
+DEFAULT_ITERS = 3000  # the steps of a run given neither --iters nor --minutes
+
 
 @dataclass
 class TrainConfig:
@@ -21,7 +23,11 @@ class TrainConfig:
         "base configuration: default (sdf or grid field, CPU-sized), vanilla (PyTorch3D lego MLP), mlp-small",
         choices=("default", "vanilla", "mlp-small"),
     )
-    iters: int = _f(3000, "number of training steps (stops at iters or minutes, whichever first)")
+    iters: int = _f(
+        0,
+        f"number of training steps, or 0: {DEFAULT_ITERS} without --minutes, as many as --minutes allows with it "
+        "(with both, whichever ends first)",
+    )
     minutes: float = _f(0.0, "wall-clock budget in minutes (0 = no limit)")
     seed: int = _f(0, "seed of every random stream (rays, samples, backgrounds, init)")
     device: str = _f("auto", "auto, cpu or cuda", choices=("auto", "cpu", "cuda"))
@@ -270,6 +276,14 @@ def sdf_width_at(cfg: TrainConfig, step: int) -> float:
     ``sdf_width_end`` over ``sdf_width_steps``, then constant."""
     f = min(1.0, step / cfg.sdf_width_steps) if cfg.sdf_width_steps > 0 else 1.0
     return cfg.sdf_width_start + f * (cfg.sdf_width_end - cfg.sdf_width_start)
+
+
+def step_limit(cfg: TrainConfig) -> float:
+    """The step at which training stops: ``iters``; for ``iters`` 0, :data:`DEFAULT_ITERS`, or no
+    limit (``inf``) when ``minutes`` is set, so that ``--minutes 10`` trains for ten minutes."""
+    if cfg.iters > 0:
+        return float(cfg.iters)
+    return float("inf") if cfg.minutes > 0 else float(DEFAULT_ITERS)
 
 
 def lr_at(cfg: TrainConfig, step: int, n_images: int = 1) -> float:

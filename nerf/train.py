@@ -22,7 +22,7 @@ from nerf.checkpoint import (
     load_latest,
     save_checkpoint,
 )
-from nerf.config import TrainConfig, distortion_weight_at, lr_at, resolve_field, sdf_width_at
+from nerf.config import DEFAULT_ITERS, TrainConfig, distortion_weight_at, lr_at, resolve_field, sdf_width_at, step_limit
 from nerf.fields import GridField, SDFGridField
 from nerf.logger import NullLogger, check_logger, open_logger
 from nerf.model import NeRFModel, grid_resolutions
@@ -223,7 +223,9 @@ def check_config(cfg: TrainConfig) -> None:
     if not cfg.out:
         raise UserError("--out: required")
     check_logger(cfg.logger)
-    for name in ("iters", "rays", "n_coarse", "n_fine", "chunk", "keep_ckpts", "ckpt_every", "log_every", "occ_every"):
+    if cfg.iters < 0:
+        raise UserError(f"--iters: must be >= 0 (0 = {DEFAULT_ITERS}, or the --minutes), got {cfg.iters}")
+    for name in ("rays", "n_coarse", "n_fine", "chunk", "keep_ckpts", "ckpt_every", "log_every", "occ_every"):
         if getattr(cfg, name) <= 0:
             raise UserError(f"--{name.replace('_', '-')}: must be positive, got {getattr(cfg, name)}")
     if cfg.minutes < 0:
@@ -527,7 +529,7 @@ class _Progress:
         total, initial, unit = (
             (round(cfg.minutes * 60.0), min(wall, cfg.minutes * 60.0), "s")
             if self.by_time
-            else (cfg.iters, start_step, "step")
+            else (int(step_limit(cfg)), start_step, "step")
         )
         fmt = "{l_bar}{bar}| {n:.0f}/{total_fmt} s [{elapsed}<{remaining}{postfix}]" if self.by_time else None
         self.bar = tqdm(
@@ -583,7 +585,7 @@ def _log_step(loop: _Loop, step: int, out: dict, mse, loss, dt: float, shown: _S
     """After a step: the progress bar, a ``metrics.jsonl`` line every ``log_every`` steps, the
     validation every ``val_every``, a checkpoint every ``ckpt_every``."""
     cfg, val_frames = loop.cfg, loop.ds.splits.get("val")
-    show = step % cfg.log_every == 0 or step == cfg.iters
+    show = step % cfg.log_every == 0 or step == step_limit(cfg)
     validating = loop.main and cfg.val_every > 0 and val_frames is not None and step % cfg.val_every == 0
     if show or validating:  # a host sync, only when shown; under torchrun the ranks' mean
         shown_mse, shown.loss = distributed.mean_over_ranks(torch.stack([mse.detach(), loss.detach()])).tolist()
@@ -646,7 +648,7 @@ def train(
     loop.logger = open_logger(cfg.logger, loop.run, loop.main)
     with open(loop.run / "metrics.jsonl" if loop.main else os.devnull, "a") as mfh:
         try:
-            while step < cfg.iters and not out_of_time():
+            while step < step_limit(cfg) and not out_of_time():
                 t0 = time.perf_counter()
                 out, mse, loss = train_step(loop, step)
                 step += 1

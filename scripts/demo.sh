@@ -12,7 +12,7 @@ mkdir -p "$OUT"
 T0=$(date +%s)
 $PY -m datagen make-scene --preset primitives --out "$OUT/data" --overwrite true
 T1=$(date +%s)
-$PY -m nerf train --data "$OUT/data" --out "$OUT/run" --minutes "$MINUTES" --iters 100000 --overwrite
+$PY -m nerf train --data "$OUT/data" --out "$OUT/run" --minutes "$MINUTES" --overwrite
 T2=$(date +%s)
 $PY -m eval psnr --run "$OUT/run" --split test
 T3=$(date +%s)

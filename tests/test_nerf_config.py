@@ -225,3 +225,31 @@ def test_config_from_dict_rejects_wrong_types(key, value):
 def test_config_from_dict_rejects_values_outside_the_choices():
     with pytest.raises(UserError, match="field"):
         config_from_dict({"field": "hashgrid"}, "cfg.json")
+
+
+def test_step_limit_follows_minutes_when_iters_is_not_given():
+    from nerf.config import DEFAULT_ITERS, step_limit
+
+    assert step_limit(TrainConfig()) == DEFAULT_ITERS
+    assert step_limit(TrainConfig(minutes=10)) == math.inf  # --minutes 10 means ten minutes
+    assert step_limit(TrainConfig(minutes=10, iters=50)) == 50  # both: whichever ends first
+    assert step_limit(TrainConfig(iters=7)) == 7
+
+
+def test_minutes_without_iters_trains_for_the_minutes(cli_dataset, tmp_path):
+    """A budget that DEFAULT_ITERS steps of this tiny run would not fill: with --iters left out
+    the run goes past DEFAULT_ITERS' share and stops on the clock, not on a step count."""
+    import json
+
+    from _badinput_util import TINY_TRAIN, run_main
+
+    flags = [a for i, a in enumerate(TINY_TRAIN) if a != "--iters" and (i == 0 or TINY_TRAIN[i - 1] != "--iters")]
+    run = tmp_path / "run"
+    p = run_main("nerf", "train", "--data", cli_dataset, "--out", run, *flags, "--minutes", "0.05")
+    assert p.returncode == 0, p.stderr
+    lines = [json.loads(ln) for ln in (run / "metrics.jsonl").read_text().splitlines()]
+    assert lines[-1]["time"] >= 0.05 * 60 * 0.95  # the clock ended it
+    p = run_main(
+        "nerf", "train", "--data", cli_dataset, "--out", tmp_path / "r2", *flags, "--minutes", "1", "--iters", "3"
+    )
+    assert p.returncode == 0 and "trained 3 steps" in p.stdout, p.stderr
