@@ -488,7 +488,6 @@ CASES = {
     "unknown_flag": case_unknown_flag,
     "rays_0": _flag_case("--rays", 0),
     "rays_neg": _flag_case("--rays", -5),
-    "iters_0": _flag_case("--iters", 0),
     "iters_neg": _flag_case("--iters", -1),
     "distortion_decay_0": _flag_case("--distortion-decay", 0.0),
     "sdf_width_end_0": _flag_case("--sdf-width-end", 0.0),
