@@ -16,6 +16,10 @@ from nerfkit.cameras import look_at_c2w
 GOLDEN_ANGLE = math.pi * (3.0 - math.sqrt(5.0))
 
 
+SAMPLINGS = ("fibonacci", "random")  # how the view directions are drawn (split_cameras)
+PATHS = ("orbit", "spiral")  # the smooth camera paths (path_cameras)
+
+
 def fibonacci_directions(
     n: int, hemisphere: bool = False, jitter: float = 0.0, rng: np.random.Generator | None = None
 ) -> np.ndarray:

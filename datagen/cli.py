@@ -1,7 +1,7 @@
 """``datagen`` command line: ``make-scene``, ``make-scenes``, ``export``, ``list-presets``. Parses, calls the library.
 
 The command layer: flags and config files to :class:`~datagen.make_scene.MakeSceneConfig`, the
-library's :class:`~datagen.make_scene.SettingError` (by config field) to the one-line error of the
+library's :class:`~datagen.settings.SettingError` (by config field) to the one-line error of the
 flag, and the summary lines on stderr.
 """
 
@@ -15,50 +15,56 @@ from nerfkit.config import add_config_args, config_from_args
 from nerfkit.errors import UserError
 
 
+def _add_command(sub, name: str, config_cls, quiet: str, **texts) -> None:
+    """A sub-command whose flags are the fields of ``config_cls``, with ``--config`` and ``--quiet``."""
+    parser = sub.add_parser(name, **texts)
+    parser.add_argument("--config", default=None, help="JSON file of config fields (flags win)")
+    parser.add_argument("--quiet", action="store_true", help=quiet)
+    add_config_args(parser, config_cls)
+
+
 def _build_parser() -> argparse.ArgumentParser:
-    from datagen.make_scene import MakeSceneConfig
+    from datagen.export import ExportConfig
+    from datagen.make_scenes import MakeScenesConfig
+    from datagen.scene_config import MakeSceneConfig
 
     parser = OneLineParser(prog="datagen", description="Posed synthetic datasets from meshes.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
-    ms = sub.add_parser(
+    _add_command(
+        sub,
         "make-scene",
+        MakeSceneConfig,
+        "no progress bar or throughput line",
         help="render a NeRF-synthetic-style dataset",
         description="Render a posed dataset (transforms_*.json, RGBA PNGs, "
         "z-depth .npy, mesh.ply, scene.json) from a mesh or preset.",
     )
-    ms.add_argument("--config", default=None, help="JSON file of config fields (flags win)")
-    ms.add_argument("--quiet", action="store_true", help="no progress bar or throughput line")
-    add_config_args(ms, MakeSceneConfig)
-    from datagen.make_scenes import MakeScenesConfig
-
-    many = sub.add_parser(
+    _add_command(
+        sub,
         "make-scenes",
+        MakeScenesConfig,
+        "no progress bar",
         help="one dataset per line of a JSON-lines manifest, each a Ray task",
         description="Make one dataset per manifest line at OUT/<name>/, each as a Ray task "
         "(atomic; a task whose worker dies is retried; complete scenes are skipped). Needs Ray: "
         'pip install -e ".[cluster]".',
     )
-    many.add_argument("--config", default=None, help="JSON file of config fields (flags win)")
-    many.add_argument("--quiet", action="store_true", help="no progress bar")
-    add_config_args(many, MakeScenesConfig)
-    from datagen.export import ExportConfig
-
-    ex = sub.add_parser(
+    _add_command(
+        sub,
         "export",
+        ExportConfig,
+        "no summary line",
         help="write a dataset for COLMAP / 3DGS, NeuS or nerfstudio",
         description="Write a dataset's splits (cameras in its own world frame, RGB on its background, "
         "masks, depth, GT surface points) as a COLMAP text model, NeuS/IDR cameras_sphere.npz, or a "
         "nerfstudio transforms.json (docs/export.md).",
     )
-    ex.add_argument("--config", default=None, help="JSON file of config fields (flags win)")
-    ex.add_argument("--quiet", action="store_true", help="no summary line")
-    add_config_args(ex, ExportConfig)
     sub.add_parser("list-presets", help="list the built-in scenes")
     return parser
 
 
 def setting_flag_error(e) -> str:
-    """The one-line error of a :class:`~datagen.make_scene.SettingError`, by flag:
+    """The one-line error of a :class:`~datagen.settings.SettingError`, by flag:
     ``--val-views: must be >= 0, got -1``, ``--mesh and --preset: ...``, ``--size x --supersample: ...``."""
     flags = ["--" + f.replace("_", "-") for f in e.fields]
     return f"{(' x ' if e.product else ' and ').join(flags)}: {e.problem}"
@@ -79,7 +85,8 @@ def _main(argv: list[str] | None) -> int:
         return _make_scenes(args)
     if args.command == "export":
         return _export(args)
-    from datagen.make_scene import MakeSceneConfig, SettingError, describe_throughput, make_scene
+    from datagen.make_scene import MakeSceneConfig, describe_throughput, make_scene
+    from datagen.settings import SettingError
 
     cfg = config_from_args(MakeSceneConfig, args, config_file=args.config)
     stats: dict = {}
@@ -110,7 +117,7 @@ def _make_scenes(args) -> int:
 
 def _export(args) -> int:
     from datagen.export import ExportConfig, export
-    from datagen.make_scene import SettingError
+    from datagen.settings import SettingError
 
     cfg = config_from_args(ExportConfig, args, config_file=args.config)
     try:

@@ -29,9 +29,17 @@ from pathlib import Path
 
 from nerfkit.errors import UserError
 
+__all__ = [
+    "RAY_HINT",
+    "MakeScenesConfig",
+    "SceneJob",
+    "make_scenes",
+    "parse_manifest",
+    "summary",
+]
+
 RAY_HINT = 'datagen make-scenes needs Ray: pip install -e ".[cluster]" (or pip install "ray>=2.10")'
 _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.+-]*$")
-_SET_HERE = ("out", "overwrite")  # make-scene fields that make-scenes sets itself
 
 
 @dataclass
@@ -108,7 +116,8 @@ def parse_manifest(path: Path, out: Path, overwrite: bool) -> list[SceneJob]:
 
 def _read_line(job: SceneJob, line: str, path: Path, out: Path, overwrite: bool, seen: set[str]) -> None:
     """Fill ``job`` from one manifest line: its name and config, or its one-line error."""
-    from datagen.make_scene import MakeSceneConfig, SettingError, validate
+    from datagen.scene_config import WHERE_FIELDS, MakeSceneConfig, validate
+    from datagen.settings import SettingError
     from nerfkit.config import config_from_dict
 
     source = job.source
@@ -129,7 +138,7 @@ def _read_line(job: SceneJob, line: str, path: Path, out: Path, overwrite: bool,
         job.error = f"{source}: name: {name!r} appears on an earlier line"
         return
     seen.add(name)
-    here = [k for k in values if k.replace("-", "_") in _SET_HERE]
+    here = [k for k in values if k.replace("-", "_") in WHERE_FIELDS]
     if here:
         job.error = f"{source}: {here[0]}: set by make-scenes (OUT/<name>, --overwrite), not per line"
         return

@@ -23,12 +23,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from datagen import _gl
+from datagen.dataset import BACKGROUNDS, OUTPUTS
 from datagen.scene import NEUTRAL_GREY
 from nerfkit.image import background_rgb
 
 LIGHTS = ("default", "flat", "single")
-BACKGROUNDS = ("white", "black", "transparent")
-OUTPUTS = ("rgb", "depth", "normal", "instance")
 
 # world-frame light directions (pointing from the light towards the scene) and intensities
 _LIGHT_SETS = {

@@ -15,6 +15,18 @@ import numpy as np
 import nerfkit.mesh
 from nerfkit.errors import MeshError
 
+__all__ = [
+    "NEUTRAL_GREY",
+    "SUPPORTED_EXTS",
+    "UP_AXES",
+    "export_parts",
+    "load_parts",
+    "mesh_bounds",
+    "normalization",
+    "transformed",
+    "vertex_colors",
+]
+
 SUPPORTED_EXTS = (".obj", ".ply", ".stl", ".glb", ".gltf", ".off")
 NEUTRAL_GREY = (180, 180, 180, 255)
 
@@ -23,9 +35,10 @@ _UP_ROTATIONS = {
     "z": np.eye(3),
     "y": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]),  # +y -> +z, +z -> -y
 }
+UP_AXES = tuple(_UP_ROTATIONS)  # the source axes that may point up: "z", "y"
 
 
-def load_mesh(path: str | Path) -> list:
+def load_parts(path: str | Path) -> list:
     """Read a mesh file into a list of triangle meshes in the file's (source) frame.
 
     Every node of a scene file (GLB/GLTF) is kept with its world transform applied; materials,
@@ -198,7 +211,7 @@ def vertex_colors(m) -> np.ndarray:
     return c.astype(np.uint8)
 
 
-def export_mesh(meshes: list, path: str | Path) -> None:
+def export_parts(meshes: list, path: str | Path) -> None:
     """Write all meshes as one binary PLY with vertex colours and normals (the ground truth
     ``mesh.ply``)."""
     import trimesh

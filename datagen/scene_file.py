@@ -36,12 +36,13 @@ from pathlib import Path
 
 import numpy as np
 
+from datagen.scene import UP_AXES
 from nerfkit.errors import UserError
 
 OBJECT_KEYS = ("mesh", "preset", "up", "scale", "rotation_deg", "translation", "place")
 TOP_KEYS = ("objects", "ground", "extent")
 PLACE_CHOICES = ("fixed", "random")
-UP_CHOICES = ("z", "y")
+UP_CHOICES = UP_AXES
 DEFAULT_EXTENT = 2.0
 MAX_TRIES = 1000
 
@@ -192,7 +193,7 @@ def load_object(spec: ObjectSpec, path: Path) -> list:
     if spec.preset is not None:
         return presets.build_preset(spec.preset)
     try:
-        return scene.load_mesh(spec.mesh)
+        return scene.load_parts(spec.mesh)
     except UserError as e:
         raise SceneFileError(f"{path}: {spec.field}.mesh: cannot load mesh ({e})") from None
 

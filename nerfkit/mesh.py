@@ -1,7 +1,7 @@
 """Mesh files: load one triangle mesh, export one (PLY with vertex colours and normals, OBJ, GLB).
 
 Both raise ``ValueError`` subclasses naming the file (:class:`~nerfkit.errors.MeshError`).
-``datagen.scene.load_mesh`` reads a scene file as its separate parts; this reads it as one mesh.
+``datagen.scene.load_parts`` reads a scene file as its separate parts; this reads it as one mesh.
 """
 
 from __future__ import annotations

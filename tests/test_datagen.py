@@ -304,7 +304,7 @@ def test_glb_with_several_nodes_keeps_world_transforms(tmp_path):
     )
     path = tmp_path / "two.glb"
     sc.export(path)
-    meshes = scene.load_mesh(path)
+    meshes = scene.load_parts(path)
     assert len(meshes) == 2
     lo, hi = scene.mesh_bounds(meshes)
     assert np.allclose(lo, (-3.5, -0.5, -0.5)) and np.allclose(hi, (3.5, 0.5, 0.5))
