@@ -24,9 +24,10 @@ import json
 import os
 import re
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
+from nerfkit.config import config_field
 from nerfkit.errors import UserError
 
 __all__ = [
@@ -46,27 +47,19 @@ _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.+-]*$")
 class MakeScenesConfig:
     """Settings of ``datagen make-scenes``; every field is also a ``--flag``."""
 
-    manifest: str = field(
-        default="",
-        metadata={
-            "help": "JSON-lines file, one scene per line: name, mesh or preset, and any "
-            "make-scene option by its field name (relative mesh paths: from the manifest's folder)"
-        },
+    manifest: str = config_field(
+        "",
+        "JSON-lines file, one scene per line: name, mesh or preset, and any "
+        "make-scene option by its field name (relative mesh paths: from the manifest's folder)",
     )
-    out: str = field(default="out/scenes", metadata={"help": "folder of the datasets: OUT/<name>/"})
-    ray_address: str = field(
-        default="",
-        metadata={
-            "help": "join a running Ray cluster: auto or HOST:PORT; empty = start a local Ray in "
-            "this process with --workers CPUs"
-        },
+    out: str = config_field("out/scenes", "folder of the datasets: OUT/<name>/")
+    ray_address: str = config_field(
+        "",
+        "join a running Ray cluster: auto or HOST:PORT; empty = start a local Ray in this process with --workers CPUs",
     )
-    workers: int = field(default=0, metadata={"help": "CPUs of the local Ray, one scene each (0 = all cores)"})
-    max_retries: int = field(
-        default=3,
-        metadata={"help": "times Ray re-runs a scene whose worker process died (SIGKILL, lost node)"},
-    )
-    overwrite: bool = field(default=False, metadata={"help": "redo scenes that are already complete"})
+    workers: int = config_field(0, "CPUs of the local Ray, one scene each (0 = all cores)")
+    max_retries: int = config_field(3, "times Ray re-runs a scene whose worker process died (SIGKILL, lost node)")
+    overwrite: bool = config_field(False, "redo scenes that are already complete")
 
 
 @dataclass

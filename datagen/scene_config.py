@@ -9,13 +9,14 @@ naming the config field.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from datagen.cameras import PATHS, SAMPLINGS
 from datagen.dataset import BACKGROUNDS, OUTPUTS
 from datagen.render import LIGHTS
 from datagen.scene import UP_AXES
 from datagen.settings import SettingError, check_choice, check_folder_name
+from nerfkit.config import config_field
 
 __all__ = [
     "BACKGROUND_CHOICES",
@@ -44,110 +45,65 @@ UP_CHOICES = UP_AXES
 class MakeSceneConfig:
     """Settings of one generated scene; every field is also a ``--flag``."""
 
-    mesh: str | None = field(
-        default=None,
-        metadata={"help": "mesh file (OBJ+MTL, PLY, STL, OFF, GLB/GLTF); leave out to use --preset"},
+    mesh: str | None = config_field(None, "mesh file (OBJ+MTL, PLY, STL, OFF, GLB/GLTF); leave out to use --preset")
+    preset: str | None = config_field(None, "built-in scene (see `datagen list-presets`); 'primitives' when no --mesh")
+    scene: str | None = config_field(
+        None, "scene file of several objects (JSON, docs/scenes.md); instead of --mesh / --preset"
     )
-    preset: str | None = field(
-        default=None,
-        metadata={"help": "built-in scene (see `datagen list-presets`); 'primitives' when no --mesh"},
+    out: str = config_field("out/scene", "output dataset folder")
+    views: int = config_field(100, "number of training views")
+    val_views: int = config_field(10, "number of validation views")
+    test_views: int = config_field(20, "number of test views")
+    size: int = config_field(128, "image width and height in pixels")
+    width: int | None = config_field(None, "image width in pixels; leave out for --size")
+    height: int | None = config_field(None, "image height in pixels; leave out for --size")
+    fov: float = config_field(40.0, "horizontal field of view in degrees")
+    fov_y: float = config_field(0.0, "vertical field of view in degrees; 0 = square pixels (fl_y = fl_x)")
+    focal: float = config_field(
+        0.0, "focal length in pixels (fl_x = fl_y); 0 = from --fov; overrides --fov and --fov-y"
     )
-    scene: str | None = field(
-        default=None,
-        metadata={"help": "scene file of several objects (JSON, docs/scenes.md); instead of --mesh / --preset"},
+    cx: float = config_field(0.0, "principal point: offset in pixels from the image centre, to the right")
+    cy: float = config_field(0.0, "principal point: offset in pixels from the image centre, downwards")
+    supersample: int = config_field(3, "subsamples per pixel side (anti-aliasing; alpha = subsample coverage)")
+    background: str = config_field(
+        "white",
+        "RGB stored where alpha is 0 and the colour trainers should composite onto: "
+        "white|black|transparent (transparent: RGB 0, no preferred colour); the PNG is "
+        "RGBA with straight alpha in every case",
     )
-    out: str = field(default="out/scene", metadata={"help": "output dataset folder"})
-    views: int = field(default=100, metadata={"help": "number of training views"})
-    val_views: int = field(default=10, metadata={"help": "number of validation views"})
-    test_views: int = field(default=20, metadata={"help": "number of test views"})
-    size: int = field(default=128, metadata={"help": "image width and height in pixels"})
-    width: int | None = field(default=None, metadata={"help": "image width in pixels; leave out for --size"})
-    height: int | None = field(default=None, metadata={"help": "image height in pixels; leave out for --size"})
-    fov: float = field(default=40.0, metadata={"help": "horizontal field of view in degrees"})
-    fov_y: float = field(
-        default=0.0,
-        metadata={"help": "vertical field of view in degrees; 0 = square pixels (fl_y = fl_x)"},
+    hemisphere: bool = config_field(False, "cameras on the upper (z > 0) hemisphere only")
+    sampling: str = config_field("fibonacci", "view directions: fibonacci (spread evenly) or random (uniform)")
+    jitter: float = config_field(0.25, "random displacement of Fibonacci directions, as a fraction of their spacing")
+    radius: float = config_field(
+        0.0, "camera distance from the origin; 0 = chosen from --fov so the object fills about 90%% of the frame"
     )
-    focal: float = field(
-        default=0.0,
-        metadata={"help": "focal length in pixels (fl_x = fl_y); 0 = from --fov; overrides --fov and --fov-y"},
+    up: str = config_field("z", "mesh axis that points up: z or y")
+    seed: int = config_field(0, "seed of the camera sampling")
+    outputs: str = config_field(
+        "rgb,depth", "comma-separated outputs: rgb (required), depth, normal, instance (object ids)"
     )
-    cx: float = field(
-        default=0.0,
-        metadata={"help": "principal point: offset in pixels from the image centre, to the right"},
+    pose_noise_deg: float = config_field(
+        0.0,
+        "std (degrees) of a rotation of each training camera about a random axis; the "
+        "transforms hold the perturbed poses, transform_matrix_true the rendered ones",
     )
-    cy: float = field(
-        default=0.0,
-        metadata={"help": "principal point: offset in pixels from the image centre, downwards"},
+    pose_noise_frac: float = config_field(
+        0.0, "std of each training camera's centre displacement, as a fraction of its distance"
     )
-    supersample: int = field(
-        default=3,
-        metadata={"help": "subsamples per pixel side (anti-aliasing; alpha = subsample coverage)"},
+    lights: str = config_field(
+        "default",
+        "world-fixed lights: default (ambient + 3 directional), single (ambient + 1), "
+        "flat (unlit colours and textures)",
     )
-    background: str = field(
-        default="white",
-        metadata={
-            "help": "RGB stored where alpha is 0 and the colour trainers should composite onto: "
-            "white|black|transparent (transparent: RGB 0, no preferred colour); the PNG is "
-            "RGBA with straight alpha in every case"
-        },
-    )
-    hemisphere: bool = field(default=False, metadata={"help": "cameras on the upper (z > 0) hemisphere only"})
-    sampling: str = field(
-        default="fibonacci",
-        metadata={"help": "view directions: fibonacci (spread evenly) or random (uniform)"},
-    )
-    jitter: float = field(
-        default=0.25,
-        metadata={"help": "random displacement of Fibonacci directions, as a fraction of their spacing"},
-    )
-    radius: float = field(
-        default=0.0,
-        metadata={
-            "help": "camera distance from the origin; 0 = chosen from --fov so the object fills about 90%% of the frame"
-        },
-    )
-    up: str = field(default="z", metadata={"help": "mesh axis that points up: z or y"})
-    seed: int = field(default=0, metadata={"help": "seed of the camera sampling"})
-    outputs: str = field(
-        default="rgb,depth",
-        metadata={"help": "comma-separated outputs: rgb (required), depth, normal, instance (object ids)"},
-    )
-    pose_noise_deg: float = field(
-        default=0.0,
-        metadata={
-            "help": "std (degrees) of a rotation of each training camera about a random axis; the "
-            "transforms hold the perturbed poses, transform_matrix_true the rendered ones"
-        },
-    )
-    pose_noise_frac: float = field(
-        default=0.0,
-        metadata={"help": "std of each training camera's centre displacement, as a fraction of its distance"},
-    )
-    lights: str = field(
-        default="default",
-        metadata={
-            "help": "world-fixed lights: default (ambient + 3 directional), single (ambient + 1), "
-            "flat (unlit colours and textures)"
-        },
-    )
-    ambient: float = field(default=0.35, metadata={"help": "ambient light intensity (default and single lights)"})
-    path: str = field(
-        default="none",
-        metadata={"help": "also render a smooth camera path to transforms_path.json: none|orbit|spiral"},
-    )
-    path_views: int = field(default=60, metadata={"help": "number of views on --path"})
-    overwrite: bool = field(
-        default=False,
-        metadata={"help": "replace an existing --out (only once the new dataset is complete)"},
-    )
-    workers: int = field(
-        default=1,
-        metadata={
-            "help": "processes that render the views, each with its own OSMesa context; same files "
-            "as 1. Pays only with idle cores and 50+ views (1.35x for 80 views at 128 px on 2 idle "
-            "cores; no gain on a busy machine: bench/results/scaleout.md); 1 = in this process"
-        },
+    ambient: float = config_field(0.35, "ambient light intensity (default and single lights)")
+    path: str = config_field("none", "also render a smooth camera path to transforms_path.json: none|orbit|spiral")
+    path_views: int = config_field(60, "number of views on --path")
+    overwrite: bool = config_field(False, "replace an existing --out (only once the new dataset is complete)")
+    workers: int = config_field(
+        1,
+        "processes that render the views, each with its own OSMesa context; same files "
+        "as 1. Pays only with idle cores and 50+ views (1.35x for 80 views at 128 px on 2 idle "
+        "cores; no gain on a busy machine: bench/results/scaleout.md); 1 = in this process",
     )
 
 
