@@ -1,6 +1,10 @@
-"""The tiny sphere run shared by several test files (``tests/conftest.py`` exposes it as the
-``sphere_dataset`` / ``sphere_run`` fixtures): a 32x32 dataset of the built-in sphere and a
-200-step run of the default (grid) field on it, each made once per session."""
+"""The tiny sphere run shared by several test files: a 32x32 dataset of the built-in sphere and a
+200-step run of the grid field on it (``TINY`` sets ``field="grid"``; the default, ``--field
+auto``, would pick the SDF field, as the images have alpha).
+
+Each is made once per session and remembered here, in ``_CACHE``: the one cache of the tiny run.
+Tests get them through ``tests/conftest.py``'s ``sphere_dataset`` / ``sphere_run`` fixtures,
+which hold no state of their own."""
 
 from __future__ import annotations
 
@@ -51,7 +55,7 @@ TRAIN_STEPS = 200
 LOG_EVERY = 10
 MLP_SMALL = dict(field="mlp", n_layers=2, hidden=32, hidden_dir=16, skips=(), n_harmonic_xyz=4, n_harmonic_dir=2)
 
-_CACHE: dict[tuple[str, str], Path] = {}
+_CACHE: dict[tuple[str, str], Path] = {}  # (session root, "data" | "run") -> folder: the one cache
 
 
 def tiny_dataset(root: Path) -> Path:
@@ -70,7 +74,7 @@ def tiny_config(data: Path, out: Path, **kw) -> TrainConfig:
 
 
 def trained_run(root: Path) -> Path:
-    """A run of TRAIN_STEPS steps of the default (grid) field on the sphere (made once per session)."""
+    """A run of TRAIN_STEPS steps of the grid field on the sphere (made once per session)."""
     key = (str(root), "run")
     if key not in _CACHE:
         data = tiny_dataset(root)

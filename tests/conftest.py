@@ -1,10 +1,15 @@
 """Fixtures shared by several test files: tiny datasets and runs, each built once per session.
 
+Every one is read-only: a test that changes one copies it first (``copy_tree``).
+
 - ``cli_dataset``: the 32 px sphere of ``_badinput_util.TINY_SCENE``, made by the datagen CLI
-  in a subprocess (the bad-input and crash-safety tests).
+  in a subprocess (the bad-input, crash-safety, fault, fuzz, export and depth-map tests).
 - ``cli_run``: 5 steps of ``nerf train`` on it, in a subprocess (``TINY_TRAIN``).
-- ``sphere_dataset`` / ``sphere_run``: the 32x32 sphere of ``_tiny_run.py`` and its
-  200-step default-field run (the renderer, ``nerf render`` and report tests).
+- ``sphere_dataset`` / ``sphere_run``: the 32x32 sphere of ``_tiny_run.py`` (a folder) and its
+  200-step run of the grid field (``_tiny_run.TINY``; the default field is ``--field auto``);
+  the renderer, ``nerf render``, logger and training tests. ``_tiny_run``'s cache is the one
+  cache of both: these fixtures keep no state (so a test's module-level helper that calls
+  ``_tiny_run`` directly gets the same folders).
 - ``report_run``: 20 steps on that sphere, then ``eval psnr``, ``eval mesh``, ``eval geometry``
   and a 4-frame spiral, all in-process (the report and viewer tests).
 """
@@ -30,24 +35,27 @@ def cli_run(cli_dataset, tmp_path_factory) -> Path:
     return run
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture
 def sphere_dataset(tmp_path_factory) -> Path:
+    """The 32x32 sphere dataset folder (``_tiny_run.tiny_dataset``: made once per session)."""
     return tiny_dataset(tmp_path_factory.getbasetemp())
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture
 def sphere_run(tmp_path_factory) -> Path:
+    """The 200-step grid-field run on it (``_tiny_run.trained_run``: made once per session)."""
     return trained_run(tmp_path_factory.getbasetemp())
 
 
 @pytest.fixture(scope="session")
-def report_run(sphere_dataset, tmp_path_factory) -> Path:
+def report_run(tmp_path_factory) -> Path:
     from eval.cli import main as eval_main
     from nerf.cli import main as nerf_main
     from nerf.train import train
 
+    data = tiny_dataset(tmp_path_factory.getbasetemp())
     run = tmp_path_factory.getbasetemp() / "report_run"
-    train(tiny_config(sphere_dataset, run, iters=20, log_every=2, val_every=10), overwrite=True, progress=False)
+    train(tiny_config(data, run, iters=20, log_every=2, val_every=10), overwrite=True, progress=False)
     assert eval_main(["psnr", "--run", str(run)]) == 0
     # a 20-step run is not yet opaque enough for tsdf
     mesh = ["--out", str(run / "mesh.ply"), "--res", "48", "--method", "mc"]

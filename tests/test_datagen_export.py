@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _badinput_util import assert_user_error, diff_snapshots, edit_json, make_dataset, run_main, snapshot
+from _badinput_util import assert_user_error, diff_snapshots, edit_json, run_main, snapshot
 
 SPLITS = ("train", "val", "test")
 GL_TO_CV = np.diag([1.0, -1.0, -1.0])
@@ -131,16 +131,13 @@ def colmap_c2w_gl(qvec, tvec) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory) -> Path:
-    return make_dataset(tmp_path_factory.mktemp("export") / "ds")
-
-
-@pytest.fixture(scope="module")
-def exports(dataset) -> dict[str, Path]:
+def exports(cli_dataset, tmp_path_factory) -> dict[str, Path]:
+    """The three exports of conftest's ``cli_dataset`` (read-only: tests that change it copy it)."""
+    root = tmp_path_factory.mktemp("export")
     out = {}
     for fmt in ("colmap", "neus", "nerfstudio"):
-        p = dataset.parent / fmt
-        r = run_main("datagen", "export", "--data", dataset, "--format", fmt, "--out", p, "--points", "3000")
+        p = root / fmt
+        r = run_main("datagen", "export", "--data", cli_dataset, "--format", fmt, "--out", p, "--points", "3000")
         assert r.returncode == 0, r.stderr
         assert f"-> {p}" in r.stderr
         out[fmt] = p
@@ -150,12 +147,12 @@ def exports(dataset) -> dict[str, Path]:
 # ----------------------------------------------------------------------------- COLMAP
 
 
-def test_colmap_round_trip(dataset, exports):
+def test_colmap_round_trip(cli_dataset, exports):
     from PIL import Image
 
     root = exports["colmap"]
     cameras, images, points = read_colmap_text(root / "sparse" / "0")
-    views = source_views(dataset)
+    views = source_views(cli_dataset)
     assert len(images) == len(views) == 12 and sorted(p.name for p in (root / "images").iterdir()) == sorted(images)
     assert len(cameras) == 1
     for v in views:
@@ -169,7 +166,7 @@ def test_colmap_round_trip(dataset, exports):
         mask = np.asarray(Image.open(root / "masks" / f"{v['name']}.png"))
         assert np.array_equal(mask > 0, v["rgba"][..., 3] > 0.5) and set(np.unique(mask)) <= {0, 255}
     assert points.shape == (3000, 7)
-    assert mesh_distance(dataset / "mesh.ply", points[:, :3]).max() < 1e-5
+    assert mesh_distance(cli_dataset / "mesh.ply", points[:, :3]).max() < 1e-5
     assert np.all(points[:, 3:6] == (200, 120, 60))  # the sphere preset's one colour
     splits = json.loads((root / "splits.json").read_text())["splits"]
     for s in SPLITS:
@@ -178,12 +175,12 @@ def test_colmap_round_trip(dataset, exports):
     assert (root / "sparse" / "0" / "test.txt").read_text().split() == [f"test_r_{i:03d}.png" for i in range(2)]
 
 
-def test_colmap_pycolmap(dataset, exports):
+def test_colmap_pycolmap(cli_dataset, exports):
     pycolmap = pytest.importorskip("pycolmap")
     rec = pycolmap.Reconstruction(str(exports["colmap"] / "sparse" / "0"))
     assert (rec.num_cameras(), rec.num_images(), rec.num_points3D()) == (1, 12, 3000)
     by_name = {im.name: im for im in rec.images.values()}
-    for v in source_views(dataset):
+    for v in source_views(cli_dataset):
         im = by_name[f"{v['name']}.png"]
         r_w2c = np.asarray(im.cam_from_world().rotation.matrix())
         assert np.abs(r_w2c.T @ GL_TO_CV - v["c2w"][:3, :3]).max() < 1e-6
@@ -192,9 +189,9 @@ def test_colmap_pycolmap(dataset, exports):
         assert (cam.width, cam.height) == v["wh"] and tuple(cam.params) == v["k"]
 
 
-def test_colmap_distinct_intrinsics_and_split_fallback(dataset, tmp_path):
+def test_colmap_distinct_intrinsics_and_split_fallback(cli_dataset, tmp_path):
     """Another focal length in the test split is a second camera; without val, val_list = test's."""
-    ds = shutil.copytree(dataset, tmp_path / "ds")
+    ds = shutil.copytree(cli_dataset, tmp_path / "ds")
     edit_json(ds / "transforms_test.json", lambda m: m.update(fl_x=50.0, fl_y=51.0))
     out = tmp_path / "colmap"
     r = run_main("datagen", "export", "--data", ds, "--format", "colmap", "--out", out, "--splits", "train,test")
@@ -224,7 +221,7 @@ def neus_load_k_rt_from_p(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return intrinsics, pose
 
 
-def test_neus_round_trip(dataset, exports):
+def test_neus_round_trip(cli_dataset, exports):
     import cv2
     import trimesh
 
@@ -232,10 +229,10 @@ def test_neus_round_trip(dataset, exports):
     cams = np.load(root / "cameras_sphere.npz")
     images = sorted((root / "image").glob("*.png"))  # NeuS: sorted(glob('image/*.png'))
     masks = sorted((root / "mask").glob("*.png"))
-    views = source_views(dataset)
+    views = source_views(cli_dataset)
     assert len(images) == len(masks) == len(views) == 12
     sources = json.loads((root / "splits.json").read_text())["sources"]
-    verts = np.asarray(trimesh.load(dataset / "mesh.ply", process=False).vertices)
+    verts = np.asarray(trimesh.load(cli_dataset / "mesh.ply", process=False).vertices)
     by_name = {v["name"]: v for v in views}
     for idx, (img_path, mask_path) in enumerate(zip(images, masks)):
         v = by_name[sources[img_path.name]]
@@ -281,13 +278,13 @@ def read_nerfstudio(root: Path, split: str) -> list[dict]:
     return out
 
 
-def test_nerfstudio_round_trip(dataset, exports):
+def test_nerfstudio_round_trip(cli_dataset, exports):
     import open3d as o3d
 
     root = exports["nerfstudio"]
     meta = json.loads((root / "transforms.json").read_text())
     assert meta["camera_model"] in ("PINHOLE", "OPENCV")
-    views = source_views(dataset)
+    views = source_views(cli_dataset)
     for split in SPLITS:
         ours = [v for v in views if v["split"] == split]
         theirs = read_nerfstudio(root, split)
@@ -300,13 +297,13 @@ def test_nerfstudio_round_trip(dataset, exports):
             assert np.array_equal(f["depth"] > 0, v["depth"] > 0)  # 0: no surface, in both
     pcd = o3d.io.read_point_cloud(str(root / meta["ply_file_path"]))
     pts, rgb = np.asarray(pcd.points), np.round(np.asarray(pcd.colors) * 255)
-    assert len(pts) == 3000 and mesh_distance(dataset / "mesh.ply", pts).max() < 1e-5
+    assert len(pts) == 3000 and mesh_distance(cli_dataset / "mesh.ply", pts).max() < 1e-5
     assert np.all(rgb == (200, 120, 60))
 
 
-def test_nerfstudio_without_depth(dataset, tmp_path):
+def test_nerfstudio_without_depth(cli_dataset, tmp_path):
     """A dataset without depth maps: --depth auto writes none; --depth yes is an error."""
-    ds = shutil.copytree(dataset, tmp_path / "ds")
+    ds = shutil.copytree(cli_dataset, tmp_path / "ds")
     for s in SPLITS:
         edit_json(ds / f"transforms_{s}.json", lambda m: [f.pop("depth_path") for f in m["frames"]])
     out = tmp_path / "ns"
@@ -334,8 +331,8 @@ def test_nerfstudio_without_depth(dataset, tmp_path):
         ("no_data", ["--data", "required"]),
     ],
 )
-def test_bad_input(dataset, tmp_path, case, needles):
-    args = {"data": dataset, "format": "colmap", "out": tmp_path / "out"}
+def test_bad_input(cli_dataset, tmp_path, case, needles):
+    args = {"data": cli_dataset, "format": "colmap", "out": tmp_path / "out"}
     if case == "not_a_dataset":
         args["data"] = tmp_path / "empty"
         args["data"].mkdir()
@@ -355,7 +352,7 @@ def test_bad_input(dataset, tmp_path, case, needles):
     assert diff_snapshots(before, snapshot(tmp_path)) == []  # nothing written, no temporary left
 
 
-def test_overwrite_background_masks_points(dataset, tmp_path):
+def test_overwrite_background_masks_points(cli_dataset, tmp_path):
     """--overwrite replaces; --background black composites on black; --masks false, --points 0."""
     from PIL import Image
 
@@ -363,12 +360,12 @@ def test_overwrite_background_masks_points(dataset, tmp_path):
     out.mkdir()
     (out / "old.txt").write_text("old")
     flags = ["--background", "black", "--masks", "false", "--points", "0", "--overwrite", "true"]
-    r = run_main("datagen", "export", "--data", dataset, "--format", "colmap", "--out", out, *flags)
+    r = run_main("datagen", "export", "--data", cli_dataset, "--format", "colmap", "--out", out, *flags)
     assert r.returncode == 0, r.stderr
     assert not (out / "old.txt").exists() and not (out / "masks").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
     assert read_colmap_text(out / "sparse" / "0")[2].shape == (0, 7)
-    for v in source_views(dataset):
+    for v in source_views(cli_dataset):
         img = np.asarray(Image.open(out / "images" / f"{v['name']}.png")).astype(np.int64)
         assert np.abs(img - composite_uint8(v["rgba"], (0, 0, 0))).max() <= 1
         assert np.all(img[v["rgba"][..., 3] == 0] == 0)
