@@ -128,7 +128,7 @@ def render_splits(cfg: MakeSceneConfig, geo: Geometry, plan: CameraPlan, outputs
             for fr, noisy in zip(split_frames, plan.noisy[split], strict=True):
                 fr["transform_matrix_true"] = fr["transform_matrix"]
                 fr["transform_matrix"] = noisy
-        meta = dataset.split_json(
+        meta = dataset.transforms_json(
             split_frames, k.width, k.height, k.fx, k.fy, k.cx, k.cy, plan.aabb, plan.near, plan.far, "mesh.ply"
         )
         dataset.write_json(tmp / f"transforms_{split}.json", meta)

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
-MESH_DIR = __import__("pathlib").Path(__file__).parent / "data" / "meshes"
+MESH_DIR = Path(__file__).parent / "data" / "meshes"
 
 
 def project(xyz_world: np.ndarray, c2w: np.ndarray, fx, fy, cx, cy) -> tuple[np.ndarray, np.ndarray]:

@@ -99,6 +99,9 @@ NAMES = [
 ]
 
 
+ONE_VIEW = ["--size", "16", "--views", "1", "--val-views", "0", "--test-views", "0"]  # the smallest scene
+
+
 def _assert_one_line_error(proc: subprocess.CompletedProcess, names: str) -> None:
     assert proc.returncode != 0
     assert "Traceback" not in proc.stderr
@@ -112,24 +115,8 @@ def _assert_one_line_error(proc: subprocess.CompletedProcess, names: str) -> Non
 def test_bad_input_fails_on_one_line(tmp_path, case):
     args, names = _bad_inputs(tmp_path)[case]
     out = tmp_path / "out"
-    proc = (
-        _run(
-            "make-scene",
-            *args,
-            "--out",
-            str(out),
-            "--size",
-            "16",
-            "--views",
-            "1",
-            "--val-views",
-            "0",
-            "--test-views",
-            "0",
-        )
-        if case not in ("size 0", "views -1", "not a number")
-        else _run("make-scene", *args, "--out", str(out))
-    )
+    small = ONE_VIEW if case not in ("size 0", "views -1", "not a number") else []
+    proc = _run("make-scene", *args, "--out", str(out), *small)
     _assert_one_line_error(proc, names)
     assert not out.exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out")]  # no temp left
@@ -196,21 +183,6 @@ def test_make_scene_prints_throughput_and_list_presets(tmp_path):
 def test_no_opengl_is_one_line_error(tmp_path):
     env = {**os.environ, "PYOPENGL_PLATFORM": "no-such-platform"}
     out = tmp_path / "o"
-    proc = _run(
-        "make-scene",
-        "--preset",
-        "sphere",
-        "--out",
-        str(out),
-        "--size",
-        "16",
-        "--views",
-        "1",
-        "--val-views",
-        "0",
-        "--test-views",
-        "0",
-        env=env,
-    )
+    proc = _run("make-scene", "--preset", "sphere", "--out", str(out), *ONE_VIEW, env=env)
     _assert_one_line_error(proc, "cannot start OpenGL")
     assert list(tmp_path.iterdir()) == []

@@ -60,7 +60,7 @@ from datagen.dataset.schema import (
     Frames,
 )
 from datagen.dataset.validation import MAX_BOX_REACH, check_box_reach
-from datagen.dataset.writer import split_json, write_instance, write_json
+from datagen.dataset.writer import transforms_json, write_instance, write_json
 from nerfkit.errors import DatasetError
 
 __all__ = [
@@ -90,7 +90,7 @@ __all__ = [
     "read_image",
     "read_instance",
     "scene_background",
-    "split_json",
+    "transforms_json",
     "undistort",
     "write_instance",
     "write_json",

@@ -23,7 +23,7 @@ def write_instance(path: Path, ids: np.ndarray, n_objects: int) -> None:
         Image.fromarray(ids.astype(np.uint16)).save(path)  # mode I;16
 
 
-def split_json(
+def transforms_json(
     frames: list[dict],
     width: int,
     height: int,
