@@ -24,41 +24,42 @@ import json
 import os
 import re
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
+from nerfkit.config import config_field
 from nerfkit.errors import UserError
+
+__all__ = [
+    "RAY_HINT",
+    "MakeScenesConfig",
+    "SceneJob",
+    "make_scenes",
+    "parse_manifest",
+    "summary",
+]
 
 RAY_HINT = 'datagen make-scenes needs Ray: pip install -e ".[cluster]" (or pip install "ray>=2.10")'
 _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.+-]*$")
-_SET_HERE = ("out", "overwrite")  # make-scene fields that make-scenes sets itself
 
 
 @dataclass
 class MakeScenesConfig:
     """Settings of ``datagen make-scenes``; every field is also a ``--flag``."""
 
-    manifest: str = field(
-        default="",
-        metadata={
-            "help": "JSON-lines file, one scene per line: name, mesh or preset, and any "
-            "make-scene option by its field name (relative mesh paths: from the manifest's folder)"
-        },
+    manifest: str = config_field(
+        "",
+        "JSON-lines file, one scene per line: name, mesh or preset, and any "
+        "make-scene option by its field name (relative mesh paths: from the manifest's folder)",
     )
-    out: str = field(default="out/scenes", metadata={"help": "folder of the datasets: OUT/<name>/"})
-    ray_address: str = field(
-        default="",
-        metadata={
-            "help": "join a running Ray cluster: auto or HOST:PORT; empty = start a local Ray in "
-            "this process with --workers CPUs"
-        },
+    out: str = config_field("out/scenes", "folder of the datasets: OUT/<name>/")
+    ray_address: str = config_field(
+        "",
+        "join a running Ray cluster: auto or HOST:PORT; empty = start a local Ray in this process with --workers CPUs",
     )
-    workers: int = field(default=0, metadata={"help": "CPUs of the local Ray, one scene each (0 = all cores)"})
-    max_retries: int = field(
-        default=3,
-        metadata={"help": "times Ray re-runs a scene whose worker process died (SIGKILL, lost node)"},
-    )
-    overwrite: bool = field(default=False, metadata={"help": "redo scenes that are already complete"})
+    workers: int = config_field(0, "CPUs of the local Ray, one scene each (0 = all cores)")
+    max_retries: int = config_field(3, "times Ray re-runs a scene whose worker process died (SIGKILL, lost node)")
+    overwrite: bool = config_field(False, "redo scenes that are already complete")
 
 
 @dataclass
@@ -108,7 +109,8 @@ def parse_manifest(path: Path, out: Path, overwrite: bool) -> list[SceneJob]:
 
 def _read_line(job: SceneJob, line: str, path: Path, out: Path, overwrite: bool, seen: set[str]) -> None:
     """Fill ``job`` from one manifest line: its name and config, or its one-line error."""
-    from datagen.make_scene import MakeSceneConfig, SettingError, validate
+    from datagen.scene_config import WHERE_FIELDS, MakeSceneConfig, validate
+    from datagen.settings import SettingError
     from nerfkit.config import config_from_dict
 
     source = job.source
@@ -129,7 +131,7 @@ def _read_line(job: SceneJob, line: str, path: Path, out: Path, overwrite: bool,
         job.error = f"{source}: name: {name!r} appears on an earlier line"
         return
     seen.add(name)
-    here = [k for k in values if k.replace("-", "_") in _SET_HERE]
+    here = [k for k in values if k.replace("-", "_") in WHERE_FIELDS]
     if here:
         job.error = f"{source}: {here[0]}: set by make-scenes (OUT/<name>, --overwrite), not per line"
         return
