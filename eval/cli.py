@@ -10,16 +10,26 @@ from nerfkit.config import add_config_args, config_from_args
 
 # command: (module of the command layer, config dataclass, function, help)
 COMMANDS = {
-    "psnr": ("eval.commands", "PsnrConfig", "eval_psnr", "image metrics of a run's renders, or of two image folders"),
+    "psnr": (
+        "eval.commands.psnr",
+        "PsnrConfig",
+        "eval_psnr",
+        "image metrics of a run's renders, or of two image folders",
+    ),
     "mesh": (
-        "eval.commands",
+        "eval.commands.mesh",
         "MeshConfig",
         "eval_mesh",
         "extract a colored mesh from a run (TSDF fusion of rendered depth, or marching cubes)",
     ),
-    "geometry": ("eval.commands", "GeometryConfig", "eval_geometry", "Chamfer / F-score of a mesh against the GT"),
+    "geometry": (
+        "eval.commands.geometry",
+        "GeometryConfig",
+        "eval_geometry",
+        "Chamfer / F-score of a mesh against the GT",
+    ),
     "report": (
-        "eval.commands",
+        "eval.commands.report",
         "ReportConfig",
         "eval_report",
         "one self-contained HTML page of a run (RUN/report.html)",

@@ -31,7 +31,7 @@ def depth_files(images: dict[str, Path]) -> dict[str, Path]:
 
     Parameters
     ----------
-    images : image file name -> path (``eval.psnr.image_files``)
+    images : image file name -> path (``eval.views.image_files``)
 
     Raises ``ValueError`` when an image has both a ``.npy`` and a ``.png`` depth map.
     """
@@ -106,3 +106,12 @@ def ray_to_z(depth_ray: np.ndarray, fx: float, fy: float, cx: float, cy: float) 
     v = (np.arange(h) + 0.5 - cy) / fy
     norm = np.sqrt(u[None, :] ** 2 + v[:, None] ** 2 + 1.0)
     return np.asarray(depth_ray, np.float64) / norm
+
+
+__all__ = [
+    "DEPTH_SUFFIXES",
+    "depth_files",
+    "is_depth_file",
+    "ray_to_z",
+    "read_depth_map",
+]

@@ -156,3 +156,13 @@ def depth_mae(pred_depth, gt_depth, mask=None) -> float:
     if not np.all(np.isfinite(p[sel])):
         raise ValueError(f"pred_depth of shape {p.shape} has NaN or Inf values inside the mask")
     return float(np.mean(np.abs(p[sel] - g[sel])))
+
+
+__all__ = [
+    "depth_mae",
+    "masked_mse",
+    "masked_psnr",
+    "mse",
+    "psnr",
+    "ssim",
+]

@@ -105,3 +105,10 @@ def subsample(points: np.ndarray, normals: np.ndarray | None, n_max: int, seed: 
         return points, normals
     idx = np.sort(np.random.default_rng(seed).choice(len(points), int(n_max), replace=False))
     return points[idx], None if normals is None else normals[idx]
+
+
+__all__ = [
+    "POINT_EXTS",
+    "load_points",
+    "subsample",
+]

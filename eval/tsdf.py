@@ -181,3 +181,10 @@ def render_training_depths(run, frames, min_opacity: float = 0.5, stride: int = 
     return dict(
         depths=np.stack(depths), colors=np.stack(colors), c2w=np.asarray(frames.c2w, np.float32)[idx], intrinsics=K
     )
+
+
+__all__ = [
+    "GL_TO_CV",
+    "fuse_depth_maps",
+    "render_training_depths",
+]

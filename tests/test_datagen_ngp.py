@@ -188,7 +188,7 @@ def test_downscale_must_be_a_whole_number(tmp_path, bad):
 
 
 def test_a_capture_has_no_mask_for_eval_psnr(tmp_path, capsys):
-    from eval.commands import _has_mask
+    from eval.commands.psnr import _has_mask
 
     frames = load_dataset(_capture(tmp_path, _flat(3))).splits["train"]
     assert not _has_mask(frames, frames.n)

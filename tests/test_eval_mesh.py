@@ -10,14 +10,8 @@ import pytest
 import torch
 from torch import nn
 
-from eval.mesh import (
-    clean_mesh,
-    color_vertices,
-    default_level,
-    density_grid,
-    extract_mesh,
-    marching_cubes_grid,
-)
+from eval.marching_cubes import default_level, density_grid, extract_mesh, marching_cubes_grid
+from eval.mesh_cleanup import clean_mesh, color_vertices
 from nerfkit.errors import UserError
 from nerfkit.mesh import export_mesh
 

@@ -10,7 +10,9 @@ import pytest
 import torch
 
 from datagen.cameras import fibonacci_directions
-from eval.mesh import clean_mesh, decimate, extract_mesh, fill_interior
+from eval.flood_fill import fill_interior
+from eval.marching_cubes import extract_mesh
+from eval.mesh_cleanup import clean_mesh, decimate
 from eval.tsdf import fuse_depth_maps
 from nerfkit.cameras import look_at_c2w
 

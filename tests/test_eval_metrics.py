@@ -88,7 +88,7 @@ def test_view_metrics_depth_scores_expected_and_median_depth():
     """Hand-built 8 x 8 view: GT depth 2 on the 32-pixel foreground (alpha 1), no hit elsewhere.
     The expected depth is scored on the whole foreground; the median only where the render has
     one (> 0), with the rest counted as its miss fraction, not as an error of the whole depth."""
-    from eval.psnr import view_metrics
+    from eval.views import view_metrics
 
     gt = np.zeros((8, 8, 4))
     gt[:4, :, 3] = 1.0

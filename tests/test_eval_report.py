@@ -61,7 +61,7 @@ def test_report_has_every_piece(report_run, report_page):
     assert 'alt="geometry.png" src="data:image/png;base64,' in html
     assert 'alt="training curves" src="data:image/png;base64,' in html
     geo = json.loads((report_run / "geometry.json").read_text())
-    from eval.report import _fmt
+    from eval.report.sections import _fmt
 
     assert _fmt(geo["fscore"]) in html  # the page's number format (small values in e-notation)
     scene = _scene_data(html)

@@ -79,7 +79,27 @@ def test_debug_prints_the_traceback_on_every_command(module, argv, tmp_path, mon
     assert debug.stderr.strip().splitlines()[-1] == plain.stderr.strip()
 
 
-EVAL_LIBRARIES = ("psnr", "mesh", "tsdf", "geometry", "report", "metrics", "points", "depthmaps")
+EVAL_LIBRARIES = (
+    "__init__",
+    "views",
+    "metrics",
+    "depthmaps",
+    "mesh",
+    "marching_cubes",
+    "flood_fill",
+    "mesh_cleanup",
+    "tsdf",
+    "geometry",
+    "geometry_pictures",
+    "points",
+    "report/__init__",
+    "report/page",
+    "report/sections",
+    "report/pictures",
+    "report/scene3d",
+    "report/assets",
+    "report/run_files",
+)
 
 
 def _raised_text(node: ast.Raise) -> str:
@@ -99,20 +119,17 @@ def _command_code(n: ast.AST) -> str | None:
 @pytest.mark.parametrize("name", EVAL_LIBRARIES)
 def test_eval_libraries_hold_no_command_code(name):
     """eval's library modules: no config class, no print, no flag name in an error; the
-    commands live in eval/commands.py."""
+    commands live in eval/commands/ (and the fields of eval mesh's options, flags of their own,
+    in eval/mesh_options.py)."""
     tree = ast.parse((ROOT / "eval" / f"{name}.py").read_text())
     bad = [f"line {n.lineno}: {_command_code(n)}" for n in ast.walk(tree) if _command_code(n)]
     assert not bad, bad
 
 
-def test_mesh_config_defaults_are_run_mesh_defaults():
-    """eval mesh's flags and the library's run_mesh parameters have the same defaults."""
-    import dataclasses
-    import inspect
-
-    from eval.commands import MESH_COMMAND_FIELDS, MeshConfig
-    from eval.mesh import run_mesh
-
-    params = {k: p.default for k, p in inspect.signature(run_mesh).parameters.items() if k not in ("run", "log")}
-    fields = {f.name: f.default for f in dataclasses.fields(MeshConfig) if f.name not in MESH_COMMAND_FIELDS}
-    assert params == fields
+def test_every_eval_module_is_a_library_or_a_command():
+    """Each module of eval/ is in EVAL_LIBRARIES (checked above) or is command code: the command
+    line, eval/commands/, and eval mesh's options (fields with their flags' help)."""
+    root = ROOT / "eval"
+    modules = {p.relative_to(root).with_suffix("").as_posix() for p in root.rglob("*.py")}
+    commands = {m for m in modules if m.startswith("commands/")} | {"__main__", "cli", "mesh_options"}
+    assert modules - commands == set(EVAL_LIBRARIES)

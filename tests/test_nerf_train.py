@@ -20,7 +20,7 @@ from _badinput_util import run_main
 from _tiny_run import LOG_EVERY, MLP_SMALL, TINY, TRAIN_STEPS, tiny_config, tiny_dataset, trained_run
 
 from datagen.dataset import load_dataset
-from eval.psnr import mean_metrics, view_metrics
+from eval.views import mean_metrics, view_metrics
 from nerf.checkpoint import config_from_dict, list_checkpoints, load_run, read_checkpoint
 from nerf.config import PRESETS, TrainConfig
 from nerf.renderer import render_image
@@ -277,7 +277,7 @@ def test_train_cli_preset_named_in_the_config_file(data_dir, tmp_path):
 
 
 def _sphere_depth_metrics(run: Path) -> dict:
-    """``eval psnr``'s depth metrics (``eval.psnr.view_metrics``, averaged over the test views) of
+    """``eval psnr``'s depth metrics (``eval.views.view_metrics``, averaged over the test views) of
     ``run`` against datagen's analytic depth maps of the unit sphere, relative to the diagonal of
     its bounding box: ``depth_mae_rel`` (expected depth, inside the mask), ``depth_median_mae_rel``
     (where the median exists) and ``depth_median_miss`` (the share of the mask where it does not).
@@ -358,9 +358,9 @@ def test_tiny_sdf_run_sparse_render_matches_its_reference(sdf_run_dir):
 def test_tiny_sdf_run_meshes_to_the_unit_sphere(sdf_run_dir, method):
     """``eval mesh`` of the SDF run, both extractors: one closed surface whose vertices lie on
     the unit sphere (the built-in scene) to a few per cent of its radius."""
-    from eval.mesh import run_mesh
+    from eval.mesh import MeshOptions, run_mesh
 
-    m = run_mesh(load_run(sdf_run_dir), method=method, res=64, progress=False)
+    m = run_mesh(load_run(sdf_run_dir), MeshOptions(method=method, res=64, progress=False))
     r = np.linalg.norm(np.asarray(m.vertices), axis=1)
     assert len(m.faces) > 100 and np.isfinite(r).all()
     assert abs(float(np.median(r)) - 1.0) < 0.02 and float(np.percentile(np.abs(r - 1.0), 95)) < 0.06, (

@@ -1,7 +1,8 @@
-"""Image metrics of rendered views against a dataset split, or of two image folders (library).
+"""Scoring views: rendered views against a dataset split, or two image folders matched by name (library).
 
-The ``eval psnr`` command (its config, the two modes, printing, metrics.json) is in
-:mod:`eval.commands`; what it does:
+The metric functions (PSNR, SSIM, depth errors) are :mod:`eval.metrics`. The ``eval psnr``
+command (its config, the two modes, printing, metrics.json) is :mod:`eval.commands.psnr`; what
+it does:
 
 Run mode (``--run RUN``) renders every view of ``--split`` from the run's newest checkpoint,
 composites the ground-truth RGBA on the run's eval background (``rgb * a + bg * (1 - a)``) and
@@ -259,3 +260,19 @@ def render_view(run, frames, i: int, background, chunk: int, supersample: int = 
     )
     rgb = np.clip(out["rgb"].cpu().numpy().astype(np.float64), 0, 1)
     return {"rgb": rgb, **{k: out[k].cpu().numpy() for k in ("depth", "depth_median", "opacity")}}
+
+
+__all__ = [
+    "ERROR_VMAX",
+    "IMAGE_SUFFIXES",
+    "check_same_names",
+    "compare_images",
+    "compare_to_dataset",
+    "comparison_png",
+    "frame_key",
+    "image_files",
+    "mean_metrics",
+    "render_view",
+    "scene_diagonal",
+    "view_metrics",
+]
