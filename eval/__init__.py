@@ -12,8 +12,9 @@ Library modules (plain functions; they raise ``ValueError`` / ``FileNotFoundErro
   (``geometry.png``), :mod:`eval.points` (point clouds);
 * the report page: :mod:`eval.report`.
 
-The commands (one config dataclass and one function each) are :mod:`eval.commands`; the command
-line is :mod:`eval.cli`. The names below are imported on first use, so ``import eval`` stays light.
+The commands (one config dataclass and one function each) are :mod:`eval.commands`, with their own
+``__all__``; the command line is :mod:`eval.cli`. The library names below are imported on first
+use, so ``import eval`` stays light.
 """
 
 from __future__ import annotations
@@ -21,18 +22,6 @@ from __future__ import annotations
 import importlib
 
 _API = {
-    "eval.commands": (
-        "GeometryConfig",
-        "MeshConfig",
-        "PsnrConfig",
-        "ReportConfig",
-        "eval_geometry",
-        "eval_mesh",
-        "eval_psnr",
-        "eval_report",
-        "eval_run",
-        "mesh_from_run",
-    ),
     "eval.depthmaps": ("ray_to_z", "read_depth_map"),
     "eval.flood_fill": ("fill_interior",),
     "eval.geometry": ("compare_meshes", "compare_points", "depth_points", "sample_surface"),

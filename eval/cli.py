@@ -66,5 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     return run_main(_main, argv)
 
 
+__all__ = ["COMMANDS", "main"]
+
+
 if __name__ == "__main__":
     raise SystemExit(main())
