@@ -254,9 +254,9 @@ def case_sdf_dense_sampler(tmp):
     )
 
 
-def _flag_case(flag, value):
+def _flag_case(flag, value, problem="must be positive"):
     def build(tmp):
-        return "nerf", _train(tmp, None, flag, value), [flag, "must be positive", str(value)]
+        return "nerf", _train(tmp, None, flag, value), [flag, problem, str(value)]
 
     return build
 
@@ -488,7 +488,7 @@ CASES = {
     "unknown_flag": case_unknown_flag,
     "rays_0": _flag_case("--rays", 0),
     "rays_neg": _flag_case("--rays", -5),
-    "iters_neg": _flag_case("--iters", -1),
+    "iters_neg": _flag_case("--iters", -1, "must be >= 0"),
     "distortion_decay_0": _flag_case("--distortion-decay", 0.0),
     "sdf_width_end_0": _flag_case("--sdf-width-end", 0.0),
     "sdf_width_start_neg": _flag_case("--sdf-width-start", -1.0),
