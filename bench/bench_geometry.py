@@ -83,9 +83,9 @@ def run_job(scene: str, data: Path, name: str, overrides: dict, minutes: float, 
 
     from datagen.dataset import load_dataset
     from eval.commands import PsnrConfig, eval_run
-    from nerf.checkpoint import load_run
-    from nerf.config import TrainConfig
     from nerf.train import train, validate
+    from nerf.train.checkpoint import load_run
+    from nerf.train.config import TrainConfig
     from nerfkit.mesh import load_mesh
 
     torch.set_num_threads(args.threads)

@@ -143,10 +143,10 @@ def job_nerf(job: dict) -> dict:
     import torch
 
     from datagen.dataset import load_dataset
-    from nerf.checkpoint import background_color
-    from nerf.config import TrainConfig
     from nerf.renderer import render_image
     from nerf.train import train
+    from nerf.train.checkpoint import background_color
+    from nerf.train.config import TrainConfig
 
     torch.set_num_threads(job["threads"])
     out = CACHE / "runs" / f"{job['scene']}-{job['config']}"
@@ -191,7 +191,7 @@ def job_nerf(job: dict) -> dict:
 
     state["mark"] = _cpu_seconds()
     res = train(cfg, progress=False, overwrite=True, callback=callback)
-    from nerf.checkpoint import load_run
+    from nerf.train.checkpoint import load_run
 
     model = load_run(out).model
     final = _Evaluator(test, range(test.n), bg).psnr(lambda i: render(model, i))

@@ -20,7 +20,7 @@ extrinsics, and its samplers cast rays through *integer* pixel coordinates. So
 ``w2c = inverse(c2w @ diag(1, -1, -1, 1))`` and ``cx_kornia = cx - 0.5`` (same for y): kornia's
 ray through integer pixel (i, j) is then ours through (i + 0.5, j + 0.5). kornia's ray of pixel
 p starts at the point of z-depth ``near`` and its direction spans ``near`` to ``far``:
-``o_k = o + near * d``, ``d_k = (far - near) * d`` with our (o, d) from ``nerf.rays``.
+``o_k = o + near * d``, ``d_k = (far - near) * d`` with our (o, d) from ``nerf.render.rays``.
 :func:`check_rays` asserts exactly that for one camera.
 """
 
@@ -84,7 +84,7 @@ def check_rays(frames, near: float, far: float, view: int = 0, atol: float = 1e-
     """Assert kornia's rays through every pixel of one camera equal ours; returns the max error."""
     from kornia.nerf.samplers import UniformRaySampler
 
-    from nerf.rays import image_rays
+    from nerf.render.rays import image_rays
 
     cams = to_kornia_cameras(frames.c2w, frames.fx, frames.fy, frames.cx, frames.cy, frames.width, frames.height)
     one = _select(cams, [view])
@@ -95,7 +95,7 @@ def check_rays(frames, near: float, far: float, view: int = 0, atol: float = 1e-
     err_d = float((s.directions - (far - near) * d).abs().max())
     scale = float(max(1.0, o.abs().max(), far))
     assert err_o < atol * scale and err_d < atol * scale, (
-        f"kornia rays differ from nerf.rays: origin error {err_o:.3g}, direction error {err_d:.3g}"
+        f"kornia rays differ from nerf.render.rays: origin error {err_o:.3g}, direction error {err_d:.3g}"
     )
     # the same through the sampler used for evaluation (integer pixels, view-major)
     v, u = np.meshgrid(np.arange(frames.height), np.arange(frames.width), indexing="ij")

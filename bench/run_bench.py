@@ -144,7 +144,7 @@ class EvalSet:
         import numpy as np
         import torch
 
-        from nerf.checkpoint import background_color
+        from nerf.train.checkpoint import background_color
         from nerfkit.image import composite
 
         rng = np.random.default_rng(seed)
@@ -179,7 +179,7 @@ class EvalSet:
     def ours_rays(self):
         import torch
 
-        from nerf.rays import camera_rays
+        from nerf.render.rays import camera_rays
 
         f = self.frames
         os_, ds_ = [], []
@@ -198,8 +198,8 @@ def render_ours(model, cfg, es: EvalSet, chunk: int):
     """Our renderer on an EvalSet: returns rgb (n_views, n, 3) and n_evals (n_views, n)."""
     import torch
 
-    from nerf.checkpoint import background_color
-    from nerf.renderer import render_image, render_rays
+    from nerf.render import render_image, render_rays
+    from nerf.train.checkpoint import background_color
 
     bg = background_color(cfg.background)
     was_training = model.training
@@ -209,19 +209,19 @@ def render_ours(model, cfg, es: EvalSet, chunk: int):
             f = es.frames
             outs = [
                 render_image(
-                    model, torch.from_numpy(f.c2w[vi]), f.intrinsics(vi), f.width, f.height, cfg, bg, chunk=chunk
+                    model, torch.from_numpy(f.c2w[vi]), f.intrinsics(vi), f.width, f.height, cfg.render, bg, chunk=chunk
                 )
                 for vi in es.views
             ]
-            rgb = torch.stack([o["rgb"].reshape(-1, 3) for o in outs])
-            nev = torch.stack([o["n_evals"].reshape(-1) for o in outs])
+            rgb = torch.stack([o.rgb.reshape(-1, 3) for o in outs])
+            nev = torch.stack([o.n_evals.reshape(-1) for o in outs])
         else:
             o, d = es.ours_rays()
             rs, ns = [], []
             for i in range(0, o.shape[0], chunk):
-                out = render_rays(model, o[i : i + chunk], d[i : i + chunk], cfg, False, bg)
-                rs.append(out["rgb"])
-                ns.append(out["n_evals"])
+                out = render_rays(model, o[i : i + chunk], d[i : i + chunk], cfg.render, background=bg)
+                rs.append(out.rgb)
+                ns.append(out.n_evals)
             rgb = torch.cat(rs).view(len(es.views), -1, 3)
             nev = torch.cat(ns).view(len(es.views), -1)
     if was_training:
@@ -240,7 +240,7 @@ def _time_points(budget: float, extra: bool) -> list[float]:
 
 
 def _train_cfg(name: str, data: Path, out: Path, job: dict):
-    from nerf.config import preset_config
+    from nerf.train.config import preset_config
 
     preset, over = CONFIGS[name]
     cfg = preset_config(preset)
@@ -265,7 +265,7 @@ def bare_field_rate(model, cfg, n_points: int, reps: int = 3, seed: int = 1234) 
     uniform points in the box with random unit directions (median of ``reps``)."""
     import torch
 
-    from nerf.renderer import _autocast
+    from nerf.render.options import autocast as _autocast
 
     g = torch.Generator().manual_seed(seed)
     aabb = model.aabb
@@ -368,7 +368,7 @@ def job_train(job: dict) -> dict:
     res.update(_train_stats(metrics_path, cfg.rays, result, step_walls))
     res["series"], res["probes"] = series, probes
     # final evaluation on every test view (a pixel subset of them where that would be too slow)
-    from nerf.checkpoint import load_run
+    from nerf.train.checkpoint import load_run
 
     loaded = load_run(run)
     model = loaded.model
@@ -498,8 +498,8 @@ def job_dense(job: dict) -> dict:
     import torch
 
     from datagen.dataset import load_dataset
-    from nerf.checkpoint import load_run
     from nerf.train import train
+    from nerf.train.checkpoint import load_run
 
     torch.set_num_threads(job["threads"])
     data = Path(job["data"])

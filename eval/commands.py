@@ -88,7 +88,7 @@ def eval_run(cfg: PsnrConfig) -> dict:
     from tqdm import tqdm
 
     from eval.psnr import comparison_png, mean_metrics, render_view, scene_diagonal, view_metrics
-    from nerf.checkpoint import load_run_checked
+    from nerf.train.checkpoint import load_run_checked
     from nerfkit.image import PSNR_CAP_DB, composite
 
     run = load_run_checked(cfg.run)
@@ -356,7 +356,7 @@ def eval_mesh(cfg: MeshConfig) -> Path:
         raise UserError(f"--level-transmittance: must be in (0, 1), got {cfg.level_transmittance}")
     if cfg.smooth < 0:
         raise UserError(f"--smooth: must be >= 0, got {cfg.smooth}")
-    from nerf.checkpoint import load_run_checked
+    from nerf.train.checkpoint import load_run_checked
     from nerfkit.mesh import export_mesh
 
     run = load_run_checked(cfg.run)
@@ -465,7 +465,7 @@ def _resolve_inputs(cfg: GeometryConfig):
         run_dir = Path(cfg.run)
         mesh_path = run_dir / "mesh.ply"
         if data_dir is None or not mesh_path.is_file():
-            from nerf.checkpoint import load_run_checked
+            from nerf.train.checkpoint import load_run_checked
 
             run = load_run_checked(run_dir)
             data_dir = data_dir or Path(run.data_dir)
@@ -515,7 +515,7 @@ def check_run_dir(run_dir: str | Path) -> tuple[Path, dict]:
     The report reads files only (no checkpoint is needed), so a run that has just started, with
     a config and nothing else, is a run.
     """
-    from nerf.checkpoint import read_run_json
+    from nerf.train.checkpoint import read_run_json
 
     if not str(run_dir):
         raise UserError("--run: required (a run directory)")

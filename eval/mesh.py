@@ -83,8 +83,8 @@ def calibrated_level(
     """
     import torch
 
-    from nerf.rays import camera_rays, ray_aabb
-    from nerf.volrend import render_transmittance
+    from nerf.render.rays import camera_rays, ray_aabb
+    from nerf.render.volrend import render_transmittance
 
     dev = model.aabb.device
     alpha = torch.from_numpy(frames.images[..., 3]).reshape(-1)
@@ -603,10 +603,10 @@ def _mc_from_run(run, fld, res, level, occ, device, progress, log, *, chunk, pad
     grid, axes = density_grid(fld.density, aabb, res, chunk, occ, progress, device)
     if smooth > 0:
         step = np.array([a[1] - a[0] for a in axes])  # extraction voxel per axis
-        r = getattr(fld, "res_density", None)
+        r = fld.grid_resolution
         voxel = (aabb[1] - aabb[0]) / (r - 1) if r else step
         grid = ndimage.gaussian_filter(grid, smooth * voxel / step, mode="constant", cval=0.0)
-    if level is None and hasattr(fld, "zero_level_density"):  # an SDF field: its zero level
+    if level is None and fld.zero_level_density() is not None:  # an SDF field: its zero level
         level = fld.zero_level_density()
         if log is not None:
             log(f"iso-level: the SDF field's zero level (density {level:.4g})")

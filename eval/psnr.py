@@ -240,10 +240,10 @@ def scene_diagonal(ds) -> float:
 
 def render_view(run, frames, i: int, background, chunk: int, supersample: int = 1) -> dict[str, np.ndarray]:
     """View ``i`` of ``frames`` rendered by the run: ``rgb (h, w, 3)`` float64 in [0, 1], and
-    ``depth``, ``depth_median``, ``opacity`` (h, w); ``supersample`` as ``nerf.renderer.render_image``."""
+    ``depth``, ``depth_median``, ``opacity`` (h, w); ``supersample`` as ``nerf.render.render_image``."""
     import torch
 
-    from nerf.renderer import render_image
+    from nerf.render import render_image
 
     c2w = torch.from_numpy(np.asarray(frames.c2w[i], np.float32))
     out = render_image(
@@ -252,10 +252,10 @@ def render_view(run, frames, i: int, background, chunk: int, supersample: int = 
         frames.intrinsics(i),
         frames.width,
         frames.height,
-        run.config,
+        run.config.render,
         background,
         chunk=chunk,
         supersample=supersample,
     )
-    rgb = np.clip(out["rgb"].cpu().numpy().astype(np.float64), 0, 1)
-    return {"rgb": rgb, **{k: out[k].cpu().numpy() for k in ("depth", "depth_median", "opacity")}}
+    rgb = np.clip(out.rgb.cpu().numpy().astype(np.float64), 0, 1)
+    return {"rgb": rgb, **{k: getattr(out, k).cpu().numpy() for k in ("depth", "depth_median", "opacity")}}

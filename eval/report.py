@@ -376,7 +376,7 @@ def _versions_now() -> dict:
 def _section_config(run: Path, cfg: dict, scene_versions: dict | None, eval_versions: dict) -> str:
     parts = ["<h2 id='config'>Config and versions</h2>"]
     try:
-        from nerf.checkpoint import list_checkpoints
+        from nerf.train.checkpoint import list_checkpoints
 
         ck = list_checkpoints(run)
     except ImportError:

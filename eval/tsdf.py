@@ -133,7 +133,7 @@ def render_training_depths(run, frames, min_opacity: float = 0.5, stride: int = 
 
     Parameters
     ----------
-    run : nerf.checkpoint.Run
+    run : nerf.train.checkpoint.Run
     frames : datagen.dataset.Frames
     min_opacity : float
         Pixels whose rendered opacity is below this get depth 0 (not fused).
@@ -150,7 +150,7 @@ def render_training_depths(run, frames, min_opacity: float = 0.5, stride: int = 
     import torch
     from tqdm import tqdm
 
-    from nerf.renderer import render_image, render_options
+    from nerf.render import render_image
 
     bg = torch.as_tensor(run.eval_background, dtype=torch.float32).reshape(3)
     # depth maps from the dense sampler (64 stratified + 64 importance samples): its median depth
@@ -158,8 +158,8 @@ def render_training_depths(run, frames, min_opacity: float = 0.5, stride: int = 
     # 2-minute demo run of primitives: tsdf F@1% 0.997 with it, 0.914 with the run's sparse sampler)
     # The SDF field renders only through the sparse sampler's intervals (NeuS's opacity needs their
     # edges; its test renders take n_fine_test, 64, intervals)
-    options = render_options(run.config)
-    if not hasattr(run.model.fine, "interval_thickness"):
+    options = run.config.render
+    if not run.model.fine.needs_interval_edges:
         options = dataclasses.replace(options, sampler="dense", n_coarse=64, n_fine=64)
     idx = list(range(0, frames.n, max(1, int(stride))))
     depths, colors = [], []
@@ -173,10 +173,10 @@ def render_training_depths(run, frames, min_opacity: float = 0.5, stride: int = 
             options,
             bg,
         )
-        d = out["depth_median"].cpu().numpy()
-        keep = (out["opacity"].cpu().numpy() >= min_opacity) & (d > 0)
+        d = out.depth_median.cpu().numpy()
+        keep = (out.opacity.cpu().numpy() >= min_opacity) & (d > 0)
         depths.append(np.where(keep, d, 0.0).astype(np.float32))
-        colors.append(out["rgb"].clamp(0, 1).cpu().numpy().astype(np.float32))
+        colors.append(out.rgb.clamp(0, 1).cpu().numpy().astype(np.float32))
     K = np.stack([frames.fx, frames.fy, frames.cx, frames.cy], -1)[idx].astype(np.float32)
     return dict(
         depths=np.stack(depths), colors=np.stack(colors), c2w=np.asarray(frames.c2w, np.float32)[idx], intrinsics=K

@@ -8,10 +8,12 @@ that ``nerf`` never imports ``eval``.
 
 from __future__ import annotations
 
+import argparse
 import sys
 from pathlib import Path
 
-from nerf.config import TrainConfig, preset_config
+from nerf.render.options import RenderOptions
+from nerf.train.config import REMOVED, TrainConfig, preset_config
 from nerfkit.cli import OneLineParser, run_main
 from nerfkit.config import add_config_args, config_from_args
 from nerfkit.errors import UserError
@@ -21,9 +23,9 @@ def _train_config(args) -> TrainConfig:
     """defaults <- --preset (or the config file's preset) <- --config <- flags; resuming without
     --preset or --config starts from the run's own config.json instead. A run's config.json
     given as --config loads: its facts of the run (``world_size``, ``backend``) are dropped."""
-    from nerf.checkpoint import RUN_FACTS, config_from_dict, read_run_json
+    from nerf.train.checkpoint import RUN_FACTS, config_from_dict, read_run_json
+    from nerf.train.config import config_from_values
     from nerfkit.cli import file_errors
-    from nerfkit.config import config_from_dict as fields_from_dict
     from nerfkit.config import load_config_file
 
     base = preset_config(args.preset or "default")
@@ -35,14 +37,34 @@ def _train_config(args) -> TrainConfig:
                 base = preset_config(file_preset)
             except UserError as e:
                 raise UserError(f"{args.config}: preset: {str(e).split(': ', 1)[-1]}") from None
-        base = fields_from_dict(TrainConfig, values, str(args.config), base=base)
-    cfg = config_from_args(TrainConfig, args, base=base)
+        base = config_from_values(values, str(args.config), base=base)
+    cfg = _with_flags(args, base)
     if args.resume != "no" and Path(cfg.out, "config.json").is_file() and args.preset is None and args.config is None:
         # resume with the run's own config unless told otherwise; flags still override
         with file_errors():
             saved = config_from_dict(read_run_json(cfg.out), str(Path(cfg.out, "config.json")))
-        cfg = config_from_args(TrainConfig, args, base=saved)
+        cfg = _with_flags(args, saved)
     return cfg
+
+
+def _with_flags(args, base: TrainConfig) -> TrainConfig:
+    """``base`` updated with the flags given: TrainConfig's and its RenderOptions'."""
+    import dataclasses
+
+    cfg = config_from_args(TrainConfig, args, base=base)
+    return dataclasses.replace(cfg, render=config_from_args(RenderOptions, args, base=cfg.render))
+
+
+class _Removed(argparse.Action):
+    """A flag of a removed field: an error that says why and what replaces it."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        raise UserError(f"{option_string}: removed ({REMOVED[self.dest]})")
+
+
+def _add_removed_flags(p: argparse.ArgumentParser) -> None:
+    for name in REMOVED:
+        p.add_argument("--" + name.replace("_", "-"), dest=name, nargs="?", action=_Removed, help=argparse.SUPPRESS)
 
 
 def _train(argv: list[str]) -> int:
@@ -71,10 +93,11 @@ def _train(argv: list[str]) -> int:
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_config_args(p, TrainConfig)
+    add_config_args(p, RenderOptions)
+    _add_removed_flags(p)
     args = p.parse_args(argv)
     cfg = _train_config(args)
-    from nerf import distributed
-    from nerf.train import train
+    from nerf.train import distributed, train
 
     # on an error the process exits without leaving the group; torchrun then stops the other ranks
     try:
@@ -101,10 +124,12 @@ def _render(argv: list[str]) -> int:
         prog="nerf render", description="Render a trained run's views (PNG colour and depth) and a video."
     )
     p.add_argument("--run", type=Path, required=True, help="run directory")
-    p.add_argument("--path", default="test", help="test, val, train, or spiral (a smooth orbit around the scene)")
+    p.add_argument(
+        "--path", default="test", help="test, val, train, or orbit (a circle around the scene; spiral: its old name)"
+    )
     p.add_argument("--out", type=Path, required=True, help="output directory")
-    p.add_argument("--frames", type=int, default=40, help="spiral: number of frames")
-    p.add_argument("--size", type=int, default=0, help="spiral: image size (0 = the dataset's)")
+    p.add_argument("--frames", type=int, default=40, help="orbit: number of frames")
+    p.add_argument("--size", type=int, default=0, help="orbit: image size (0 = the dataset's)")
     p.add_argument("--fps", type=int, default=15)
     p.add_argument("--device", default="auto")
     p.add_argument(
@@ -114,7 +139,7 @@ def _render(argv: list[str]) -> int:
         help="K > 1: anti-aliased edges, the mean of K x K rays over each edge pixel (default 1)",
     )
     args = p.parse_args(argv)
-    from nerf.render_cli import render_run
+    from nerf.render_run import render_run
 
     n, video = render_run(
         args.run, args.path, args.out, args.frames, args.size, args.fps, args.device, args.supersample

@@ -7,7 +7,7 @@ The scene (world frame of the dataset):
   colours), each behind a toggle;
 * the occupancy grid as points: the centres of the cells of ``model.occupancy.binary``;
 * a render of the model from the browser's current camera, shown as the scene's background
-  (``nerf.renderer.render_image``): at ``preview_res`` while the camera moves, then once at
+  (``nerf.render.render_image``): at ``preview_res`` while the camera moves, then once at
   ``render_res`` when it has been still for ``still_after`` seconds, as nerfstudio's viewer does.
 
 viser is an optional dependency (``pip install -e ".[viewer]"``); without it the command is one
@@ -117,17 +117,17 @@ class _Renderer:
     def _render(self, client, res: int, preview: bool) -> None:
         import torch
 
-        from nerf.renderer import render_image, render_options
+        from nerf.render import render_image
 
         cam = client.camera
         w, h, K = pinhole_for(float(cam.fov), float(cam.aspect), res)
         c2w = torch.from_numpy(camera_to_c2w_gl(cam.wxyz, cam.position)).to(self.run.model.aabb.device)
         t0 = time.perf_counter()
-        options = render_options(self.run.config)
+        options = self.run.config.render
         if preview:  # while the camera moves: the training's fine samples, for speed
             options = dataclasses.replace(options, n_fine_test=0)
         out = render_image(self.run.model, c2w, K, w, h, options, self.run.eval_background)
-        rgb = (out["rgb"].clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+        rgb = (out.rgb.clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
         client.scene.set_background_image(rgb, format="jpeg", jpeg_quality=90)
         self.n_renders += 1
         log.info("client %d: rendered %dx%d in %.2f s", client.client_id, w, h, time.perf_counter() - t0)
@@ -179,8 +179,8 @@ def _load(cfg: ViewConfig):
 
     run = None
     if cfg.run:
-        from nerf.checkpoint import load_run_checked
         from nerf.train import resolve_device
+        from nerf.train.checkpoint import load_run_checked
 
         run = load_run_checked(cfg.run, "--run", resolve_device(cfg.device))
     data_dir = Path(cfg.data) if cfg.data or run is None else Path(run.data_dir)

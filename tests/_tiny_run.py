@@ -8,8 +8,8 @@ from pathlib import Path
 
 from _badinput_util import run_cli
 
-from nerf.config import TrainConfig
 from nerf.train import train
+from nerf.train.config import TrainConfig
 
 # 32x32 sphere of world radius 1 at the origin; supersampled so that the silhouette is smooth
 SCENE_ARGS = [
@@ -42,7 +42,6 @@ TINY = dict(
     occ_warmup=16,
     occ_every=8,
     occ_res=32,
-    grow_steps=(50, 120),
     n_fine_test=0,  # test renders as in training (tests of n_fine_test set it themselves)
     threads=1,
     device="cpu",

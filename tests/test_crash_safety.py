@@ -31,7 +31,7 @@ from _badinput_util import (
     run_cli,
 )
 
-from nerf import checkpoint as ckpt
+from nerf.train import checkpoint as ckpt
 
 
 def _steps(run: Path) -> list[int]:
@@ -148,7 +148,7 @@ def test_kill9_during_checkpoints_many(cli_dataset, tmp_path):
 
 
 def _tiny_cfg(data: Path, out: Path, **kw):
-    from nerf.config import TrainConfig
+    from nerf.train.config import TrainConfig
 
     base = dict(
         data=str(data),
@@ -212,7 +212,7 @@ def test_same_seed_same_losses_and_weights(cli_dataset, tmp_path):
     # and a different seed does change them (the test can fail)
     _train_in_process(_tiny_cfg(cli_dataset, tmp_path / "c", seed=1))
     _, dc = ckpt.load_latest(tmp_path / "c")
-    assert not torch.equal(da["model"]["fine.density_grid"], dc["model"]["fine.density_grid"])
+    assert not torch.equal(da["model"]["fine.color_grid"], dc["model"]["fine.color_grid"])
 
 
 def _train_in_process(cfg, **kw):

@@ -14,10 +14,10 @@ import sys
 import pytest
 import torch
 from _badinput_util import ROOT, TIMEOUT, env, run_cli
+from _render_reference import render_rays
 
-from nerf.config import TrainConfig
-from nerf.model import NeRFModel
-from nerf.renderer import render_rays
+from nerf.fields.model import NeRFModel
+from nerf.train.config import TrainConfig
 
 pytestmark = [
     pytest.mark.cuda,
@@ -120,8 +120,8 @@ def data16(tmp_path_factory):
 
 
 def test_training_on_cuda_is_finite_and_stays_on_the_gpu(data16, tmp_path):
-    from nerf.checkpoint import load_run
     from nerf.train import train
+    from nerf.train.checkpoint import load_run
 
     seen = []
 

@@ -19,8 +19,8 @@ import pytest
 import torch
 from _badinput_util import ROOT, TIMEOUT, env, run_cli
 
-from nerf import distributed
-from nerf.checkpoint import list_checkpoints, read_checkpoint
+from nerf.train import distributed
+from nerf.train.checkpoint import list_checkpoints, read_checkpoint
 
 SCENE = [
     "--preset",
@@ -84,29 +84,31 @@ def _patch_matched_draw(rank: int, world: int) -> None:
     by the local batch and cannot be sliced). The background is fixed, so every other draw (the
     TV points, the occupancy jitter) is the same on every rank and in the 1-rank run.
     """
-    import nerf.renderer as renderer
-    import nerf.train as train_mod
+    import nerf.render.dense as dense
+    import nerf.render.sparse as sparse
+    import nerf.train.setup as setup
 
     distributed.rank_seed = lambda seed, rank, step=0: seed
-    sample = train_mod._RaySource.sample
+    sample = setup.RaySource.sample
 
     def sliced(self, n_rays, generator):
         o, d, rgba = sample(self, n_rays * world, generator)
         sl = slice(rank * n_rays, (rank + 1) * n_rays)
         return o[sl], d[sl], rgba[sl]
 
-    train_mod._RaySource.sample = sliced
-    strat, pdf = renderer.stratified_samples, renderer.sample_pdf
-    renderer.stratified_samples = lambda *a, perturb=True, **k: strat(*a, perturb=False, **k)
-    renderer.sample_pdf = lambda *a, deterministic=False, **k: pdf(*a, deterministic=True, **k)
-    march, edges = renderer.march_rays, renderer.sample_edges_packed
-    renderer.march_rays = lambda *a, perturb=True, **k: march(*a, perturb=False, **k)
-    renderer.sample_edges_packed = lambda *a, deterministic=False, **k: edges(*a, deterministic=True, **k)
+    setup.RaySource.sample = sliced
+    strat, pdf = dense.stratified_samples, dense.sample_pdf
+    dense.stratified_samples = lambda *a, perturb=True, **k: strat(*a, perturb=False, **k)
+    dense.sample_pdf = lambda *a, deterministic=False, **k: pdf(*a, deterministic=True, **k)
+    march, edges = sparse.march_rays, sparse.sample_edges_packed
+    sparse.march_rays = lambda *a, perturb=True, **k: march(*a, perturb=False, **k)
+    sparse.sample_edges_packed = lambda *a, deterministic=False, **k: edges(*a, deterministic=True, **k)
 
 
 def _forbid_writes_under(run: Path) -> None:
     """Any write into ``run`` from this process fails the test (ranks > 0 must write nothing)."""
-    import nerf.train as train_mod
+    import nerf.train.loop as train_mod
+    import nerf.train.setup as setup
 
     run = Path(run).resolve()
 
@@ -141,7 +143,7 @@ def _forbid_writes_under(run: Path) -> None:
         raise AssertionError("rank > 0 wrote a checkpoint")
 
     train_mod.save_checkpoint = no_save
-    train_mod._write_png = no_save
+    setup._write_png = no_save
 
 
 def _rank_main(rank: int, world: int, port: int, cfg_kw: dict, out_dir: str) -> None:
@@ -153,8 +155,8 @@ def _rank_main(rank: int, world: int, port: int, cfg_kw: dict, out_dir: str) -> 
         MASTER_ADDR="127.0.0.1",
         MASTER_PORT=str(port),
     )
-    from nerf.config import TrainConfig
     from nerf.train import train
+    from nerf.train.config import TrainConfig
 
     _patch_matched_draw(rank, world)
     if rank > 0:

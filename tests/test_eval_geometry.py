@@ -157,9 +157,9 @@ def sphere_run(tmp_path_factory):
     """A tiny sphere dataset and a run whose fine density grid is set to a ball of the GT radius."""
     torch = pytest.importorskip("torch")
     from datagen.dataset import load_dataset
-    from nerf.checkpoint import config_to_dict, save_checkpoint
-    from nerf.config import TrainConfig
-    from nerf.model import NeRFModel
+    from nerf.fields.model import NeRFModel
+    from nerf.train.checkpoint import config_to_dict, save_checkpoint
+    from nerf.train.config import TrainConfig
 
     root = tmp_path_factory.mktemp("e2e")
     data, run = root / "data", root / "run"

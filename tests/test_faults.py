@@ -38,7 +38,7 @@ from _badinput_util import (
     snapshot,
 )
 
-from nerf import checkpoint as ckpt
+from nerf.train import checkpoint as ckpt
 from nerfkit.atomic import replace_dir
 
 # ----------------------------------------------------------------------------- --resume auto

@@ -42,7 +42,7 @@ def test_imports_run_one_way(package):
 
 def test_the_import_check_sees_function_level_imports(tmp_path):
     f = tmp_path / "m.py"
-    f.write_text("def g():\n    from eval.cli import main\n    import nerf.rays\n")
+    f.write_text("def g():\n    from eval.cli import main\n    import nerf.render.rays\n")
     assert _imports(f) == {"eval", "nerf"}
 
 

@@ -1,4 +1,4 @@
-"""``nerf.config``: the learning-rate schedule, the presets, and building a config from a dict.
+"""``nerf.train.config``: the learning-rate schedule, the presets, and building a config from a dict.
 
 The ``vanilla`` preset is checked against PyTorch3D's NeRF project, ``configs/lego.yaml`` (and the
 defaults of its ``NeuralRadianceField``): 8 x 256 trunk, the embedding appended again before layer 5,
@@ -15,10 +15,11 @@ import math
 import pytest
 import torch
 
-from nerf.checkpoint import config_from_dict, config_to_dict
-from nerf.config import PRESETS, TrainConfig, lr_at, preset_config, resolve_field
-from nerf.encoding import harmonic_dim
-from nerf.model import NeRFModel
+from nerf.fields.encoding import harmonic_dim
+from nerf.fields.model import NeRFModel
+from nerf.render.options import RENDER_FIELDS, RenderOptions
+from nerf.train.checkpoint import config_from_dict, config_to_dict
+from nerf.train.config import PRESETS, TrainConfig, lr_at, preset_config, resolve_field
 from nerfkit.errors import UserError
 
 AABB = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
@@ -63,12 +64,15 @@ def test_every_preset_builds(name):
     assert isinstance(cfg, TrainConfig)
     assert cfg.preset == name
     for key, val in PRESETS[name].items():
-        assert getattr(cfg, key) == val, key
+        assert getattr(cfg.render if key in RENDER_FIELDS else cfg, key) == val, key
     # the fields the preset does not name keep their defaults
     default = TrainConfig()
     for f in dataclasses.fields(TrainConfig):
-        if f.name not in PRESETS[name] and f.name != "preset":
+        if f.name not in PRESETS[name] and f.name not in ("preset", "render"):
             assert getattr(cfg, f.name) == getattr(default, f.name), f.name
+    for f in dataclasses.fields(RenderOptions):
+        if f.name not in PRESETS[name]:
+            assert getattr(cfg.render, f.name) == getattr(default.render, f.name), f.name
     # round trip through the run's config.json form
     assert config_from_dict(config_to_dict(cfg), "config.json") == cfg
     # the model builds and gives finite, non-negative densities and colours in [0, 1]
@@ -126,7 +130,7 @@ def test_vanilla_matches_pytorch3d_lego():
     assert (cfg.n_layers, cfg.hidden, cfg.hidden_dir) == (8, 256, 128)
     assert tuple(cfg.skips) == (5,)
     assert (cfg.n_harmonic_xyz, cfg.n_harmonic_dir) == (10, 4)
-    assert (cfg.n_coarse, cfg.n_fine) == (64, 64)
+    assert (cfg.render.n_coarse, cfg.render.n_fine) == (64, 64)
     assert cfg.rays == 1024
     assert cfg.density_act == "relu"
     assert cfg.lr == 5e-4
@@ -135,7 +139,7 @@ def test_vanilla_matches_pytorch3d_lego():
     assert cfg.lr_final == pytest.approx(5e-5) and cfg.lr_decay_steps == 5000 and cfg.lr_decay_unit == "epoch"
     assert cfg.iters == 20000
     # no acceleration tricks: the plain NeRF renderer
-    assert not cfg.occupancy and cfg.early_stop == 0.0 and cfg.color_min_weight == 0.0
+    assert not cfg.occupancy and cfg.render.early_stop == 0.0 and cfg.render.color_min_weight == 0.0
     assert cfg.tv_weight == 0.0
     assert cfg.view_dependent
 
@@ -228,7 +232,7 @@ def test_config_from_dict_rejects_values_outside_the_choices():
 
 
 def test_step_limit_follows_minutes_when_iters_is_not_given():
-    from nerf.config import DEFAULT_ITERS, step_limit
+    from nerf.train.config import DEFAULT_ITERS, step_limit
 
     assert step_limit(TrainConfig()) == DEFAULT_ITERS
     assert step_limit(TrainConfig(minutes=10)) == math.inf  # --minutes 10 means ten minutes

@@ -1,4 +1,4 @@
-"""Encodings (nerf.encoding): PyTorch3D's harmonic layout by a hand loop; density activations."""
+"""Encodings (nerf.fields.encoding): PyTorch3D's harmonic layout by a hand loop; density activations."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from nerf.encoding import (
+from nerf.fields.encoding import (
     density_activation,
     harmonic_dim,
     harmonic_embedding,

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from nerf.volrend import MAX_TAU, distortion_loss, median_depth, opacity_loss
+from nerf.render.volrend import MAX_TAU, distortion_loss, median_depth, opacity_loss
 
 LN2 = math.log(2.0)
 
@@ -128,36 +128,3 @@ def test_median_depth_finite_at_extremes(dtype):
     # zero-width intervals
     z = torch.ones(2, 5, dtype=dtype)
     assert torch.isfinite(median_depth(torch.ones(2, 4, dtype=dtype) * 1e3, z)).all()
-
-
-@pytest.mark.parametrize("decay", [1.0, 0.3, 0.05])
-def test_training_loss_weights_the_distortion_by_its_schedule(decay):
-    """``training_loss`` adds ``distortion_weight_at(step) * distortion_loss``: the weight starts at
-    ``distortion_weight``, is ``distortion_weight * decay`` at ``lr_decay_steps``, and a decay of 1
-    keeps it constant; everything else in the loss does not depend on the step."""
-    from types import SimpleNamespace
-
-    from nerf.config import TrainConfig, distortion_weight_at
-    from nerf.train import training_loss
-
-    cfg = TrainConfig(distortion_weight=0.3, distortion_decay=decay, lr_decay_steps=1000, opacity_weight=0.1)
-    g = torch.Generator().manual_seed(0)
-    w = torch.rand(5, 4, generator=g) / 4
-    edges = torch.sort(torch.rand(5, 5, generator=g), dim=-1).values
-    out = {
-        "rgb": torch.rand(5, 3, generator=g),
-        "rgb_coarse": torch.rand(5, 3, generator=g),
-        "opacity": w.sum(-1),
-        "opacity_coarse": w.sum(-1),
-        "weights": w,
-        "edges": edges,
-    }
-    loop = SimpleNamespace(cfg=cfg, model=SimpleNamespace(fine=None, coarse=None), has_alpha=True, ray_scale=1.0)
-    loop.src = SimpleNamespace(n=10)
-    target, alpha = torch.rand(5, 3, generator=g), torch.rand(5, generator=g)
-    dist = float(distortion_loss(w, edges, 1.0))
-    loss = {s: float(training_loss(out, target, alpha, loop, s)[1]) for s in (0, 500, 1000, 2000)}
-    assert distortion_weight_at(cfg, 0) == 0.3
-    assert distortion_weight_at(cfg, 1000) == pytest.approx(0.3 * decay, rel=1e-12)
-    for s in (500, 1000, 2000):
-        assert loss[0] - loss[s] == pytest.approx(0.3 * (1 - decay ** (s / 1000)) * dist, rel=1e-5, abs=1e-7)

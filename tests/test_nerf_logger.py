@@ -72,8 +72,8 @@ def test_missing_tensorboard_is_one_line(cli_dataset, tmp_path, monkeypatch):
 
 
 def test_old_config_json_without_logger_loads():
-    from nerf.checkpoint import config_from_dict, config_to_dict
-    from nerf.config import TrainConfig
+    from nerf.train.checkpoint import config_from_dict, config_to_dict
+    from nerf.train.config import TrainConfig
 
     old = config_to_dict(TrainConfig(logger="tensorboard"))
     del old["logger"]
@@ -81,7 +81,7 @@ def test_old_config_json_without_logger_loads():
 
 
 def test_only_the_main_rank_logs(tmp_path):
-    from nerf.logger import NullLogger, TensorBoardLogger, open_logger
+    from nerf.train.logger import NullLogger, TensorBoardLogger, open_logger
 
     other = open_logger("tensorboard", tmp_path / "a", main=False)
     assert type(other) is NullLogger and not (tmp_path / "a").exists()

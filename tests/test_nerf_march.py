@@ -1,5 +1,5 @@
-"""``nerf.march`` (packed samples) against naive per-ray loops and the dense functions of
-``nerf.volrend``; ``nerf.fields.grid_read`` against ``torch.nn.functional.grid_sample``."""
+"""``nerf.render.march`` (packed samples) against naive per-ray loops and the dense functions of
+``nerf.render.volrend``; ``nerf.fields.grid_read`` against ``torch.nn.functional.grid_sample``."""
 
 from __future__ import annotations
 
@@ -11,7 +11,8 @@ import torch
 from torch.nn import functional as F
 
 from nerf.fields import grid_read
-from nerf.march import (
+from nerf.fields.occupancy import OccupancyGrid, dilate
+from nerf.render.march import (
     PackedSamples,
     accumulate_packed,
     blur_weights_packed,
@@ -22,8 +23,7 @@ from nerf.march import (
     sample_edges_packed,
     step_for_voxel,
 )
-from nerf.occupancy import OccupancyGrid, dilate
-from nerf.volrend import render_weights
+from nerf.render.volrend import render_weights
 
 
 def _rays(n: int, seed: int = 0):

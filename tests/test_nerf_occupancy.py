@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from nerf.occupancy import OccupancyGrid
+from nerf.fields.occupancy import OccupancyGrid
 
 AABB = torch.tensor([[-1.0, -2.0, -0.5], [1.0, 2.0, 0.5]])
 
@@ -76,7 +76,7 @@ def _camera_ring(n=12, dist=4.0, size=48, f=60.0):
 
 
 def _sphere_alpha(c2w, K, size, radius):
-    from nerf.rays import camera_rays, pixel_centres
+    from nerf.render.rays import camera_rays, pixel_centres
 
     u, v = pixel_centres(size, size)
     alphas = []

@@ -1,4 +1,4 @@
-"""Pinhole rays (nerf.rays): the pinhole model run backwards, box clipping against a naive slab."""
+"""Pinhole rays (nerf.render.rays): the pinhole model run backwards, box clipping against a naive slab."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from nerf.rays import camera_rays, image_rays, pixel_centres, ray_aabb
+from nerf.render.rays import camera_rays, image_rays, pixel_centres, ray_aabb
 
 DTYPES = [torch.float32, torch.float64]
 
@@ -306,7 +306,7 @@ def test_ray_aabb_matches_naive_slab(dtype, seed):
 
 def test_world_to_pixels_inverts_camera_rays():
     """A point at z-depth t along the ray through (u, v) projects back to (u, v) at depth t."""
-    from nerf.rays import world_to_pixels
+    from nerf.render.rays import world_to_pixels
 
     g = torch.Generator().manual_seed(7)
     c2w = torch.eye(4)

@@ -12,8 +12,8 @@ import numpy as np
 import torch
 
 from datagen.dataset import load_dataset
-from nerf.checkpoint import load_run
 from nerf.cli import main
+from nerf.train.checkpoint import load_run
 from nerfkit.image import composite, psnr_from_mse
 
 

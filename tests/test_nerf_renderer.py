@@ -1,4 +1,4 @@
-"""``nerf.renderer``: the optimised renderers against their slow twins, rays that miss the scene,
+"""``nerf.render``: the optimised renderers against their slow twins, rays that miss the scene,
 chunking, the cameras' rays against the dataset's analytic depth, and extreme densities.
 
 (a) Both samplers (box skip, occupancy grid, early termination, colour only where the weight
@@ -23,22 +23,16 @@ from contextlib import contextmanager
 import numpy as np
 import pytest
 import torch
+from _render_reference import render_image, render_rays, render_rays_dense_reference, render_rays_sparse_reference
 from _tiny_run import MLP_SMALL, tiny_dataset, trained_run
 
 from datagen.dataset import load_dataset
-from nerf.checkpoint import load_run
-from nerf.config import TrainConfig
-from nerf.model import NeRFModel
-from nerf.rays import camera_rays, image_rays, ray_aabb
-from nerf.renderer import (
-    edge_pixels,
-    render_image,
-    render_options,
-    render_rays,
-    render_rays_dense_reference,
-    render_rays_sparse_reference,
-)
-from nerf.train import _density_for_occupancy
+from nerf.fields.model import NeRFModel
+from nerf.render.image import edge_pixels
+from nerf.render.rays import camera_rays, image_rays, ray_aabb
+from nerf.train.checkpoint import load_run
+from nerf.train.config import TrainConfig
+from nerf.train.setup import density_for_occupancy
 
 WHITE = torch.ones(3)
 
@@ -77,14 +71,14 @@ def opaque_copy(model, shift: float = 5.0):
             m.occupancy.density.fill_(float("nan"))
             g = torch.Generator().manual_seed(0)
             for _ in range(4):  # as a few updates of training would
-                m.occupancy.update(_density_for_occupancy(m), generator=g)
+                m.occupancy.update(density_for_occupancy(m), generator=g)
     return m
 
 
 def _opts(cfg, **kw):
     """The run's render options with the dense sampler (section (a) up to the sparse tests); test
     renders keep ``n_fine`` (``n_fine_test=0``) unless a test says otherwise."""
-    return dataclasses.replace(render_options(cfg), **{"sampler": "dense", "n_fine_test": 0, **kw})
+    return dataclasses.replace(cfg.render, **{"sampler": "dense", "n_fine_test": 0, **kw})
 
 
 def _fast(model, o, d, opts, bg=WHITE, occupancy=True):
@@ -219,7 +213,7 @@ def test_dense_everything_on_close_to_reference(run, val_rays):
 
 
 def _sparse(cfg, **kw):
-    return dataclasses.replace(render_options(cfg), **{"sampler": "sparse", "n_fine_test": 0, **kw})
+    return dataclasses.replace(cfg.render, **{"sampler": "sparse", "n_fine_test": 0, **kw})
 
 
 @pytest.mark.parametrize("sampler", ["sparse", "dense"])
@@ -227,7 +221,7 @@ def test_test_renders_use_n_fine_test(run, val_rays, sampler):
     """Training renders take ``n_fine`` fine samples, test renders ``n_fine_test`` (0: n_fine),
     the references too; a negative count is refused."""
     o, d = val_rays[0][::13], val_rays[1][::13]
-    opts = dataclasses.replace(render_options(run.config), sampler=sampler, n_fine=8, n_fine_test=24)
+    opts = dataclasses.replace(run.config.render, sampler=sampler, n_fine=8, n_fine_test=24)
     g = torch.Generator().manual_seed(0)
     with torch.no_grad():
         train_out = render_rays(run.model, o, d, opts, background=WHITE, train=True, generator=g)
@@ -265,8 +259,8 @@ def test_sparse_no_skipping_equals_reference(run, val_rays):
         # every step of every ray that enters the box is evaluated once, plus n_fine for the rays
         # whose coarse weights are not all zero (all of them here: softplus is never exactly 0)
         t0, t1, hit = ray_aabb(o, d, model.aabb, model.near, model.far)
-        from nerf.march import step_for_voxel
-        from nerf.renderer import march_voxel
+        from nerf.render.march import step_for_voxel
+        from nerf.render.sparse import march_voxel
 
         step = step_for_voxel(d, opts.march_step * march_voxel(model))
         n_steps = torch.where(hit, torch.ceil((t1 - t0) / step), torch.zeros_like(t0)).long()
@@ -551,7 +545,7 @@ def _tiny_model(sphere_dataset, **kw):
 
 def _check_finite_render(model, cfg, o, d, bg):
     g = torch.Generator().manual_seed(0)
-    opts = render_options(cfg)
+    opts = cfg.render
     with torch.no_grad():
         out = render_rays(model, o, d, opts, background=bg)
     for k, v in out.items():

@@ -1,4 +1,4 @@
-"""Sampling along rays (nerf.sampling): a naive inverse-transform twin, degenerate pdfs."""
+"""Sampling along rays (nerf.render.sampling): a naive inverse-transform twin, degenerate pdfs."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from nerf.sampling import edges_from_points, merge_samples, sample_pdf, stratified_samples
+from nerf.render.sampling import edges_from_points, merge_samples, sample_pdf, stratified_samples
 
 DTYPES = [torch.float32, torch.float64]
 

@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from nerf.fields import GridField, SDFGridField
-from nerf.hull import grid_vertices, hull_inside, visual_hull_sdf
-from nerf.rays import camera_rays, pixel_centres
-from nerf.volrend import MAX_TAU, median_depth, render_weights, sdf_interval_thickness
+from nerf.fields.hull import grid_vertices, hull_inside, visual_hull_sdf
+from nerf.render.rays import camera_rays, pixel_centres
+from nerf.render.volrend import MAX_TAU, median_depth, render_weights, sdf_interval_thickness
 
 DTYPES = [torch.float32, torch.float64]
 
@@ -199,10 +199,10 @@ def test_visual_hull_of_a_sphere_contains_it_tightly():
 
 
 def test_visual_hull_of_an_off_centre_box_is_not_mirrored():
-    """Masks of an off-centre box from rays through the pixel centres (``nerf.rays``): the hull
+    """Masks of an off-centre box from rays through the pixel centres (``nerf.render.rays``): the hull
     holds the box (less a pixel) and none of its mirror images through the origin or the axes
     (a flipped v, swapped u / v or a mirrored camera would put it there)."""
-    from nerf.rays import ray_aabb
+    from nerf.render.rays import ray_aabb
 
     c2w = _ring_cameras(n=32)
     size, fov = 64, 0.7
@@ -249,8 +249,8 @@ def test_grid_vertices_follow_the_fields_layout():
 def _sphere_model(radius: float, width: float):
     """A model whose fine field is the distance to a sphere at the origin and whose coarse field
     (the proposal) is a density ball one voxel larger; no occupancy grid."""
-    from nerf.config import TrainConfig
-    from nerf.model import NeRFModel
+    from nerf.fields.model import NeRFModel
+    from nerf.train.config import TrainConfig
 
     cfg = TrainConfig(
         field="sdf", res_density=64, res_color=8, coarse_res_density=32, coarse_res_color=8,
@@ -272,7 +272,7 @@ def _sphere_model(radius: float, width: float):
 def test_frontal_depth_and_silhouette_agree_on_the_sphere(width):
     """Rays down -z at lateral offsets rho: the median depth is the sphere's (z-depth
     3 - sqrt(R^2 - rho^2)) and the opacity crosses 0.5 at rho = R, both to a fraction of a voxel."""
-    from nerf.renderer import render_options, render_rays
+    from _render_reference import render_rays
 
     radius = 0.55
     model, voxel, cfg = _sphere_model(radius, width)
@@ -280,7 +280,7 @@ def test_frontal_depth_and_silhouette_agree_on_the_sphere(width):
     origins = torch.stack([rho, torch.zeros_like(rho), torch.full_like(rho, 3.0)], -1)
     dirs = torch.tensor([0.0, 0.0, -1.0]).expand_as(origins)
     with torch.no_grad():
-        out = render_rays(model, origins, dirs, render_options(cfg), background=torch.ones(3))
+        out = render_rays(model, origins, dirs, cfg.render, background=torch.ones(3))
     frontal = slice(0, 9)
     truth = 3.0 - torch.sqrt(radius**2 - rho[frontal] ** 2)
     err = (out["depth_median"][frontal] - truth).abs().max() / voxel

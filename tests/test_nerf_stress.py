@@ -14,9 +14,9 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from nerf.rays import camera_rays, ray_aabb
-from nerf.sampling import merge_samples, sample_pdf, stratified_samples
-from nerf.volrend import composite, render_weights
+from nerf.render.rays import camera_rays, ray_aabb
+from nerf.render.sampling import merge_samples, sample_pdf, stratified_samples
+from nerf.render.volrend import composite, render_weights
 
 FAST = settings(
     max_examples=30,

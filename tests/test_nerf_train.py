@@ -17,14 +17,14 @@ import numpy as np
 import pytest
 import torch
 from _badinput_util import run_main
+from _render_reference import render_image
 from _tiny_run import LOG_EVERY, MLP_SMALL, TINY, TRAIN_STEPS, tiny_config, tiny_dataset, trained_run
 
 from datagen.dataset import load_dataset
 from eval.psnr import mean_metrics, view_metrics
-from nerf.checkpoint import config_from_dict, list_checkpoints, load_run, read_checkpoint
-from nerf.config import PRESETS, TrainConfig
-from nerf.renderer import render_image
 from nerf.train import train
+from nerf.train.checkpoint import config_from_dict, list_checkpoints, load_run, read_checkpoint
+from nerf.train.config import PRESETS, TrainConfig
 from nerfkit.image import composite as composite_on
 from nerfkit.image import psnr_from_mse
 
@@ -339,13 +339,14 @@ def test_tiny_sdf_run_depth_on_the_sphere(sdf_run_dir):
 def test_tiny_sdf_run_sparse_render_matches_its_reference(sdf_run_dir):
     """Every skip of the sparse sampler (occupancy, early stop, colour threshold) on the SDF
     field against the slow twin that evaluates every step: mean colour difference <= 1e-2."""
-    from nerf.rays import image_rays
-    from nerf.renderer import render_options, render_rays, render_rays_sparse_reference
+    from _render_reference import render_rays, render_rays_sparse_reference
+
+    from nerf.render.rays import image_rays
 
     r = load_run(sdf_run_dir)
     fr = load_dataset(r.data_dir, splits=("val",), load_depth=False).splits["val"]
     o, d = image_rays(torch.from_numpy(fr.c2w[0]), fr.intrinsics(0), fr.width, fr.height)
-    opts = render_options(r.config)
+    opts = r.config.render
     with torch.no_grad():
         fast = render_rays(r.model, o, d, opts, background=torch.ones(3))
         ref = render_rays_sparse_reference(r.model, o, d, opts, torch.ones(3))

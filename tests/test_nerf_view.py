@@ -65,7 +65,7 @@ def test_view_needs_run_or_data():
 
 def test_view_of_a_dataset_alone_starts_and_stops(report_run):
     pytest.importorskip("viser")
-    from nerf.checkpoint import load_run
+    from nerf.train.checkpoint import load_run
     from nerf.view import ViewConfig, view
 
     stop, urls = threading.Event(), []

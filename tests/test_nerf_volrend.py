@@ -1,4 +1,4 @@
-"""Volume rendering (nerf.volrend) against nerfacc's pure-PyTorch twin, a loop, closed forms."""
+"""Volume rendering (nerf.render.volrend) against nerfacc's pure-PyTorch twin, a loop, closed forms."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from nerf.volrend import (
+from nerf.render.volrend import (
     MAX_TAU,
     composite,
     optical_thickness,

@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from _render_reference import render_image
 
 from datagen.dataset import load_dataset
-from nerf.config import TrainConfig
-from nerf.renderer import render_image
 from nerf.train import train
+from nerf.train.config import TrainConfig
 from nerfkit.image import composite as composite_on
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -105,7 +105,7 @@ def _fit_psnr(data: Path, out: Path) -> float:
         threads=1,
     )
     res = train(cfg, overwrite=True, progress=False)
-    from nerf.checkpoint import load_run
+    from nerf.train.checkpoint import load_run
 
     run = load_run(res.run_dir)
     fr = load_dataset(data, splits=("test",)).splits["test"]

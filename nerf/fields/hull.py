@@ -16,7 +16,7 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
-from nerf.rays import world_to_pixels
+from nerf.render.rays import world_to_pixels
 
 
 def grid_vertices(aabb: Tensor, res: int) -> Tensor:

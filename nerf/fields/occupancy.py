@@ -16,7 +16,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor, nn
 
-from nerf.rays import world_to_pixels
+from nerf.render.rays import world_to_pixels
 
 
 class OccupancyGrid(nn.Module):

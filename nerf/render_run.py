@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import sys
 from pathlib import Path
 from typing import cast
 
@@ -47,6 +48,11 @@ def orbit_c2w(
     return look_at_c2w(eyes, c, up).astype(np.float32)
 
 
+def _say_if_renamed(path: str) -> None:
+    if path == "spiral":
+        print("--path spiral: renamed --path orbit (a circle around the scene, not a spiral)", file=sys.stderr)
+
+
 def render_run(
     run_dir: Path,
     path: str,
@@ -59,9 +65,9 @@ def render_run(
 ):
     import imageio.v3 as iio
 
-    from nerf.checkpoint import load_run_checked
-    from nerf.renderer import render_image
+    from nerf.render import render_image
     from nerf.train import resolve_device
+    from nerf.train.checkpoint import load_run_checked
 
     if supersample < 1:
         raise UserError(f"--supersample: must be >= 1, got {supersample}")
@@ -73,7 +79,8 @@ def render_run(
             raise UserError(f"{run.data_dir}: no {path} split")
         fr = ds.splits[path]
         cams = [(fr.c2w[i], fr.intrinsics(i), fr.width, fr.height) for i in range(fr.n)]
-    elif path == "spiral":
+    elif path in ("orbit", "spiral"):
+        _say_if_renamed(path)
         ds = run.dataset(splits=("train",))
         fr = ds.splits["train"]
         radius = float(np.median(np.linalg.norm(fr.c2w[:, :3, 3] - ds.aabb.mean(0), axis=-1)))
@@ -85,7 +92,7 @@ def render_run(
             up = np.array([0.0, 0.0, 1.0])
         cams = [(c, K, w, h) for c in orbit_c2w(n_frames, radius, centre=ds.aabb.mean(0), up=up)]
     else:
-        raise UserError(f"--path: unknown path {path!r}; use test, val, train or spiral")
+        raise UserError(f"--path: unknown path {path!r}; use test, val, train or orbit")
     if out.exists() and any(out.iterdir()):
         raise UserError(f"{out}: output directory exists and is not empty")
     out.mkdir(parents=True, exist_ok=True)
@@ -94,10 +101,12 @@ def render_run(
     frames = []
     bg = run.eval_background
     for i, (c2w, K, w, h) in enumerate(tqdm(cams, desc="render", unit="view")):
-        r = render_image(run.model, torch.as_tensor(c2w, device=dev), K, w, h, run.config, bg, supersample=supersample)
+        r = render_image(
+            run.model, torch.as_tensor(c2w, device=dev), K, w, h, run.config.render, bg, supersample=supersample
+        )
         near, far = float(cast(torch.Tensor, run.model.near)), float(cast(torch.Tensor, run.model.far))
-        rgb = (r["rgb"].clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
-        dep = colorize_depth(r["depth"].cpu().numpy(), r["opacity"].cpu().numpy(), near, far)
+        rgb = (r.rgb.clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+        dep = colorize_depth(r.depth.cpu().numpy(), r.opacity.cpu().numpy(), near, far)
         iio.imwrite(out / f"{i:03d}.png", rgb)
         iio.imwrite(out / f"{i:03d}_depth.png", dep)
         frames.append(np.concatenate([rgb, dep], axis=1))

@@ -6,7 +6,7 @@ each sample belongs to. A ray with no samples simply has no entries. nerfacc's p
 need CUDA; these are pure PyTorch and run on any device.
 
 Every function here is plain and works on tensors; ``tests/test_nerf_march.py`` checks each one
-against a naive per-ray loop or the dense functions of ``nerf.volrend``.
+against a naive per-ray loop or the dense functions of ``nerf.render.volrend``.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from nerf.volrend import optical_thickness
+from nerf.render.volrend import optical_thickness
 
 
 @dataclass(frozen=True)
@@ -138,7 +138,7 @@ def render_weights_packed(sigma: Tensor, samples: PackedSamples) -> tuple[Tensor
     """Compositing weights of packed samples (nerfacc ``render_weight_from_density``).
 
     sigma : (n,) >= 0. Returns ``weights (n,)`` (``T_k alpha_k``, summing to at most 1 per ray)
-    and ``transmittance (n,)`` (before each sample), with the numerics of ``nerf.volrend``.
+    and ``transmittance (n,)`` (before each sample), with the numerics of ``nerf.render.volrend``.
     """
     tau = optical_thickness(sigma, samples.t_ends - samples.t_starts)
     trans = torch.exp(-exclusive_sum_packed(tau, samples.ray_indices, samples.n_rays))

@@ -1,6 +1,6 @@
 """Sampling along rays: stratified (coarse) and importance (fine) samples.
 
-Samples are described by interval edges in the ray parameter ``t`` (z-depth, see ``nerf.rays``):
+Samples are described by interval edges in the ray parameter ``t`` (z-depth, see ``nerf.render.rays``):
 a ray with ``n`` samples has ``edges (n + 1,)`` and sample points ``t (n,)`` with
 ``edges[k] <= t[k] <= edges[k + 1]``; the density at ``t[k]`` is taken as constant over the
 interval, so ``deltas = diff(edges)`` are finite (no "infinite last interval").

@@ -7,15 +7,20 @@ defaults <- ``--preset`` <- ``--config FILE`` (JSON) <- command-line flags.
 from __future__ import annotations
 
 import dataclasses
+import sys
 from dataclasses import dataclass
+from typing import Any
 
+from nerf.render.options import RENDER_FIELDS, RenderOptions
 from nerfkit.config import config_field as _f
 
 DEFAULT_ITERS = 3000  # the steps of a run given neither --iters nor --minutes
 
 
-@dataclass
+@dataclass(init=False)
 class TrainConfig:
+    """Every setting of ``nerf train`` but the render options, which ``render`` holds."""
+
     data: str = _f("", "dataset directory (ours, original NeRF-synthetic, or instant-ngp transforms.json)")
     out: str = _f("", "run directory: config.json, metrics.jsonl, checkpoints/, val/")
     preset: str = _f(
@@ -33,7 +38,7 @@ class TrainConfig:
     device: str = _f("auto", "auto, cpu or cuda", choices=("auto", "cpu", "cuda"))
     threads: int = _f(0, "torch CPU threads (0 = number of cores)")
     rays: int = _f(4096, "rays per training step, drawn at random across all training images")
-    lr: float = _f(1e-3, "initial learning rate of the MLP parameters (the grids: lr * grid_lr_scale)")
+    lr: float = _f(1e-3, "initial learning rate of the MLP parameters (each field scales it for its grids)")
     lr_final: float = _f(
         1e-4, "learning rate reached at step lr_decay_steps (exponential decay, pure function of the step)"
     )
@@ -46,13 +51,6 @@ class TrainConfig:
         "once per epoch of its one-image batches)",
         choices=("step", "epoch"),
     )
-    grow_steps: tuple[int, ...] = _f(
-        (),
-        "grid: steps at which every grid doubles its resolution, from the configured ones halved once per step listed"
-        " (DVGO's progressive scaling, e.g. 100,250: cheap early steps; empty = full resolution from the start, the"
-        " default: depth equal or closer on every benchmark scene after 5 minutes)",
-    )
-    grid_lr_scale: float = _f(100.0, "grid parameters' learning rate = lr * grid_lr_scale")
     field: str = _f(
         "auto",
         "field type: auto (sdf where the training images have alpha, grid where they do not), sdf (grid field whose"
@@ -75,55 +73,19 @@ class TrainConfig:
     tv_weight: float = _f(
         1e-5, "grid: weight of the density grids' total-variation loss (sdf: the coarse one; 0 = off)"
     )
-    sdf_lr_scale: float = _f(
-        10.0,
-        "sdf: the distance grid's learning rate = lr * sdf_lr_scale (voxels per Adam step at the start; 100 as the"
-        " density grids: a noisier surface, see README)",
-    )
-    eikonal_weight: float = _f(0.1, "sdf: weight of the eikonal loss, (|grad sdf| - 1)^2 on the distance grid")
     sdf_width_start: float = _f(1.0, "sdf: thickness of the surface (1 / NeuS's sharpness) at step 0, in voxels")
     sdf_width_end: float = _f(0.2, "sdf: thickness of the surface from sdf_width_steps on, in voxels")
     sdf_width_steps: int = _f(1000, "sdf: steps over which the thickness narrows linearly from start to end")
-    sdf_init: str = _f(
-        "hull",
-        "sdf: starting surface: hull (the visual hull of the training masks where the images have alpha, else"
-        " sphere) or sphere (0.8 of the box)",
-        choices=("hull", "sphere"),
-    )
     density_act: str = _f(
         "softplus",
         "density activation: relu, softplus or trunc_exp (exp clamped at e^15)",
         choices=("relu", "softplus", "trunc_exp"),
     )
     view_dependent: bool = _f(True, "colour depends on the view direction (false for diffuse scenes)")
-    sampler: str = _f(
-        "sparse",
-        "sparse: the coarse pass marches only occupied cells (ragged, packed samples) and the fine pass evaluates "
-        "n_fine resampled intervals; dense: PyTorch3D's n_coarse stratified + n_fine importance samples per ray, "
-        "masked",
-        choices=("sparse", "dense"),
-    )
-    march_step: float = _f(
-        2.0, "sparse sampler: coarse step in voxels of the fine density grid (2 = one voxel of the coarse grid)"
-    )
-    n_coarse: int = _f(
-        64, "dense sampler: coarse samples per ray (stratified, jittered in training, midpoints at test)"
-    )
-    n_fine: int = _f(
-        16,
-        "fine samples per ray (sparse: intervals resampled from the coarse weights; dense: importance samples merged "
-        "with the coarse ones)",
-    )
-    n_fine_test: int = _f(
-        64,
-        "fine samples per ray when rendering a view (evaluation, validation, renders, mesh extraction; training "
-        "uses n_fine): the fine field is sharper than 16 intervals resolve (0 = n_fine)",
-    )
     background: str = _f(
         "white",
-        "background composited under the images' alpha: white, black, or random (per ray in training; white at "
-        "evaluation)",
-        choices=("white", "black", "random"),
+        "background composited under the images' alpha at evaluation, and in training unless random_background",
+        choices=("white", "black"),
     )
     random_background: bool = _f(
         True,
@@ -139,34 +101,17 @@ class TrainConfig:
         0.3,
         "weight of mip-NeRF 360's distortion loss on the fine weights (ray parameter in units of far - near; 0 = off)",
     )
-    distortion_decay: float = _f(
-        1.0,
-        "factor by which the distortion weight has decayed at lr_decay_steps (the learning rate's exponential "
-        "schedule; 1 = constant)",
-    )
     occupancy: bool = _f(True, "skip empty space with an occupancy grid")
     occ_res: int = _f(128, "occupancy grid resolution (cells per side; the default matches res_density)")
-    occ_threshold: float = _f(0.01, "a cell is occupied when sigma * cell size exceeds this")
     occ_every: int = _f(8, "update the occupancy grid every N steps")
-    occ_decay: float = _f(0.5, "occupancy grid memory: cell density = max(decay * old, new) at each update")
     carve: bool = _f(
         True, "before training, mark empty the occupancy cells that some training view sees as transparent (alpha 0)"
     )
     occ_warmup: int = _f(16, "steps before the occupancy grid starts skipping")
-    early_stop: float = _f(1e-4, "skip samples behind the point where transmittance falls below this (0 = off)")
-    color_min_weight: float = _f(
-        1e-4, "grid field: evaluate colour only at samples whose weight exceeds this (0 = everywhere)"
-    )
-    bf16: bool = _f(
-        False,
-        "bf16 autocast for the field's MLPs (CPU with AMX/AVX-512 bf16, or CUDA); embeddings, densities and rendering"
-        " stay float32",
-    )
     val_every: int = _f(500, "validation PSNR and renders every N steps (0 = off)")
     val_views: int = _f(3, "validation views rendered as PNG")
     ckpt_every: int = _f(500, "checkpoint every N steps (and at the end)")
     keep_ckpts: int = _f(3, "number of newest checkpoints kept")
-    chunk: int = _f(8192, "rays per chunk when rendering full images")
     log_every: int = _f(25, "write a metrics.jsonl line every N steps")
     logger: str = _f(
         "none",
@@ -174,8 +119,78 @@ class TrainConfig:
         'event files in RUN/tensorboard/; pip install -e ".[tensorboard]")',
         choices=("none", "tensorboard"),
     )
-    max_val_size: int = _f(0, "render validation images at most this wide (0 = full size)")
     downscale: int = _f(1, "load every image N times smaller (area average; intrinsics scaled to match)")
+    render: RenderOptions = dataclasses.field(
+        default_factory=RenderOptions, metadata={"cli": False, "help": "the render options (their own flags)"}
+    )
+
+    def __init__(self, **values: Any):
+        """The fields by name; the render options as ``render=RenderOptions(...)`` (or its dict),
+        or flat by their own names (``n_fine=16``), as the command line and config.json spell them."""
+        values = dict(values)
+        render = values.pop("render", None)
+        render = RenderOptions(**render) if isinstance(render, dict) else (render or RenderOptions())
+        flat = {k: values.pop(k) for k in RENDER_FIELDS if k in values}
+        self.render = dataclasses.replace(render, **flat) if flat else render
+        for f in dataclasses.fields(self):
+            if f.name != "render":
+                setattr(self, f.name, values.pop(f.name) if f.name in values else _default(f))
+        if values:
+            raise TypeError(f"TrainConfig: unknown field {next(iter(values))!r}")
+
+
+def _default(f: dataclasses.Field) -> Any:
+    return f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+
+
+# removed fields: why, and what replaces them (an old config.json that has one loads with one line)
+REMOVED = {
+    "max_val_size": "never read",
+    "grow_steps": "grid growth lost: depth equal or closer without it on every scene, bench/results/geometry-nogrow",
+    "sdf_init": "the SDF field starts from the masks' visual hull; a sphere start lost, bench/results/geometry-sdf",
+    "distortion_decay": "a decaying distortion weight lost, bench/results/geometry-distortion-decay",
+    "grid_lr_scale": "a constant of the grid field, nerf.fields.grid.GRID_LR_SCALE = 100",
+    "sdf_lr_scale": "a constant of the SDF field, nerf.fields.sdf.DISTANCE_LR_SCALE = 10",
+    "eikonal_weight": "a constant of the SDF field, nerf.fields.sdf.EIKONAL_WEIGHT = 0.1",
+    "occ_threshold": "a constant of the occupancy grid, nerf.fields.occupancy.OccupancyGrid's threshold = 0.01",
+    "occ_decay": "a constant of the occupancy grid, nerf.fields.occupancy.OccupancyGrid's decay = 0.5",
+}
+
+
+def upgrade_values(values: dict, source: str) -> dict:
+    """An old config's values in today's fields: removed ones dropped and ``background: random``
+    made ``random_background``, each with one deprecation line on stderr naming ``source``."""
+    out: dict = {}
+    random = False
+    for key, val in values.items():
+        k = key.replace("-", "_")
+        if k in REMOVED:
+            print(f"{source}: {key}: removed ({REMOVED[k]}); ignored", file=sys.stderr)
+        elif k == "background" and val == "random":
+            print(f"{source}: background: 'random' is random_background (true) on white; loaded so", file=sys.stderr)
+            out["background"], random = "white", True
+        else:
+            out[key] = val
+    return {**out, "random_background": True} if random else out
+
+
+def split_render(values: dict) -> tuple[dict, dict]:
+    """``(the TrainConfig fields, the RenderOptions fields)`` of flat or nested ``values``."""
+    own = {k: v for k, v in values.items() if k.replace("-", "_") not in (*RENDER_FIELDS, "render")}
+    render = dict(values.get("render") or {})
+    render.update({k: v for k, v in values.items() if k.replace("-", "_") in RENDER_FIELDS})
+    return own, render
+
+
+def config_from_values(values: dict, source: str, base: TrainConfig | None = None) -> TrainConfig:
+    """``base`` (or the defaults) updated with a config file's ``values`` (flat or nested render
+    options; removed fields loaded with a deprecation line, :func:`upgrade_values`)."""
+    from nerfkit.config import config_from_dict
+
+    own, render = split_render(upgrade_values(values, source))
+    base = base if base is not None else TrainConfig()
+    options = config_from_dict(RenderOptions, render, source, base=base.render)
+    return config_from_dict(TrainConfig, own, source, base=dataclasses.replace(base, render=options))
 
 
 PRESETS: dict[str, dict] = {
@@ -199,7 +214,6 @@ PRESETS: dict[str, dict] = {
         lr_decay_steps=5000,
         lr_decay_unit="epoch",
         density_act="relu",
-        grow_steps=(),
         occupancy=False,
         early_stop=0.0,
         tv_weight=0.0,
@@ -253,11 +267,6 @@ def decay_at(cfg: TrainConfig, step: int, factor: float, n_images: int = 1) -> f
     return factor ** (u / max(1, cfg.lr_decay_steps))
 
 
-def distortion_weight_at(cfg: TrainConfig, step: int, n_images: int = 1) -> float:
-    """``distortion_weight * distortion_decay ** (u / lr_decay_steps)`` (:func:`decay_at`)."""
-    return cfg.distortion_weight * decay_at(cfg, step, cfg.distortion_decay, n_images)
-
-
 def resolve_field(cfg: TrainConfig, has_alpha: bool, saved: str | None = None) -> TrainConfig:
     """``field="auto"`` made concrete for a dataset: ``sdf`` where its training images have alpha
     (the SDF field starts from the masks' visual hull; from a sphere it cannot split into several
@@ -268,14 +277,7 @@ def resolve_field(cfg: TrainConfig, has_alpha: bool, saved: str | None = None) -
         return cfg
     if saved in ("sdf", "grid", "mlp"):
         return dataclasses.replace(cfg, field=saved)
-    return dataclasses.replace(cfg, field="sdf" if has_alpha and cfg.sampler == "sparse" else "grid")
-
-
-def sdf_width_at(cfg: TrainConfig, step: int) -> float:
-    """The SDF field's surface thickness at ``step``: linear from ``sdf_width_start`` to
-    ``sdf_width_end`` over ``sdf_width_steps``, then constant."""
-    f = min(1.0, step / cfg.sdf_width_steps) if cfg.sdf_width_steps > 0 else 1.0
-    return cfg.sdf_width_start + f * (cfg.sdf_width_end - cfg.sdf_width_start)
+    return dataclasses.replace(cfg, field="sdf" if has_alpha and cfg.render.sampler == "sparse" else "grid")
 
 
 def step_limit(cfg: TrainConfig) -> float:

@@ -77,14 +77,6 @@ def density_activation(raw: Tensor, kind: str) -> Tensor:
     raise ValueError(f"unknown density activation {kind!r} (relu, softplus, trunc_exp)")
 
 
-def density_activation_inverse(sigma: Tensor, kind: str) -> Tensor:
-    """A raw value whose activation is ``sigma`` (>= 0; 0 maps to a raw value of density ~1e-12
-    for softplus and trunc_exp, whose outputs are never exactly 0)."""
-    if kind == "relu":
-        return sigma.clamp_min(0)
-    s = sigma.clamp_min(1e-12)
-    if kind == "softplus":
-        return s + torch.log(-torch.expm1(-s))  # log(exp(s) - 1), stable for small and large s
-    if kind == "trunc_exp":
-        return torch.log(s)
-    raise ValueError(f"unknown density activation {kind!r} (relu, softplus, trunc_exp)")
+def box_scale(aabb: Tensor) -> Tensor:
+    """World units per box unit (the largest half extent of ``aabb (2, 3)``)."""
+    return (0.5 * (aabb[1] - aabb[0])).amax()

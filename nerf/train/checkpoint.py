@@ -24,7 +24,7 @@ from pathlib import Path
 
 import torch
 
-from nerf.config import TrainConfig
+from nerf.train.config import TrainConfig, config_from_values
 from nerfkit.atomic import fsync_dir, remove_orphans
 from nerfkit.errors import UserError
 from nerfkit.image import background_rgb
@@ -35,6 +35,14 @@ _NAME = re.compile(r"^ckpt_(\d{7,})\.pt$")
 
 def ckpt_dir(run: Path) -> Path:
     return Path(run) / "checkpoints"
+
+
+def discard_checkpoint(run: Path, step: int) -> None:
+    """Remove the checkpoint of ``step`` (one whose parameters produced a non-finite loss is not a
+    good checkpoint)."""
+    bad = ckpt_dir(run) / f"ckpt_{step:07d}.pt"
+    if bad.is_file():
+        bad.unlink()
 
 
 def list_checkpoints(run: Path) -> list[Path]:
@@ -118,7 +126,10 @@ def load_latest(run: Path, device="cpu") -> tuple[Path, dict] | None:
 
 
 def config_to_dict(cfg: TrainConfig) -> dict:
-    d = dataclasses.asdict(cfg)
+    """``config.json``'s object: every field, the render options flat beside the others (their
+    flags' names)."""
+    d = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.name != "render"}
+    d.update(dataclasses.asdict(cfg.render))
     return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
 
@@ -128,9 +139,7 @@ RUN_FACTS = ("world_size", "backend")
 
 def config_from_dict(d: dict, source: str) -> TrainConfig:
     """A run's ``config.json`` (or a checkpoint's config) as a TrainConfig; RUN_FACTS are dropped."""
-    from nerfkit.config import config_from_dict as build
-
-    return build(TrainConfig, {k: v for k, v in d.items() if k not in RUN_FACTS}, source)
+    return config_from_values({k: v for k, v in d.items() if k not in RUN_FACTS}, source)
 
 
 # fields whose change makes a checkpoint unusable (the architecture and the scene)
@@ -189,7 +198,7 @@ class Run:
 
 
 def background_color(name: str, device="cpu") -> torch.Tensor:
-    """(3,) colour of a fixed background; ``random`` trains on random colours, evaluates on white."""
+    """(3,) colour of a fixed background (``TrainConfig.background``)."""
     return torch.tensor(background_rgb(name), device=device)
 
 
@@ -225,7 +234,7 @@ def load_run(run_dir: str | Path, device="cpu") -> Run:
     Raises ``FileNotFoundError`` / ``ValueError`` naming the file (see :func:`read_run_config`;
     also: no loadable checkpoint, a checkpoint that does not match config.json).
     """
-    from nerf.model import NeRFModel
+    from nerf.fields.model import NeRFModel
 
     run_dir = Path(run_dir)
     cfg = read_run_config(run_dir)

@@ -137,7 +137,7 @@ def composite(weights: Tensor, rgb: Tensor, t_depth: Tensor, background: Tensor 
     weights : (n_rays, n_samples)
     rgb : (n_rays, n_samples, 3)
     t_depth : (n_rays, n_samples)
-        Ray parameter that the depth gives each sample (z-depth, see ``nerf.rays``): the
+        Ray parameter that the depth gives each sample (z-depth, see ``nerf.render.rays``): the
         interval's midpoint, or :func:`termination_depth` (what the renderers pass).
     background : (3,) or (n_rays, 3), optional
         Composited with weight ``1 - opacity``.
@@ -154,6 +154,45 @@ def composite(weights: Tensor, rgb: Tensor, t_depth: Tensor, background: Tensor 
     depth_sum = (weights * t_depth).sum(dim=-1)
     depth = torch.where(opacity > 1e-6, depth_sum / opacity.clamp_min(1e-6), torch.zeros_like(opacity))
     return {"rgb": color, "opacity": opacity, "depth": depth}
+
+
+def weight_matters(w: Tensor, min_weight: float) -> Tensor:
+    """Where a sample's colour is evaluated (bool, ``w``'s shape): its weight exceeds
+    ``min_weight`` (``RenderOptions.color_min_weight``; 0 = everywhere)."""
+    if min_weight > 0:
+        return w.detach() > min_weight
+    return torch.ones_like(w, dtype=torch.bool)
+
+
+def composite_intervals(sigma: Tensor, edges: Tensor, color_fn, background: Tensor, with_median: bool) -> dict:
+    """The compositing of both samplers: weights of the intervals, their colour where
+    ``color_fn`` evaluates it, and the composite.
+
+    Parameters
+    ----------
+    sigma : (m, k) constant density over each interval
+    edges : (m, k + 1) the intervals' ray parameters
+    color_fn : callable
+        ``color_fn(weights (m, k)) -> (rgb (m, k, 3), evaluated (m, k) bool)``: the colour, 0 where
+        not evaluated (commonly where :func:`weight_matters` is false).
+    background : (m, 3)
+    with_median : bool
+        Also the median depth (without gradient).
+
+    Returns
+    -------
+    dict with ``rgb (m, 3)``, ``opacity (m,)``, ``depth (m,)`` (:func:`composite`), ``weights
+    (m, k)``, ``n_color (m,)`` and with ``with_median`` ``depth_median (m,)``.
+    """
+    w, _, _ = render_weights(sigma, edges[:, 1:] - edges[:, :-1])
+    rgb, evaluated = color_fn(w)
+    out = composite(w, rgb, termination_depth(sigma, edges[:, :-1], edges[:, 1:]), background)
+    if with_median:
+        with torch.no_grad():
+            out["depth_median"] = median_depth(sigma.detach(), edges)
+    out["n_color"] = evaluated.sum(-1)
+    out["weights"] = w
+    return out
 
 
 def median_depth(sigma: Tensor, edges: Tensor) -> Tensor:

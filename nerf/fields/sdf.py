@@ -1,0 +1,150 @@
+"""The SDF field (``--field sdf``): the grid field with a signed distance for its geometry,
+rendered as a NeuS surface."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from nerf.fields.base import ParamGroup, check_finite
+from nerf.fields.encoding import normalize_to_box
+from nerf.fields.grid import GRID_LR_SCALE, GridField, random_block
+from nerf.fields.trilinear import grid_read, window_max
+
+# the distance grid's learning rate = lr * DISTANCE_LR_SCALE: voxels per Adam step at the start
+# (100, as the density grids: a noisier surface; was TrainConfig.sdf_lr_scale, set by no run)
+DISTANCE_LR_SCALE = 10.0
+# weight of the eikonal loss (was TrainConfig.eikonal_weight, set by no run)
+EIKONAL_WEIGHT = 0.1
+
+
+def width_at(step: int, start: float, end: float, steps: int) -> float:
+    """The surface thickness at ``step``: linear from ``start`` to ``end`` over ``steps``, then
+    constant (``TrainConfig.sdf_width_*``)."""
+    f = min(1.0, step / steps) if steps > 0 else 1.0
+    return start + f * (end - start)
+
+
+class SDFGridField(GridField):
+    """The grid field with a signed distance for its geometry, rendered as a NeuS surface.
+
+    ``distance_grid`` holds the signed distance to the surface in voxels of the grid (negative
+    inside; the eikonal loss keeps its gradient at unit length). The renderer's fine pass takes
+    each interval's opacity from the distance at its two ends (:meth:`interval_density`, NeuS's
+    unbiased opacity) with ``sharpness = 1 / width``; ``width`` (a buffer, in voxels) is how thick
+    the surface is, narrowed by training from ``width`` to ``width_end`` over ``width_steps``
+    (:meth:`on_step`). :meth:`density` is what a ray that crosses the surface head-on sees,
+    ``sigmoid(-s / width) / width`` per voxel: the occupancy grid, the coarse-to-fine bounds and
+    marching cubes use it as any density. The colour grid and MLP are :class:`GridField`'s. A new
+    field holds a sphere of 0.8 of the box (:meth:`start_from_masks` replaces it with the visual
+    hull of the training masks, :meth:`set_distance` with any distance).
+    """
+
+    needs_interval_edges = True
+    width: Tensor
+
+    def __init__(
+        self, aabb: Tensor, *, width: float = 1.0, width_end: float | None = None, width_steps: int = 0, **kwargs
+    ):
+        super().__init__(aabb, **kwargs)
+        self.register_buffer("width", torch.tensor(float(width)))
+        self.schedule = (float(width), float(width if width_end is None else width_end), int(width_steps))
+
+    def _init_geometry(self, r: int, density_init: float) -> None:
+        lin = torch.linspace(-1.0, 1.0, r)
+        z, y, x = torch.meshgrid(lin, lin, lin, indexing="ij")
+        sphere = ((x * x + y * y + z * z).sqrt() - 0.8) * (r - 1) / 2
+        self.distance_grid = nn.Parameter(sphere.view(1, 1, r, r, r).contiguous())
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        old = prefix + "density_grid"  # checkpoints saved before the parameter was named for it
+        if old in state_dict and prefix + "distance_grid" not in state_dict:
+            state_dict[prefix + "distance_grid"] = state_dict.pop(old)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def _frontal_density(self, sdf: Tensor) -> Tensor:
+        return torch.sigmoid(-sdf / self.width) / self.width
+
+    def sdf(self, xyz_world: Tensor) -> Tensor:
+        """Signed distance (n,) in voxels at world points (n, 3)."""
+        return grid_read(self.distance_grid, normalize_to_box(xyz_world, self.aabb)).squeeze(-1)
+
+    def density(self, xyz_world: Tensor) -> Tensor:
+        return self._frontal_density(self.sdf(xyz_world)) * self._per_world()
+
+    def zero_level_density(self) -> float:
+        """:meth:`density` on the zero level (marching cubes' iso-level for this field)."""
+        return float(0.5 / self.width * self._per_world())
+
+    def interval_thickness(self, pts_edges: Tensor) -> Tensor:
+        """Optical thickness (m, k) of the intervals between the points ``pts_edges (m, k + 1, 3)``
+        along each ray (:func:`nerf.render.volrend.sdf_interval_thickness`)."""
+        from nerf.render.volrend import sdf_interval_thickness
+
+        m, k1, _ = pts_edges.shape
+        return sdf_interval_thickness(self.sdf(pts_edges.reshape(-1, 3)).view(m, k1), 1.0 / self.width)
+
+    def interval_density(self, pts_mid: Tensor, pts_edges: Tensor, deltas: Tensor) -> Tensor:
+        """NeuS's opacity from the distance at the edges, as the constant density ``tau / delta``."""
+        tau = self.interval_thickness(pts_edges)
+        check_finite(tau, "density")
+        return torch.where(deltas > 0, tau / deltas.clamp_min(1e-30), torch.zeros_like(tau))
+
+    def interval_evals(self, n_intervals: int) -> int:
+        return n_intervals + 1  # the edges
+
+    @torch.no_grad()
+    def cell_max_density(self, resolution: int) -> Tensor:
+        """As :meth:`GridField.cell_max_density`: the density falls with the distance, so its
+        maximum over a cell is at the smallest distance, which trilinear reads take at a vertex."""
+        neg = -self.distance_grid[0, 0]
+        for axis in range(3):
+            neg = window_max(neg, axis, resolution)
+        return self._frontal_density(-neg.permute(2, 1, 0).contiguous()) * self._per_world()
+
+    @torch.no_grad()
+    def set_distance(self, sdf_voxels: Tensor) -> None:
+        """Replace the distance grid: ``sdf_voxels (r, r, r)`` indexed ``[z, y, x]``, in voxels."""
+        self.distance_grid.copy_(sdf_voxels.to(self.distance_grid).view_as(self.distance_grid))
+
+    def start_from_masks(self, c2w: Tensor, intrinsics: Tensor, alpha: Tensor) -> str:
+        """Start from the visual hull of the training masks (``nerf.fields.hull``), where it has a
+        surface on the grid; else keep the sphere."""
+        from nerf.fields.hull import visual_hull_sdf
+
+        sdf = visual_hull_sdf(c2w, intrinsics, alpha, self.aabb, self.res_density)
+        if sdf is None:
+            return "sdf field: the masks' visual hull has no surface on the grid; starting from a sphere"
+        self.set_distance(sdf)
+        inside = 100 * float((sdf < 0).float().mean())
+        return f"sdf field: starts from the visual hull of the training masks ({inside:.1f}% of the box)"
+
+    def on_step(self, step: int) -> None:
+        self.width.fill_(width_at(step, *self.schedule))
+
+    def param_groups(self) -> list[ParamGroup]:
+        rest = [p for n, p in self.named_parameters() if n not in ("distance_grid", "color_grid")]
+        return [
+            ParamGroup("grid", [self.color_grid], GRID_LR_SCALE),
+            ParamGroup("distance", [self.distance_grid], DISTANCE_LR_SCALE),
+            ParamGroup("mlp", rest, 1.0),
+        ]
+
+    def smoothness_loss(self, crop: int, generator) -> None:
+        return None  # the distance is kept smooth by the eikonal term (prior_loss)
+
+    def prior_loss(self, crop: int, generator) -> Tensor:
+        """``EIKONAL_WEIGHT`` times :meth:`eikonal_loss` on a random ``crop^3`` block."""
+        return EIKONAL_WEIGHT * self.eikonal_loss(crop, generator)
+
+    def eikonal_loss(self, crop: int = 0, generator: torch.Generator | None = None) -> Tensor:
+        """Mean of ``(|grad s| - 1)^2`` over the grid's interior vertices (central differences, in
+        voxels); ``crop > 0``: on a random ``crop^3`` block, as :meth:`GridField.tv_loss`."""
+        g = random_block(self.distance_grid[0, 0], crop, generator)
+        if min(g.shape) < 3:  # no interior vertex
+            return g.sum() * 0.0
+        gz = 0.5 * (g[2:, 1:-1, 1:-1] - g[:-2, 1:-1, 1:-1])
+        gy = 0.5 * (g[1:-1, 2:, 1:-1] - g[1:-1, :-2, 1:-1])
+        gx = 0.5 * (g[1:-1, 1:-1, 2:] - g[1:-1, 1:-1, :-2])
+        norm = torch.sqrt(gx * gx + gy * gy + gz * gz + 1e-12)
+        return ((norm - 1.0) ** 2).mean()
