@@ -257,3 +257,40 @@ def test_minutes_without_iters_trains_for_the_minutes(cli_dataset, tmp_path):
         "nerf", "train", "--data", cli_dataset, "--out", tmp_path / "r2", *flags, "--minutes", "1", "--iters", "3"
     )
     assert p.returncode == 0 and "trained 3 steps" in p.stdout, p.stderr
+
+
+def test_an_old_sdf_checkpoint_loads_its_distance_under_the_new_name():
+    """Checkpoints saved before the SDF's parameter was named for what it holds keep loading."""
+    cfg = dataclasses.replace(
+        TrainConfig(field="sdf"), res_density=8, res_color=4, coarse_res_density=4, coarse_res_color=4
+    )
+    torch.manual_seed(0)
+    saved = NeRFModel(cfg, AABB, 0.5, 4.0)
+    with torch.no_grad():
+        saved.fine.distance_grid.add_(torch.randn(saved.fine.distance_grid.shape))
+    old = {("fine.density_grid" if k == "fine.distance_grid" else k): v for k, v in saved.state_dict().items()}
+    assert "fine.density_grid" in old and "fine.distance_grid" not in old
+    model = NeRFModel(cfg, AABB, 0.5, 4.0)
+    model.load_state_dict(old)
+    assert torch.equal(model.fine.distance_grid, saved.fine.distance_grid)
+
+
+def test_an_old_config_json_loads_with_one_line_per_removed_field(capsys):
+    old = config_to_dict(TrainConfig())  # flat render options, as every config.json so far
+    old.update(grow_steps=[100, 250], max_val_size=0, sdf_init="hull", grid_lr_scale=100.0, background="random")
+    old["random_background"] = False
+    cfg = config_from_dict(old, "config.json")
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 5 and all(ln.startswith("config.json: ") for ln in lines)
+    assert any(ln.startswith("config.json: grow_steps: removed (grid growth lost") for ln in lines)
+    assert cfg.background == "white" and cfg.random_background  # 'random' is random_background
+    assert cfg.render == TrainConfig().render
+    nested = {k: v for k, v in config_to_dict(cfg).items() if k not in RENDER_FIELDS}
+    nested["render"] = {"n_fine": 4}
+    assert config_from_dict(nested, "config.json").render.n_fine == 4
+
+
+def test_a_removed_flag_is_an_error_naming_why():
+    from nerf.cli import main
+
+    assert main(["train", "--data", "x", "--out", "y", "--grow-steps", "100,250"]) == 2

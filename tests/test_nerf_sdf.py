@@ -10,6 +10,7 @@ import torch
 
 from nerf.fields import GridField, SDFGridField
 from nerf.fields.hull import grid_vertices, hull_inside, visual_hull_sdf
+from nerf.fields.trilinear import grid_read
 from nerf.render.rays import camera_rays, pixel_centres
 from nerf.render.volrend import MAX_TAU, median_depth, render_weights, sdf_interval_thickness
 
@@ -108,7 +109,7 @@ def test_new_field_is_a_sphere_of_unit_gradient():
 def test_cell_max_density_bounds_the_density_in_every_cell():
     f = _field(res=20)
     with torch.no_grad():
-        f.density_grid.add_(torch.randn(f.density_grid.shape, generator=torch.Generator().manual_seed(2)))
+        f.distance_grid.add_(torch.randn(f.distance_grid.shape, generator=torch.Generator().manual_seed(2)))
     res = 8
     bound = f.cell_max_density(res)  # [ix, iy, iz]
     g = torch.Generator().manual_seed(3)
@@ -124,16 +125,6 @@ def test_interval_thickness_of_the_field_is_that_of_its_distance():
     pts = torch.rand(5, 7, 3, generator=g) * 1.6 - 0.8
     expected = sdf_interval_thickness(f.sdf(pts.reshape(-1, 3)).view(5, 7), 1.0 / f.width)
     torch.testing.assert_close(f.interval_thickness(pts), expected)
-
-
-def test_resample_keeps_the_surface_and_the_unit_gradient():
-    f = _field(res=24)
-    x = torch.tensor([[0.3, 0.2, 0.1], [0.79, 0.0, 0.05]])
-    before = f.sdf(x) / 23
-    f.resample(47, 8)
-    assert f.res_density == 47 and f.density_grid.shape[-1] == 47
-    torch.testing.assert_close(f.sdf(x) / 46, before, atol=2e-3, rtol=0)
-    assert float(f.eikonal_loss().detach()) < 2e-3
 
 
 def test_state_dict_carries_the_width():
@@ -239,7 +230,7 @@ def test_grid_vertices_follow_the_fields_layout():
     with torch.no_grad():
         f.density_grid.copy_(torch.arange(125.0).view(1, 1, 5, 5, 5))
     xyz = grid_vertices(aabb, 5)
-    raw = GridField._sample(f.density_grid, (xyz - aabb.mean(0)) / (0.5 * (aabb[1] - aabb[0])))
+    raw = grid_read(f.density_grid, (xyz - aabb.mean(0)) / (0.5 * (aabb[1] - aabb[0])))
     torch.testing.assert_close(raw.squeeze(-1), torch.arange(125.0))
 
 
