@@ -397,13 +397,13 @@ def test_render_image_independent_of_chunk(run, sampler):
     assert torch.equal(a["n_evals"], b["n_evals"])
 
 
-def _sharp_unit_ball(sphere_dataset, res: int = 48):
+def _sharp_unit_ball(loaded_sphere, res: int = 48):
     """A fresh grid model whose density grids hold a sharp ball of radius 1 at the origin (the
     sphere dataset's sphere): raw = 1000 (1 - |x|) / voxel - 5, so the density turns on within
     0.01 voxel inside the sphere. Dense sampler with 256 + 128 samples and no occupancy, so that every
     grazing ray's chord is sampled."""
     model, cfg = _tiny_model(
-        sphere_dataset,
+        loaded_sphere,
         res_density=res,
         coarse_res_density=res,
         sampler="dense",
@@ -443,12 +443,12 @@ def test_supersampled_edges_equal_a_full_supersampled_render(run):
     assert (ss["n_evals"][edge] > centre["n_evals"][edge]).all()
 
 
-def test_supersampled_edges_match_the_analytic_coverage(sphere_dataset):
+def test_supersampled_edges_match_the_analytic_coverage(loaded_sphere):
     """A sharp unit ball seen by the sphere dataset's cameras: with ``supersample=4`` each pixel's
     opacity is its coverage by the sphere's disc (from 16 x 16 analytic rays per pixel), where one
     ray per pixel can only say 0 or 1; every partly covered pixel is an edge pixel."""
-    model, cfg = _sharp_unit_ball(sphere_dataset)
-    fr = sphere_dataset.splits["test"]
+    model, cfg = _sharp_unit_ball(loaded_sphere)
+    fr = loaded_sphere.splits["test"]
     c2w, (fx, fy, cx, cy), w, h = torch.from_numpy(fr.c2w[0]), fr.intrinsics(0), fr.width, fr.height
     n = 16  # rays through the centres of an n x n grid of subpixels
     sub = [(torch.arange(m * n, dtype=torch.float64) + 0.5) / n for m in (h, w)]
@@ -473,12 +473,12 @@ def test_supersampled_edges_match_the_analytic_coverage(sphere_dataset):
 
 
 @pytest.fixture(scope="session")
-def sphere_dataset(tmp_path_factory):
+def loaded_sphere(tmp_path_factory):
     return load_dataset(tiny_dataset(tmp_path_factory.getbasetemp()), load_depth=True)
 
 
-def test_centre_ray_points_down_minus_z(sphere_dataset):
-    for fr in sphere_dataset.splits.values():
+def test_centre_ray_points_down_minus_z(loaded_sphere):
+    for fr in loaded_sphere.splits.values():
         c2w = torch.from_numpy(fr.c2w).double()
         cx, cy = torch.from_numpy(fr.cx).double(), torch.from_numpy(fr.cy).double()
         fx, fy = torch.from_numpy(fr.fx).double(), torch.from_numpy(fr.fy).double()
@@ -499,11 +499,11 @@ def _first_hit_unit_sphere(o, d):
     return (-b - np.sqrt(np.where(disc >= 0, disc, np.nan))) / a
 
 
-def test_rays_reproduce_the_datagen_depth(sphere_dataset):
+def test_rays_reproduce_the_datagen_depth(loaded_sphere):
     from scipy.ndimage import binary_erosion
 
     n_checked = 0
-    for name, fr in sphere_dataset.splits.items():
+    for name, fr in loaded_sphere.splits.items():
         assert fr.depth is not None, name
         for i in range(fr.n):
             o, d = image_rays(torch.from_numpy(fr.c2w[i]).double(), fr.intrinsics(i), fr.width, fr.height)
@@ -526,7 +526,7 @@ def test_rays_reproduce_the_datagen_depth(sphere_dataset):
 # ----------------------------------------------------------------------------- (e) extreme densities
 
 
-def _tiny_model(sphere_dataset, **kw):
+def _tiny_model(loaded_sphere, **kw):
     small = dict(
         res_density=16,
         res_color=8,
@@ -535,12 +535,11 @@ def _tiny_model(sphere_dataset, **kw):
         n_coarse=16,
         n_fine=16,
         occ_res=16,
-        grow_steps=(),
         field="grid",
     )
     cfg = TrainConfig(**{**small, **kw})
     torch.manual_seed(0)
-    return NeRFModel(cfg, sphere_dataset.aabb, sphere_dataset.near, sphere_dataset.far), cfg
+    return NeRFModel(cfg, loaded_sphere.aabb, loaded_sphere.near, loaded_sphere.far), cfg
 
 
 def _check_finite_render(model, cfg, o, d, bg):
@@ -567,11 +566,11 @@ def _check_finite_render(model, cfg, o, d, bg):
 @pytest.mark.parametrize("act", ["relu", "softplus", "trunc_exp"])
 @pytest.mark.parametrize("raw", [1e4, -1e4])
 @pytest.mark.parametrize("bf16", [False, True])
-def test_extreme_grid_densities_are_finite(sphere_dataset, act, raw, bf16, sampler):
-    fr = sphere_dataset.splits["val"]
+def test_extreme_grid_densities_are_finite(loaded_sphere, act, raw, bf16, sampler):
+    fr = loaded_sphere.splits["val"]
     o, d = image_rays(torch.from_numpy(fr.c2w[0]), fr.intrinsics(0), fr.width, fr.height)
     o, d = o[::3], d[::3]
-    model, cfg = _tiny_model(sphere_dataset, density_act=act, bf16=bf16, sampler=sampler)
+    model, cfg = _tiny_model(loaded_sphere, density_act=act, bf16=bf16, sampler=sampler)
     with torch.no_grad():
         for f in (model.coarse, model.fine):
             f.density_grid.fill_(raw)
@@ -590,11 +589,11 @@ def test_extreme_grid_densities_are_finite(sphere_dataset, act, raw, bf16, sampl
 
 @pytest.mark.parametrize("bias", [1e4, -1e4])
 @pytest.mark.parametrize("bf16", [False, True])
-def test_extreme_mlp_densities_are_finite(sphere_dataset, bias, bf16):
-    fr = sphere_dataset.splits["val"]
+def test_extreme_mlp_densities_are_finite(loaded_sphere, bias, bf16):
+    fr = loaded_sphere.splits["val"]
     o, d = image_rays(torch.from_numpy(fr.c2w[0]), fr.intrinsics(0), fr.width, fr.height)
     o, d = o[::5], d[::5]
-    model, cfg = _tiny_model(sphere_dataset, bf16=bf16, sampler="dense", **MLP_SMALL)
+    model, cfg = _tiny_model(loaded_sphere, bf16=bf16, sampler="dense", **MLP_SMALL)
     with torch.no_grad():
         for f in (model.coarse, model.fine):
             f.density_head.bias.fill_(bias)

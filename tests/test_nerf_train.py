@@ -129,7 +129,7 @@ def test_mlp_field_trains(data_dir, tmp_path):
 
 
 def test_random_background_trains(data_dir, tmp_path):
-    cfg = tiny_config(data_dir, tmp_path / "run", iters=30, rays=256, log_every=5, background="random")
+    cfg = tiny_config(data_dir, tmp_path / "run", iters=30, rays=256, log_every=5, random_background=True)
     res = train(cfg, overwrite=True, progress=False)
     assert res.step == 30 and math.isfinite(res.last_psnr)
     losses = np.array([m["loss"] for m in _metrics(tmp_path / "run")])
