@@ -48,7 +48,9 @@ SCENES = {
     "bob": ["--mesh", str(ROOT / "tests/data/meshes/bob/bob_tri.obj"), "--up", "y"],
 }
 
-#: ablation name -> TrainConfig overrides of the default
+#: ablation name -> TrainConfig overrides of the default (the ablations of experiments that lost and left
+#: the product, grid growth, a sphere start of the SDF and a decaying distortion weight, are dropped;
+#: their results stay in bench/results/geometry-*)
 ABLATIONS = {
     "default": {},
     "no-opacity": {"opacity_weight": 0.0},  # these three: of the default field (sdf where the images have alpha)
@@ -60,10 +62,7 @@ ABLATIONS = {
         "distortion_weight": 0.0,
         "random_background": False,
     },
-    "distortion-decay-0.3": {"distortion_decay": 0.3},
-    "grow-100-250": {"grow_steps": (100, 250)},
     "grid-field": {"field": "grid"},  # the density grid fine field (the default before the SDF field)
-    "sdf-from-sphere": {"field": "sdf", "sdf_init": "sphere"},
 }
 
 

@@ -490,7 +490,6 @@ CASES = {
     "rays_neg": _flag_case("--rays", -5),
     "iters_0": _flag_case("--iters", 0),
     "iters_neg": _flag_case("--iters", -1),
-    "distortion_decay_0": _flag_case("--distortion-decay", 0.0),
     "sdf_width_end_0": _flag_case("--sdf-width-end", 0.0),
     "sdf_width_start_neg": _flag_case("--sdf-width-start", -1.0),
     "sdf_dense_sampler": case_sdf_dense_sampler,

@@ -128,6 +128,9 @@ class TrainConfig:
         """The fields by name; the render options as ``render=RenderOptions(...)`` (or its dict),
         or flat by their own names (``n_fine=16``), as the command line and config.json spell them."""
         values = dict(values)
+        for key in [k for k in values if k in REMOVED]:
+            print(f"TrainConfig: {key}: removed ({REMOVED[key]}); ignored", file=sys.stderr)
+            del values[key]
         render = values.pop("render", None)
         render = RenderOptions(**render) if isinstance(render, dict) else (render or RenderOptions())
         flat = {k: values.pop(k) for k in RENDER_FIELDS if k in values}
