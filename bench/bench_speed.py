@@ -143,7 +143,7 @@ def job_nerf(job: dict) -> dict:
     import torch
 
     from datagen.dataset import load_dataset
-    from nerf.renderer import render_image
+    from nerf.render import render_image
     from nerf.train import train
     from nerf.train.checkpoint import background_color
     from nerf.train.config import TrainConfig
@@ -169,9 +169,8 @@ def job_nerf(job: dict) -> dict:
     series, state = [], {"i": 0, "cpu": 0.0, "mark": None}
 
     def render(model, i):
-        return render_image(model, torch.from_numpy(test.c2w[i]), test.intrinsics(i), test.width, test.height, cfg, bg)[
-            "rgb"
-        ]
+        c2w = torch.from_numpy(test.c2w[i])
+        return render_image(model, c2w, test.intrinsics(i), test.width, test.height, cfg.render, bg).rgb
 
     def callback(step, wall, model):
         now = _cpu_seconds()

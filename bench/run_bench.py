@@ -523,7 +523,7 @@ def job_dense(job: dict) -> dict:
         "evals_per_ray": float(nev.mean()),
         "evals_per_hit_ray": float(nev[hit].mean()) if hit.any() else 0.0,
         "hit_fraction": float(hit.float().mean()),
-        "nominal_dense": cfg.n_coarse + cfg.n_coarse + cfg.n_fine,
+        "nominal_dense": cfg.render.n_coarse + cfg.render.n_coarse + cfg.render.n_fine,
         "eval_s": time.perf_counter() - t0,
     }
 

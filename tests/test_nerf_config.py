@@ -17,7 +17,7 @@ import torch
 
 from nerf.fields.encoding import harmonic_dim
 from nerf.fields.model import NeRFModel
-from nerf.render.options import RENDER_FIELDS, RenderOptions
+from nerf.render.options import RENDER_KEYS, RenderOptions
 from nerf.train.checkpoint import config_from_dict, config_to_dict
 from nerf.train.config import PRESETS, TrainConfig, lr_at, preset_config, resolve_field
 from nerfkit.errors import UserError
@@ -64,7 +64,7 @@ def test_every_preset_builds(name):
     assert isinstance(cfg, TrainConfig)
     assert cfg.preset == name
     for key, val in PRESETS[name].items():
-        assert getattr(cfg.render if key in RENDER_FIELDS else cfg, key) == val, key
+        assert getattr(cfg.render if key in RENDER_KEYS else cfg, key) == val, key
     # the fields the preset does not name keep their defaults
     default = TrainConfig()
     for f in dataclasses.fields(TrainConfig):
@@ -285,7 +285,7 @@ def test_an_old_config_json_loads_with_one_line_per_removed_field(capsys):
     assert any(ln.startswith("config.json: grow_steps: removed (grid growth lost") for ln in lines)
     assert cfg.background == "white" and cfg.random_background  # 'random' is random_background
     assert cfg.render == TrainConfig().render
-    nested = {k: v for k, v in config_to_dict(cfg).items() if k not in RENDER_FIELDS}
+    nested = {k: v for k, v in config_to_dict(cfg).items() if k not in RENDER_KEYS}
     nested["render"] = {"n_fine": 4}
     assert config_from_dict(nested, "config.json").render.n_fine == 4
 

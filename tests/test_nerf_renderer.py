@@ -314,8 +314,8 @@ def test_sparse_training_pass_reaches_both_fields(run, val_rays):
     g = torch.Generator().manual_seed(0)
     out = render_rays(model, o, d, _sparse(run.config), background=WHITE, train=True, generator=g)
     assert "depth_median" not in out  # test time only
-    assert out["weights"].shape == (len(o), run.config.n_fine)
-    assert out["edges"].shape == (len(o), run.config.n_fine + 1)
+    assert out["weights"].shape == (len(o), run.config.render.n_fine)
+    assert out["edges"].shape == (len(o), run.config.render.n_fine + 1)
     (out["rgb"].sum() + out["rgb_coarse"].sum()).backward()
     for f in (model.coarse, model.fine):
         for name in ("density_grid", "color_grid"):
@@ -579,7 +579,7 @@ def test_extreme_grid_densities_are_finite(loaded_sphere, act, raw, bf16, sample
     hit = ray_aabb(o, d, model.aabb, model.near, model.far)[2]
     assert hit.all()
     if raw > 0:  # an opaque box: every ray stops at its first samples (early termination leaves at most its T)
-        assert (out["opacity"] >= 1 - cfg.early_stop - 1e-6).all(), float(out["opacity"].min())
+        assert (out["opacity"] >= 1 - cfg.render.early_stop - 1e-6).all(), float(out["opacity"].min())
         t_near = ray_aabb(o, d, model.aabb, model.near, model.far)[0]
         assert (out["depth"] >= t_near - 1e-4).all() and (out["depth"] <= t_near + 0.5).all()
     else:  # an empty box: the background

@@ -65,7 +65,7 @@ class RenderOptions:
             raise ValueError(f"march_step: must be positive, got {self.march_step}")
 
 
-RENDER_FIELDS = tuple(f.name for f in dataclasses.fields(RenderOptions))
+RENDER_KEYS = tuple(f.name for f in dataclasses.fields(RenderOptions))
 
 
 @dataclasses.dataclass

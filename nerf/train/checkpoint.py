@@ -128,7 +128,7 @@ def load_latest(run: Path, device="cpu") -> tuple[Path, dict] | None:
 def config_to_dict(cfg: TrainConfig) -> dict:
     """``config.json``'s object: every field, the render options flat beside the others (their
     flags' names)."""
-    d = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg) if f.name != "render"}
+    d = {k: v for k, v in vars(cfg).items() if k != "render"}
     d.update(dataclasses.asdict(cfg.render))
     return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 

@@ -11,7 +11,7 @@ import sys
 from dataclasses import dataclass
 from typing import Any
 
-from nerf.render.options import RENDER_FIELDS, RenderOptions
+from nerf.render.options import RENDER_KEYS, RenderOptions
 from nerfkit.config import config_field as _f
 
 DEFAULT_ITERS = 3000  # the steps of a run given neither --iters nor --minutes
@@ -133,7 +133,7 @@ class TrainConfig:
             del values[key]
         render = values.pop("render", None)
         render = RenderOptions(**render) if isinstance(render, dict) else (render or RenderOptions())
-        flat = {k: values.pop(k) for k in RENDER_FIELDS if k in values}
+        flat = {k: values.pop(k) for k in RENDER_KEYS if k in values}
         self.render = dataclasses.replace(render, **flat) if flat else render
         for f in dataclasses.fields(self):
             if f.name != "render":
@@ -179,9 +179,9 @@ def upgrade_values(values: dict, source: str) -> dict:
 
 def split_render(values: dict) -> tuple[dict, dict]:
     """``(the TrainConfig fields, the RenderOptions fields)`` of flat or nested ``values``."""
-    own = {k: v for k, v in values.items() if k.replace("-", "_") not in (*RENDER_FIELDS, "render")}
+    own = {k: v for k, v in values.items() if k.replace("-", "_") not in (*RENDER_KEYS, "render")}
     render = dict(values.get("render") or {})
-    render.update({k: v for k, v in values.items() if k.replace("-", "_") in RENDER_FIELDS})
+    render.update({k: v for k, v in values.items() if k.replace("-", "_") in RENDER_KEYS})
     return own, render
 
 

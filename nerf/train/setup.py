@@ -14,7 +14,7 @@ import torch
 from datagen.dataset import Frames
 from nerf.fields.model import NeRFModel
 from nerf.render.image import render_image
-from nerf.render.options import RENDER_FIELDS
+from nerf.render.options import RENDER_KEYS
 from nerf.render.rays import camera_rays
 from nerf.train.checkpoint import background_color
 from nerf.train.config import DEFAULT_ITERS, TrainConfig
@@ -154,7 +154,7 @@ def check_config(cfg: TrainConfig) -> None:
     if cfg.iters < 0:
         raise UserError(f"--iters: must be >= 0 (0 = {DEFAULT_ITERS}, or the --minutes), got {cfg.iters}")
     for name in ("rays", "n_coarse", "n_fine", "chunk", "keep_ckpts", "ckpt_every", "log_every", "occ_every"):
-        value = getattr(cfg.render if name in RENDER_FIELDS else cfg, name)
+        value = getattr(cfg.render if name in RENDER_KEYS else cfg, name)
         if value <= 0:
             raise UserError(f"--{name.replace('_', '-')}: must be positive, got {value}")
     if cfg.minutes < 0:
@@ -175,10 +175,10 @@ def check_config(cfg: TrainConfig) -> None:
 def saved_field(run: Path) -> str | None:
     """The field a run directory's config.json was trained with (None where there is none)."""
     try:
-        field = json.loads((run / "config.json").read_text()).get("field")
+        kind = json.loads((run / "config.json").read_text()).get("field")
     except (OSError, ValueError, AttributeError):
         return None
-    return field if isinstance(field, str) else None
+    return kind if isinstance(kind, str) else None
 
 
 RESUME_MODES = ("no", "yes", "auto")
