@@ -1,4 +1,4 @@
-"""``nerf render``: colour and depth PNGs per view and a GIF, for a dataset split and a spiral;
+"""``nerf render``: colour and depth PNGs per view and a GIF, for a dataset split and an orbit;
 a non-empty ``--out`` is refused with one ``error:`` line and exit status 2.
 
 Runs the real entry point (``nerf.cli.main``) in-process on the trained sphere run ``sphere_run``
@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import imageio.v3 as iio
 import numpy as np
+import pytest
 import torch
 
 from datagen.dataset import load_dataset
@@ -51,14 +52,16 @@ def test_render_test_split(sphere_run, tmp_path, capsys):
     assert "rendered 2 views" in stdout
 
 
-def test_render_spiral(sphere_run, tmp_path, capsys):
-    out = tmp_path / "spiral"
+@pytest.mark.parametrize("path", ["orbit", "spiral"])
+def test_render_orbit(sphere_run, tmp_path, capsys, path):
+    """``--path orbit`` (a circle around the scene); ``spiral``, its old name, still renders it."""
+    out = tmp_path / path
     rc, stdout, err = _render(
         capsys,
         "--run",
         sphere_run,
         "--path",
-        "spiral",
+        path,
         "--frames",
         "4",
         "--out",
@@ -69,6 +72,7 @@ def test_render_spiral(sphere_run, tmp_path, capsys):
         "cpu",
     )
     assert rc == 0, err
+    assert ("renamed --path orbit" in err) == (path == "spiral")
     names = sorted(p.name for p in out.iterdir())
     assert names == sorted([f"{i:03d}{s}.png" for i in range(4) for s in ("", "_depth")] + ["video.gif"])
     for i in range(4):

@@ -22,6 +22,7 @@ from _tiny_run import LOG_EVERY, MLP_SMALL, TINY, TRAIN_STEPS, tiny_config, tiny
 
 from datagen.dataset import load_dataset
 from eval.psnr import mean_metrics, view_metrics
+from nerf.render.options import RenderOptions
 from nerf.train import train
 from nerf.train.checkpoint import config_from_dict, list_checkpoints, load_run, read_checkpoint
 from nerf.train.config import PRESETS, TrainConfig
@@ -88,7 +89,9 @@ def test_tiny_run_beats_the_constant_image(run_dir):
 
 def test_run_directory_files(run_dir):
     cfg_json = json.loads((run_dir / "config.json").read_text())
-    assert set(cfg_json) == {f.name for f in dataclasses.fields(TrainConfig)}
+    # every field, the render options flat beside the others (their flags' names)
+    own = {f.name for f in dataclasses.fields(TrainConfig)} - {"render"}
+    assert set(cfg_json) == own | {f.name for f in dataclasses.fields(RenderOptions)}
     cfg = config_from_dict(cfg_json, "config.json")
     assert cfg.iters == TRAIN_STEPS and cfg.rays == TINY["rays"] and cfg.res_density == TINY["res_density"]
 
@@ -173,7 +176,9 @@ def _train_help() -> str:
 
 def test_train_help_lists_every_field_with_its_default():
     seg = _help_segments(_train_help())
-    for f in dataclasses.fields(TrainConfig):
+    for f in [*dataclasses.fields(TrainConfig), *dataclasses.fields(RenderOptions)]:
+        if f.name == "render":  # its fields are flags of their own
+            continue
         flag = "--" + f.name.replace("_", "-")
         assert flag in seg, f"{flag} missing from nerf train --help"
         shown = ",".join(map(str, f.default)) if isinstance(f.default, tuple) else str(f.default)
