@@ -1,4 +1,4 @@
-"""``nerf.config``: the learning-rate schedule, the presets, and building a config from a dict.
+"""``nerf.train.config``: the learning-rate schedule, the presets, and building a config from a dict.
 
 The ``vanilla`` preset is checked against PyTorch3D's NeRF project, ``configs/lego.yaml`` (and the
 defaults of its ``NeuralRadianceField``): 8 x 256 trunk, the embedding appended again before layer 5,
@@ -15,10 +15,11 @@ import math
 import pytest
 import torch
 
-from nerf.checkpoint import config_from_dict, config_to_dict
-from nerf.config import PRESETS, TrainConfig, lr_at, preset_config, resolve_field
-from nerf.encoding import harmonic_dim
-from nerf.model import NeRFModel
+from nerf.fields.encoding import harmonic_dim
+from nerf.fields.model import NeRFModel
+from nerf.render.options import RENDER_KEYS, RenderOptions
+from nerf.train.checkpoint import config_from_dict, config_to_dict
+from nerf.train.config import PRESETS, TrainConfig, lr_at, preset_config, resolve_field
 from nerfkit.errors import UserError
 
 AABB = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
@@ -63,12 +64,15 @@ def test_every_preset_builds(name):
     assert isinstance(cfg, TrainConfig)
     assert cfg.preset == name
     for key, val in PRESETS[name].items():
-        assert getattr(cfg, key) == val, key
+        assert getattr(cfg.render if key in RENDER_KEYS else cfg, key) == val, key
     # the fields the preset does not name keep their defaults
     default = TrainConfig()
     for f in dataclasses.fields(TrainConfig):
-        if f.name not in PRESETS[name] and f.name != "preset":
+        if f.name not in PRESETS[name] and f.name not in ("preset", "render"):
             assert getattr(cfg, f.name) == getattr(default, f.name), f.name
+    for f in dataclasses.fields(RenderOptions):
+        if f.name not in PRESETS[name]:
+            assert getattr(cfg.render, f.name) == getattr(default.render, f.name), f.name
     # round trip through the run's config.json form
     assert config_from_dict(config_to_dict(cfg), "config.json") == cfg
     # the model builds and gives finite, non-negative densities and colours in [0, 1]
@@ -126,7 +130,7 @@ def test_vanilla_matches_pytorch3d_lego():
     assert (cfg.n_layers, cfg.hidden, cfg.hidden_dir) == (8, 256, 128)
     assert tuple(cfg.skips) == (5,)
     assert (cfg.n_harmonic_xyz, cfg.n_harmonic_dir) == (10, 4)
-    assert (cfg.n_coarse, cfg.n_fine) == (64, 64)
+    assert (cfg.render.n_coarse, cfg.render.n_fine) == (64, 64)
     assert cfg.rays == 1024
     assert cfg.density_act == "relu"
     assert cfg.lr == 5e-4
@@ -135,7 +139,7 @@ def test_vanilla_matches_pytorch3d_lego():
     assert cfg.lr_final == pytest.approx(5e-5) and cfg.lr_decay_steps == 5000 and cfg.lr_decay_unit == "epoch"
     assert cfg.iters == 20000
     # no acceleration tricks: the plain NeRF renderer
-    assert not cfg.occupancy and cfg.early_stop == 0.0 and cfg.color_min_weight == 0.0
+    assert not cfg.occupancy and cfg.render.early_stop == 0.0 and cfg.render.color_min_weight == 0.0
     assert cfg.tv_weight == 0.0
     assert cfg.view_dependent
 
@@ -228,7 +232,7 @@ def test_config_from_dict_rejects_values_outside_the_choices():
 
 
 def test_step_limit_follows_minutes_when_iters_is_not_given():
-    from nerf.config import DEFAULT_ITERS, step_limit
+    from nerf.train.config import DEFAULT_ITERS, step_limit
 
     assert step_limit(TrainConfig()) == DEFAULT_ITERS
     assert step_limit(TrainConfig(minutes=10)) == math.inf  # --minutes 10 means ten minutes
@@ -253,3 +257,40 @@ def test_minutes_without_iters_trains_for_the_minutes(cli_dataset, tmp_path):
         "nerf", "train", "--data", cli_dataset, "--out", tmp_path / "r2", *flags, "--minutes", "1", "--iters", "3"
     )
     assert p.returncode == 0 and "trained 3 steps" in p.stdout, p.stderr
+
+
+def test_an_old_sdf_checkpoint_loads_its_distance_under_the_new_name():
+    """Checkpoints saved before the SDF's parameter was named for what it holds keep loading."""
+    cfg = dataclasses.replace(
+        TrainConfig(field="sdf"), res_density=8, res_color=4, coarse_res_density=4, coarse_res_color=4
+    )
+    torch.manual_seed(0)
+    saved = NeRFModel(cfg, AABB, 0.5, 4.0)
+    with torch.no_grad():
+        saved.fine.distance_grid.add_(torch.randn(saved.fine.distance_grid.shape))
+    old = {("fine.density_grid" if k == "fine.distance_grid" else k): v for k, v in saved.state_dict().items()}
+    assert "fine.density_grid" in old and "fine.distance_grid" not in old
+    model = NeRFModel(cfg, AABB, 0.5, 4.0)
+    model.load_state_dict(old)
+    assert torch.equal(model.fine.distance_grid, saved.fine.distance_grid)
+
+
+def test_an_old_config_json_loads_with_one_line_per_removed_field(capsys):
+    old = config_to_dict(TrainConfig())  # flat render options, as every config.json so far
+    old.update(grow_steps=[100, 250], max_val_size=0, sdf_init="hull", grid_lr_scale=100.0, background="random")
+    old["random_background"] = False
+    cfg = config_from_dict(old, "config.json")
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 5 and all(ln.startswith("config.json: ") for ln in lines)
+    assert any(ln.startswith("config.json: grow_steps: removed (grid growth lost") for ln in lines)
+    assert cfg.background == "white" and cfg.random_background  # 'random' is random_background
+    assert cfg.render == TrainConfig().render
+    nested = {k: v for k, v in config_to_dict(cfg).items() if k not in RENDER_KEYS}
+    nested["render"] = {"n_fine": 4}
+    assert config_from_dict(nested, "config.json").render.n_fine == 4
+
+
+def test_a_removed_flag_is_an_error_naming_why():
+    from nerf.cli import main
+
+    assert main(["train", "--data", "x", "--out", "y", "--grow-steps", "100,250"]) == 2

@@ -1,4 +1,4 @@
-"""``nerf.renderer``: the optimised renderers against their slow twins, rays that miss the scene,
+"""``nerf.render``: the optimised renderers against their slow twins, rays that miss the scene,
 chunking, the cameras' rays against the dataset's analytic depth, and extreme densities.
 
 (a) Both samplers (box skip, occupancy grid, early termination, colour only where the weight
@@ -23,22 +23,16 @@ from contextlib import contextmanager
 import numpy as np
 import pytest
 import torch
+from _render_reference import render_image, render_rays, render_rays_dense_reference, render_rays_sparse_reference
 from _tiny_run import MLP_SMALL, tiny_dataset, trained_run
 
 from datagen.dataset import load_dataset
-from nerf.checkpoint import load_run
-from nerf.config import TrainConfig
-from nerf.model import NeRFModel
-from nerf.rays import camera_rays, image_rays, ray_aabb
-from nerf.renderer import (
-    edge_pixels,
-    render_image,
-    render_options,
-    render_rays,
-    render_rays_dense_reference,
-    render_rays_sparse_reference,
-)
-from nerf.train import _density_for_occupancy
+from nerf.fields.model import NeRFModel
+from nerf.render.image import edge_pixels
+from nerf.render.rays import camera_rays, image_rays, ray_aabb
+from nerf.train.checkpoint import load_run
+from nerf.train.config import TrainConfig
+from nerf.train.setup import density_for_occupancy
 
 WHITE = torch.ones(3)
 
@@ -77,14 +71,14 @@ def opaque_copy(model, shift: float = 5.0):
             m.occupancy.density.fill_(float("nan"))
             g = torch.Generator().manual_seed(0)
             for _ in range(4):  # as a few updates of training would
-                m.occupancy.update(_density_for_occupancy(m), generator=g)
+                m.occupancy.update(density_for_occupancy(m), generator=g)
     return m
 
 
 def _opts(cfg, **kw):
     """The run's render options with the dense sampler (section (a) up to the sparse tests); test
     renders keep ``n_fine`` (``n_fine_test=0``) unless a test says otherwise."""
-    return dataclasses.replace(render_options(cfg), **{"sampler": "dense", "n_fine_test": 0, **kw})
+    return dataclasses.replace(cfg.render, **{"sampler": "dense", "n_fine_test": 0, **kw})
 
 
 def _fast(model, o, d, opts, bg=WHITE, occupancy=True):
@@ -219,7 +213,7 @@ def test_dense_everything_on_close_to_reference(run, val_rays):
 
 
 def _sparse(cfg, **kw):
-    return dataclasses.replace(render_options(cfg), **{"sampler": "sparse", "n_fine_test": 0, **kw})
+    return dataclasses.replace(cfg.render, **{"sampler": "sparse", "n_fine_test": 0, **kw})
 
 
 @pytest.mark.parametrize("sampler", ["sparse", "dense"])
@@ -227,7 +221,7 @@ def test_test_renders_use_n_fine_test(run, val_rays, sampler):
     """Training renders take ``n_fine`` fine samples, test renders ``n_fine_test`` (0: n_fine),
     the references too; a negative count is refused."""
     o, d = val_rays[0][::13], val_rays[1][::13]
-    opts = dataclasses.replace(render_options(run.config), sampler=sampler, n_fine=8, n_fine_test=24)
+    opts = dataclasses.replace(run.config.render, sampler=sampler, n_fine=8, n_fine_test=24)
     g = torch.Generator().manual_seed(0)
     with torch.no_grad():
         train_out = render_rays(run.model, o, d, opts, background=WHITE, train=True, generator=g)
@@ -265,8 +259,8 @@ def test_sparse_no_skipping_equals_reference(run, val_rays):
         # every step of every ray that enters the box is evaluated once, plus n_fine for the rays
         # whose coarse weights are not all zero (all of them here: softplus is never exactly 0)
         t0, t1, hit = ray_aabb(o, d, model.aabb, model.near, model.far)
-        from nerf.march import step_for_voxel
-        from nerf.renderer import march_voxel
+        from nerf.render.march import step_for_voxel
+        from nerf.render.sparse import march_voxel
 
         step = step_for_voxel(d, opts.march_step * march_voxel(model))
         n_steps = torch.where(hit, torch.ceil((t1 - t0) / step), torch.zeros_like(t0)).long()
@@ -320,8 +314,8 @@ def test_sparse_training_pass_reaches_both_fields(run, val_rays):
     g = torch.Generator().manual_seed(0)
     out = render_rays(model, o, d, _sparse(run.config), background=WHITE, train=True, generator=g)
     assert "depth_median" not in out  # test time only
-    assert out["weights"].shape == (len(o), run.config.n_fine)
-    assert out["edges"].shape == (len(o), run.config.n_fine + 1)
+    assert out["weights"].shape == (len(o), run.config.render.n_fine)
+    assert out["edges"].shape == (len(o), run.config.render.n_fine + 1)
     (out["rgb"].sum() + out["rgb_coarse"].sum()).backward()
     for f in (model.coarse, model.fine):
         for name in ("density_grid", "color_grid"):
@@ -403,13 +397,13 @@ def test_render_image_independent_of_chunk(run, sampler):
     assert torch.equal(a["n_evals"], b["n_evals"])
 
 
-def _sharp_unit_ball(sphere_dataset, res: int = 48):
+def _sharp_unit_ball(loaded_sphere, res: int = 48):
     """A fresh grid model whose density grids hold a sharp ball of radius 1 at the origin (the
     sphere dataset's sphere): raw = 1000 (1 - |x|) / voxel - 5, so the density turns on within
     0.01 voxel inside the sphere. Dense sampler with 256 + 128 samples and no occupancy, so that every
     grazing ray's chord is sampled."""
     model, cfg = _tiny_model(
-        sphere_dataset,
+        loaded_sphere,
         res_density=res,
         coarse_res_density=res,
         sampler="dense",
@@ -449,12 +443,12 @@ def test_supersampled_edges_equal_a_full_supersampled_render(run):
     assert (ss["n_evals"][edge] > centre["n_evals"][edge]).all()
 
 
-def test_supersampled_edges_match_the_analytic_coverage(sphere_dataset):
+def test_supersampled_edges_match_the_analytic_coverage(loaded_sphere):
     """A sharp unit ball seen by the sphere dataset's cameras: with ``supersample=4`` each pixel's
     opacity is its coverage by the sphere's disc (from 16 x 16 analytic rays per pixel), where one
     ray per pixel can only say 0 or 1; every partly covered pixel is an edge pixel."""
-    model, cfg = _sharp_unit_ball(sphere_dataset)
-    fr = sphere_dataset.splits["test"]
+    model, cfg = _sharp_unit_ball(loaded_sphere)
+    fr = loaded_sphere.splits["test"]
     c2w, (fx, fy, cx, cy), w, h = torch.from_numpy(fr.c2w[0]), fr.intrinsics(0), fr.width, fr.height
     n = 16  # rays through the centres of an n x n grid of subpixels
     sub = [(torch.arange(m * n, dtype=torch.float64) + 0.5) / n for m in (h, w)]
@@ -479,12 +473,12 @@ def test_supersampled_edges_match_the_analytic_coverage(sphere_dataset):
 
 
 @pytest.fixture(scope="session")
-def sphere_dataset(tmp_path_factory):
+def loaded_sphere(tmp_path_factory):
     return load_dataset(tiny_dataset(tmp_path_factory.getbasetemp()), load_depth=True)
 
 
-def test_centre_ray_points_down_minus_z(sphere_dataset):
-    for fr in sphere_dataset.splits.values():
+def test_centre_ray_points_down_minus_z(loaded_sphere):
+    for fr in loaded_sphere.splits.values():
         c2w = torch.from_numpy(fr.c2w).double()
         cx, cy = torch.from_numpy(fr.cx).double(), torch.from_numpy(fr.cy).double()
         fx, fy = torch.from_numpy(fr.fx).double(), torch.from_numpy(fr.fy).double()
@@ -505,11 +499,11 @@ def _first_hit_unit_sphere(o, d):
     return (-b - np.sqrt(np.where(disc >= 0, disc, np.nan))) / a
 
 
-def test_rays_reproduce_the_datagen_depth(sphere_dataset):
+def test_rays_reproduce_the_datagen_depth(loaded_sphere):
     from scipy.ndimage import binary_erosion
 
     n_checked = 0
-    for name, fr in sphere_dataset.splits.items():
+    for name, fr in loaded_sphere.splits.items():
         assert fr.depth is not None, name
         for i in range(fr.n):
             o, d = image_rays(torch.from_numpy(fr.c2w[i]).double(), fr.intrinsics(i), fr.width, fr.height)
@@ -532,7 +526,7 @@ def test_rays_reproduce_the_datagen_depth(sphere_dataset):
 # ----------------------------------------------------------------------------- (e) extreme densities
 
 
-def _tiny_model(sphere_dataset, **kw):
+def _tiny_model(loaded_sphere, **kw):
     small = dict(
         res_density=16,
         res_color=8,
@@ -541,17 +535,16 @@ def _tiny_model(sphere_dataset, **kw):
         n_coarse=16,
         n_fine=16,
         occ_res=16,
-        grow_steps=(),
         field="grid",
     )
     cfg = TrainConfig(**{**small, **kw})
     torch.manual_seed(0)
-    return NeRFModel(cfg, sphere_dataset.aabb, sphere_dataset.near, sphere_dataset.far), cfg
+    return NeRFModel(cfg, loaded_sphere.aabb, loaded_sphere.near, loaded_sphere.far), cfg
 
 
 def _check_finite_render(model, cfg, o, d, bg):
     g = torch.Generator().manual_seed(0)
-    opts = render_options(cfg)
+    opts = cfg.render
     with torch.no_grad():
         out = render_rays(model, o, d, opts, background=bg)
     for k, v in out.items():
@@ -573,11 +566,11 @@ def _check_finite_render(model, cfg, o, d, bg):
 @pytest.mark.parametrize("act", ["relu", "softplus", "trunc_exp"])
 @pytest.mark.parametrize("raw", [1e4, -1e4])
 @pytest.mark.parametrize("bf16", [False, True])
-def test_extreme_grid_densities_are_finite(sphere_dataset, act, raw, bf16, sampler):
-    fr = sphere_dataset.splits["val"]
+def test_extreme_grid_densities_are_finite(loaded_sphere, act, raw, bf16, sampler):
+    fr = loaded_sphere.splits["val"]
     o, d = image_rays(torch.from_numpy(fr.c2w[0]), fr.intrinsics(0), fr.width, fr.height)
     o, d = o[::3], d[::3]
-    model, cfg = _tiny_model(sphere_dataset, density_act=act, bf16=bf16, sampler=sampler)
+    model, cfg = _tiny_model(loaded_sphere, density_act=act, bf16=bf16, sampler=sampler)
     with torch.no_grad():
         for f in (model.coarse, model.fine):
             f.density_grid.fill_(raw)
@@ -586,7 +579,7 @@ def test_extreme_grid_densities_are_finite(sphere_dataset, act, raw, bf16, sampl
     hit = ray_aabb(o, d, model.aabb, model.near, model.far)[2]
     assert hit.all()
     if raw > 0:  # an opaque box: every ray stops at its first samples (early termination leaves at most its T)
-        assert (out["opacity"] >= 1 - cfg.early_stop - 1e-6).all(), float(out["opacity"].min())
+        assert (out["opacity"] >= 1 - cfg.render.early_stop - 1e-6).all(), float(out["opacity"].min())
         t_near = ray_aabb(o, d, model.aabb, model.near, model.far)[0]
         assert (out["depth"] >= t_near - 1e-4).all() and (out["depth"] <= t_near + 0.5).all()
     else:  # an empty box: the background
@@ -596,11 +589,11 @@ def test_extreme_grid_densities_are_finite(sphere_dataset, act, raw, bf16, sampl
 
 @pytest.mark.parametrize("bias", [1e4, -1e4])
 @pytest.mark.parametrize("bf16", [False, True])
-def test_extreme_mlp_densities_are_finite(sphere_dataset, bias, bf16):
-    fr = sphere_dataset.splits["val"]
+def test_extreme_mlp_densities_are_finite(loaded_sphere, bias, bf16):
+    fr = loaded_sphere.splits["val"]
     o, d = image_rays(torch.from_numpy(fr.c2w[0]), fr.intrinsics(0), fr.width, fr.height)
     o, d = o[::5], d[::5]
-    model, cfg = _tiny_model(sphere_dataset, bf16=bf16, sampler="dense", **MLP_SMALL)
+    model, cfg = _tiny_model(loaded_sphere, bf16=bf16, sampler="dense", **MLP_SMALL)
     with torch.no_grad():
         for f in (model.coarse, model.fine):
             f.density_head.bias.fill_(bias)

@@ -9,9 +9,10 @@ import pytest
 import torch
 
 from nerf.fields import GridField, SDFGridField
-from nerf.hull import grid_vertices, hull_inside, visual_hull_sdf
-from nerf.rays import camera_rays, pixel_centres
-from nerf.volrend import MAX_TAU, median_depth, render_weights, sdf_interval_thickness
+from nerf.fields.hull import grid_vertices, hull_inside, visual_hull_sdf
+from nerf.fields.trilinear import grid_read
+from nerf.render.rays import camera_rays, pixel_centres
+from nerf.render.volrend import MAX_TAU, median_depth, render_weights, sdf_interval_thickness
 
 DTYPES = [torch.float32, torch.float64]
 
@@ -108,7 +109,7 @@ def test_new_field_is_a_sphere_of_unit_gradient():
 def test_cell_max_density_bounds_the_density_in_every_cell():
     f = _field(res=20)
     with torch.no_grad():
-        f.density_grid.add_(torch.randn(f.density_grid.shape, generator=torch.Generator().manual_seed(2)))
+        f.distance_grid.add_(torch.randn(f.distance_grid.shape, generator=torch.Generator().manual_seed(2)))
     res = 8
     bound = f.cell_max_density(res)  # [ix, iy, iz]
     g = torch.Generator().manual_seed(3)
@@ -124,16 +125,6 @@ def test_interval_thickness_of_the_field_is_that_of_its_distance():
     pts = torch.rand(5, 7, 3, generator=g) * 1.6 - 0.8
     expected = sdf_interval_thickness(f.sdf(pts.reshape(-1, 3)).view(5, 7), 1.0 / f.width)
     torch.testing.assert_close(f.interval_thickness(pts), expected)
-
-
-def test_resample_keeps_the_surface_and_the_unit_gradient():
-    f = _field(res=24)
-    x = torch.tensor([[0.3, 0.2, 0.1], [0.79, 0.0, 0.05]])
-    before = f.sdf(x) / 23
-    f.resample(47, 8)
-    assert f.res_density == 47 and f.density_grid.shape[-1] == 47
-    torch.testing.assert_close(f.sdf(x) / 46, before, atol=2e-3, rtol=0)
-    assert float(f.eikonal_loss().detach()) < 2e-3
 
 
 def test_state_dict_carries_the_width():
@@ -199,10 +190,10 @@ def test_visual_hull_of_a_sphere_contains_it_tightly():
 
 
 def test_visual_hull_of_an_off_centre_box_is_not_mirrored():
-    """Masks of an off-centre box from rays through the pixel centres (``nerf.rays``): the hull
+    """Masks of an off-centre box from rays through the pixel centres (``nerf.render.rays``): the hull
     holds the box (less a pixel) and none of its mirror images through the origin or the axes
     (a flipped v, swapped u / v or a mirrored camera would put it there)."""
-    from nerf.rays import ray_aabb
+    from nerf.render.rays import ray_aabb
 
     c2w = _ring_cameras(n=32)
     size, fov = 64, 0.7
@@ -239,7 +230,7 @@ def test_grid_vertices_follow_the_fields_layout():
     with torch.no_grad():
         f.density_grid.copy_(torch.arange(125.0).view(1, 1, 5, 5, 5))
     xyz = grid_vertices(aabb, 5)
-    raw = GridField._sample(f.density_grid, (xyz - aabb.mean(0)) / (0.5 * (aabb[1] - aabb[0])))
+    raw = grid_read(f.density_grid, (xyz - aabb.mean(0)) / (0.5 * (aabb[1] - aabb[0])))
     torch.testing.assert_close(raw.squeeze(-1), torch.arange(125.0))
 
 
@@ -249,8 +240,8 @@ def test_grid_vertices_follow_the_fields_layout():
 def _sphere_model(radius: float, width: float):
     """A model whose fine field is the distance to a sphere at the origin and whose coarse field
     (the proposal) is a density ball one voxel larger; no occupancy grid."""
-    from nerf.config import TrainConfig
-    from nerf.model import NeRFModel
+    from nerf.fields.model import NeRFModel
+    from nerf.train.config import TrainConfig
 
     cfg = TrainConfig(
         field="sdf", res_density=64, res_color=8, coarse_res_density=32, coarse_res_color=8,
@@ -272,7 +263,7 @@ def _sphere_model(radius: float, width: float):
 def test_frontal_depth_and_silhouette_agree_on_the_sphere(width):
     """Rays down -z at lateral offsets rho: the median depth is the sphere's (z-depth
     3 - sqrt(R^2 - rho^2)) and the opacity crosses 0.5 at rho = R, both to a fraction of a voxel."""
-    from nerf.renderer import render_options, render_rays
+    from _render_reference import render_rays
 
     radius = 0.55
     model, voxel, cfg = _sphere_model(radius, width)
@@ -280,7 +271,7 @@ def test_frontal_depth_and_silhouette_agree_on_the_sphere(width):
     origins = torch.stack([rho, torch.zeros_like(rho), torch.full_like(rho, 3.0)], -1)
     dirs = torch.tensor([0.0, 0.0, -1.0]).expand_as(origins)
     with torch.no_grad():
-        out = render_rays(model, origins, dirs, render_options(cfg), background=torch.ones(3))
+        out = render_rays(model, origins, dirs, cfg.render, background=torch.ones(3))
     frontal = slice(0, 9)
     truth = 3.0 - torch.sqrt(radius**2 - rho[frontal] ** 2)
     err = (out["depth_median"][frontal] - truth).abs().max() / voxel

@@ -17,14 +17,15 @@ import numpy as np
 import pytest
 import torch
 from _badinput_util import run_main
+from _render_reference import render_image
 from _tiny_run import LOG_EVERY, MLP_SMALL, TINY, TRAIN_STEPS, tiny_config, tiny_dataset, trained_run
 
 from datagen.dataset import load_dataset
 from eval.views import mean_metrics, view_metrics
-from nerf.checkpoint import config_from_dict, list_checkpoints, load_run, read_checkpoint
-from nerf.config import PRESETS, TrainConfig
-from nerf.renderer import render_image
+from nerf.render.options import RenderOptions
 from nerf.train import train
+from nerf.train.checkpoint import config_from_dict, list_checkpoints, load_run, read_checkpoint
+from nerf.train.config import PRESETS, TrainConfig
 from nerfkit.image import composite as composite_on
 from nerfkit.image import psnr_from_mse
 
@@ -88,7 +89,9 @@ def test_tiny_run_beats_the_constant_image(run_dir):
 
 def test_run_directory_files(run_dir):
     cfg_json = json.loads((run_dir / "config.json").read_text())
-    assert set(cfg_json) == {f.name for f in dataclasses.fields(TrainConfig)}
+    # every field, the render options flat beside the others (their flags' names)
+    own = {f.name for f in dataclasses.fields(TrainConfig)} - {"render"}
+    assert set(cfg_json) == own | {f.name for f in dataclasses.fields(RenderOptions)}
     cfg = config_from_dict(cfg_json, "config.json")
     assert cfg.iters == TRAIN_STEPS and cfg.rays == TINY["rays"] and cfg.res_density == TINY["res_density"]
 
@@ -129,7 +132,7 @@ def test_mlp_field_trains(data_dir, tmp_path):
 
 
 def test_random_background_trains(data_dir, tmp_path):
-    cfg = tiny_config(data_dir, tmp_path / "run", iters=30, rays=256, log_every=5, background="random")
+    cfg = tiny_config(data_dir, tmp_path / "run", iters=30, rays=256, log_every=5, random_background=True)
     res = train(cfg, overwrite=True, progress=False)
     assert res.step == 30 and math.isfinite(res.last_psnr)
     losses = np.array([m["loss"] for m in _metrics(tmp_path / "run")])
@@ -173,7 +176,9 @@ def _train_help() -> str:
 
 def test_train_help_lists_every_field_with_its_default():
     seg = _help_segments(_train_help())
-    for f in dataclasses.fields(TrainConfig):
+    for f in [*dataclasses.fields(TrainConfig), *dataclasses.fields(RenderOptions)]:
+        if f.name == "render":  # its fields are flags of their own
+            continue
         flag = "--" + f.name.replace("_", "-")
         assert flag in seg, f"{flag} missing from nerf train --help"
         shown = ",".join(map(str, f.default)) if isinstance(f.default, tuple) else str(f.default)
@@ -339,13 +344,14 @@ def test_tiny_sdf_run_depth_on_the_sphere(sdf_run_dir):
 def test_tiny_sdf_run_sparse_render_matches_its_reference(sdf_run_dir):
     """Every skip of the sparse sampler (occupancy, early stop, colour threshold) on the SDF
     field against the slow twin that evaluates every step: mean colour difference <= 1e-2."""
-    from nerf.rays import image_rays
-    from nerf.renderer import render_options, render_rays, render_rays_sparse_reference
+    from _render_reference import render_rays, render_rays_sparse_reference
+
+    from nerf.render.rays import image_rays
 
     r = load_run(sdf_run_dir)
     fr = load_dataset(r.data_dir, splits=("val",), load_depth=False).splits["val"]
     o, d = image_rays(torch.from_numpy(fr.c2w[0]), fr.intrinsics(0), fr.width, fr.height)
-    opts = render_options(r.config)
+    opts = r.config.render
     with torch.no_grad():
         fast = render_rays(r.model, o, d, opts, background=torch.ones(3))
         ref = render_rays_sparse_reference(r.model, o, d, opts, torch.ones(3))

@@ -111,7 +111,7 @@ def _resolve_inputs(cfg: GeometryConfig):
         run_dir = Path(cfg.run)
         mesh_path = run_dir / "mesh.ply"
         if data_dir is None or not mesh_path.is_file():
-            from nerf.checkpoint import load_run_checked
+            from nerf.train.checkpoint import load_run_checked
 
             run = load_run_checked(run_dir)
             data_dir = data_dir or Path(run.data_dir)

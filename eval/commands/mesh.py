@@ -49,7 +49,7 @@ def eval_mesh(cfg: MeshConfig) -> Path:
         raise UserError(f"--level-transmittance: must be in (0, 1), got {cfg.level_transmittance}")
     if cfg.smooth < 0:
         raise UserError(f"--smooth: must be >= 0, got {cfg.smooth}")
-    from nerf.checkpoint import load_run_checked
+    from nerf.train.checkpoint import load_run_checked
     from nerfkit.mesh import export_mesh
 
     run = load_run_checked(cfg.run)

@@ -79,7 +79,7 @@ def eval_run(cfg: PsnrConfig) -> dict:
     from tqdm import tqdm
 
     from eval.views import comparison_png, mean_metrics, render_view, scene_diagonal, view_metrics
-    from nerf.checkpoint import load_run_checked
+    from nerf.train.checkpoint import load_run_checked
     from nerfkit.image import PSNR_CAP_DB, composite
 
     run = load_run_checked(cfg.run)

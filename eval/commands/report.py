@@ -30,7 +30,7 @@ def check_run_dir(run_dir: str | Path) -> tuple[Path, dict]:
     The report reads files only (no checkpoint is needed), so a run that has just started, with
     a config and nothing else, is a run.
     """
-    from nerf.checkpoint import read_run_json
+    from nerf.train.checkpoint import read_run_json
 
     if not str(run_dir):
         raise UserError("--run: required (a run directory)")
