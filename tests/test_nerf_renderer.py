@@ -150,15 +150,18 @@ def test_dense_early_stop_alone_matches_reference(run, val_rays):
     ],
 )
 def test_dense_early_stop_error_is_bounded_by_its_threshold(run, val_rays, early_stop):
-    """Samples behind transmittance ``early_stop`` carry at most that much weight in total: the
-    opacity may fall by at most ``early_stop``, and the colour move by at most as much."""
+    """Samples behind transmittance ``early_stop`` carry at most that much weight in total, once
+    in the coarse pass and once in the fine one: the fine pass's own cut can lose at most
+    ``early_stop`` of opacity, and the coarse pass's cut moves at most ``early_stop`` of the
+    resampling pdf, hence of the fine samples. Measured at 1e-2 on the 200-step tiny run: 1.48 x
+    early_stop (1.02 x while that run grew its grids, an experiment since removed)."""
     o, d = val_rays
     opaque = opaque_copy(run.model)
     cfg = _opts(run.config, early_stop=early_stop, color_min_weight=0.0)
     ref = _ref(opaque, o, d, cfg)
     fast = _fast(opaque, o, d, cfg, occupancy=False)
     lost = ref["opacity"] - fast["opacity"]
-    tol = early_stop * 1.05 + 1e-6  # measured: 1.02 x early_stop at 1e-2
+    tol = 2 * early_stop + 1e-6  # the two cuts (docstring)
     # the lost weight is bounded by the threshold; the coarse weights (hence the fine samples)
     # also change a little, which can move the opacity either way by less than that
     assert float(lost.max()) <= tol and float(lost.min()) >= -tol, (float(lost.max()), float(lost.min()))
