@@ -153,7 +153,7 @@ def test_geometry_cli(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def sphere_run(tmp_path_factory):
+def ball_run(tmp_path_factory):
     """A tiny sphere dataset and a run whose fine density grid is set to a ball of the GT radius."""
     torch = pytest.importorskip("torch")
     from datagen.dataset import load_dataset
@@ -217,9 +217,9 @@ def sphere_run(tmp_path_factory):
     return run, data, radius, centre
 
 
-def test_run_mesh_tsdf_default(sphere_run, tmp_path):
+def test_run_mesh_tsdf_default(ball_run, tmp_path):
     """The default extractor (TSDF of the rendered median depth) on a ball of the GT radius."""
-    run, data, radius, centre = sphere_run
+    run, data, radius, centre = ball_run
     out = tmp_path / "tsdf.ply"
     p = _eval("mesh", "--run", str(run), "--res", "48", "--progress", "false", "--out", str(out))
     assert p.returncode == 0, p.stderr
@@ -229,8 +229,8 @@ def test_run_mesh_tsdf_default(sphere_run, tmp_path):
     assert m.visual.kind == "vertex" and len(m.faces) > 100
 
 
-def test_run_mesh_geometry_psnr(sphere_run):
-    run, data, radius, centre = sphere_run
+def test_run_mesh_geometry_psnr(ball_run):
+    run, data, radius, centre = ball_run
     p = _eval("mesh", "--run", str(run), "--method", "mc", "--res", "48", "--progress", "false")
     assert p.returncode == 0, p.stderr
     m = trimesh.load(run / "mesh.ply", process=False)
