@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The main job on the built-in default scene: datagen -> nerf train -> eval psnr / mesh / geometry
-# -> nerf render --path spiral -> eval report (RUN/report.html, printed last).
+# -> nerf render --path orbit -> eval report (RUN/report.html, printed last).
 # Usage: bash scripts/demo.sh [OUT_DIR]      (default: demo/; set MINUTES=3 to train longer)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -21,7 +21,7 @@ T4=$(date +%s)
 $PY -m eval geometry --run "$OUT/run"
 T5=$(date +%s)
 rm -rf "$OUT/run/spiral"
-$PY -m nerf render --run "$OUT/run" --path spiral --out "$OUT/run/spiral" --frames 24
+$PY -m nerf render --run "$OUT/run" --path orbit --out "$OUT/run/spiral" --frames 24
 T6=$(date +%s)
 $PY -m eval report --run "$OUT/run"
 T7=$(date +%s)
@@ -32,6 +32,6 @@ echo "validation renders: $OUT/run/val/"
 echo "test-view pictures: $OUT/run/eval_test/ (ground truth | render | error | depth), metrics.json"
 echo "extracted mesh:     $OUT/run/mesh.ply (open it in MeshLab)"
 echo "geometry report:    $OUT/run/geometry.json and geometry.png"
-echo "spiral render:      $OUT/run/spiral/video.gif"
+echo "orbit render:       $OUT/run/spiral/video.gif"
 echo "report (open it in a browser, no server needed):"
 echo "$OUT/run/report.html"
