@@ -17,7 +17,6 @@ import json
 import os
 import resource
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -37,6 +36,7 @@ from _badinput_util import (
     run_main,
     snapshot,
 )
+from test_distributed import TINY, _free_port
 
 from nerf.train import checkpoint as ckpt
 from nerfkit.atomic import replace_dir
@@ -110,31 +110,9 @@ def test_a_multi_process_runs_config_json_loads_as_config(cli_dataset, tmp_path)
 
 # ----------------------------------------------------------------------------- torchrun restarts
 
-ELASTIC = dict(
-    iters=40,
-    rays=128,
-    n_coarse=8,
-    n_fine=8,
-    res_density=16,
-    res_color=8,
-    coarse_res_density=8,
-    coarse_res_color=4,
-    occ_res=8,
-    occ_warmup=2,
-    occ_every=2,
-    val_every=0,
-    ckpt_every=10,
-    log_every=1,
-    threads=1,
-    device="cpu",
-)
+# test_distributed's tiny torchrun run, longer, with a checkpoint every 10 steps
+ELASTIC = dict(TINY, iters=40, val_every=0, ckpt_every=10)
 ELASTIC_FLAGS = [a for k, v in ELASTIC.items() for a in ("--" + k.replace("_", "-"), str(v))] + ["--no-progress"]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _elastic_cmd(data: Path, run: Path, rdzv: str) -> list[str]:
