@@ -177,11 +177,45 @@ def thin() -> list:
     return parts
 
 
+def _revolved(profile) -> "object":
+    """A solid of revolution about +z from a closed ``(r, z)`` profile that starts and ends on the axis."""
+    import trimesh
+
+    return trimesh.creation.revolve(np.asarray(profile, float), sections=96)
+
+
+def cup() -> list:
+    """A plain grey cup open at the top: its inside (0.82 deep, radius 0.44) is a concavity
+    that no silhouette shows, so the visual hull fills it; only shading reveals it."""
+    wall, bottom, radius, height = 0.06, 0.08, 0.5, 0.9
+    profile = [(0.0, 0.0), (radius, 0.0), (radius, height), (radius - wall, height), (radius - wall, bottom), (0.0, bottom)]
+    return [_colored(_revolved(profile), (200, 200, 200))]
+
+
+def dent() -> list:
+    """A sphere of radius 0.6 with a spherical dent in its top (the ball of radius 0.35 about
+    (0, 0, 0.75) taken away: 0.13 deep below its rim of radius 0.28 at z = 0.53), one colour.
+    The dent lies inside the convex hull, so no silhouette shows it."""
+    big, small, c = 0.6, 0.35, 0.75
+    z_rim = (big**2 - small**2 + c**2) / (2 * c)
+    t_rim = np.arccos(z_rim / big)
+    t = np.linspace(np.pi, t_rim, 64)  # the big sphere from its bottom pole up to the rim
+    outer = np.stack([big * np.sin(t), big * np.cos(t)], -1)
+    u_rim = np.arccos((z_rim - c) / small)
+    u = np.linspace(u_rim, np.pi, 32)[1:]  # the small sphere's lower cap from the rim to the axis
+    inner = np.stack([small * np.sin(u), c + small * np.cos(u)], -1)
+    profile = np.concatenate([outer, inner])
+    profile[0, 0] = profile[-1, 0] = 0.0
+    return [_colored(_revolved(profile), (180, 140, 90))]
+
+
 PRESETS: dict[str, tuple[str, Callable[[], list]]] = {
     "primitives": ("a red sphere, green box, blue cone and yellow cylinder (default)", primitives),
     "textured": ("a sphere and a cube with a procedural checker/UV-ramp texture", textured),
     "thin": ("thin structures and concavities: bowl, torus, thin rods, chair-like frame", thin),
     "sphere": ("a unit sphere of one colour (analytic tests)", sphere),
+    "cup": ("a plain grey cup: a concavity no silhouette shows", cup),
+    "dent": ("a sphere with a spherical dent in its top that no silhouette shows", dent),
 }
 
 
