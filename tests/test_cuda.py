@@ -18,6 +18,7 @@ from _render_reference import render_rays
 
 from nerf.fields.model import NeRFModel
 from nerf.train.config import TrainConfig
+from nerf.train.resolution import fixed_resolutions
 
 pytestmark = [
     pytest.mark.cuda,
@@ -53,11 +54,11 @@ def _models(field: str = "grid"):
         kw.update(n_layers=2, hidden=32, hidden_dir=16, skips=(), n_harmonic_xyz=4, n_harmonic_dir=2)
     cfg = TrainConfig(**kw)
     torch.manual_seed(0)
-    cpu = NeRFModel(cfg, AABB, 1.0, 5.0)
+    cpu = NeRFModel(fixed_resolutions(cfg, 128), AABB, 1.0, 5.0)
     with torch.no_grad():  # a field that is not empty: densities and colours vary in space
         for p in cpu.parameters():
             p.add_(torch.randn_like(p) * 0.3)
-    gpu = NeRFModel(cfg, AABB, 1.0, 5.0).cuda()
+    gpu = NeRFModel(fixed_resolutions(cfg, 128), AABB, 1.0, 5.0).cuda()
     gpu.load_state_dict(cpu.state_dict())
     return cfg, cpu, gpu
 

@@ -15,6 +15,7 @@ import trimesh
 
 from datagen.dataset import Frames
 from eval.geometry import compare_meshes, depth_points
+from nerf.train.resolution import fixed_resolutions
 
 N = 20_000
 REPO = Path(__file__).resolve().parents[1]
@@ -193,7 +194,7 @@ def ball_run(tmp_path_factory):
     centre = gt.bounds.mean(0)
     radius = float(np.linalg.norm(gt.vertices - centre, axis=1).mean())
     cfg = TrainConfig(data=str(data), out=str(run), field="grid", grow_steps=())  # a full-size grid
-    model = NeRFModel(cfg, torch.as_tensor(ds.aabb), ds.near, ds.far)
+    model = NeRFModel(fixed_resolutions(cfg, 128), torch.as_tensor(ds.aabb), ds.near, ds.far)
     g = model.fine.density_grid
     r = g.shape[-1]
     lo, hi = np.asarray(ds.aabb[0]), np.asarray(ds.aabb[1])

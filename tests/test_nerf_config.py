@@ -20,6 +20,7 @@ from nerf.fields.model import NeRFModel
 from nerf.render.options import RENDER_KEYS, RenderOptions
 from nerf.train.checkpoint import config_from_dict, config_to_dict
 from nerf.train.config import PRESETS, TrainConfig, lr_at, preset_config, resolve_field
+from nerf.train.resolution import fixed_resolutions
 from nerfkit.errors import UserError
 
 AABB = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
@@ -80,7 +81,7 @@ def test_every_preset_builds(name):
     cfg = resolve_field(cfg, has_alpha=True)  # "auto": what a dataset with alpha makes of it
     if cfg.field in ("grid", "sdf"):  # keep the dense grids small; the preset's other settings are used
         cfg = dataclasses.replace(cfg, res_density=16, res_color=8, coarse_res_density=8, coarse_res_color=8)
-    model = NeRFModel(cfg, AABB, 0.5, 4.0)
+    model = NeRFModel(fixed_resolutions(cfg, 128), AABB, 0.5, 4.0)
     assert (model.occupancy is not None) == cfg.occupancy
     x = torch.rand(64, 3) * 2 - 1
     d = torch.nn.functional.normalize(torch.randn(64, 3), dim=-1)
@@ -145,7 +146,7 @@ def test_vanilla_matches_pytorch3d_lego():
 
     # the network has PyTorch3D's layer shapes: 63-dim position embedding (10 harmonics, input
     # appended), 27-dim direction embedding, the embedding concatenated before layer 5
-    model = NeRFModel(cfg, AABB, 2.0, 6.0)
+    model = NeRFModel(fixed_resolutions(cfg, 128), AABB, 2.0, 6.0)
     f = model.fine
     d_xyz, d_dir = harmonic_dim(3, 10), harmonic_dim(3, 4)
     assert (d_xyz, d_dir) == (63, 27)
@@ -265,12 +266,12 @@ def test_an_old_sdf_checkpoint_loads_its_distance_under_the_new_name():
         TrainConfig(field="sdf"), res_density=8, res_color=4, coarse_res_density=4, coarse_res_color=4
     )
     torch.manual_seed(0)
-    saved = NeRFModel(cfg, AABB, 0.5, 4.0)
+    saved = NeRFModel(fixed_resolutions(cfg, 128), AABB, 0.5, 4.0)
     with torch.no_grad():
         saved.fine.distance_grid.add_(torch.randn(saved.fine.distance_grid.shape))
     old = {("fine.density_grid" if k == "fine.distance_grid" else k): v for k, v in saved.state_dict().items()}
     assert "fine.density_grid" in old and "fine.distance_grid" not in old
-    model = NeRFModel(cfg, AABB, 0.5, 4.0)
+    model = NeRFModel(fixed_resolutions(cfg, 128), AABB, 0.5, 4.0)
     model.load_state_dict(old)
     assert torch.equal(model.fine.distance_grid, saved.fine.distance_grid)
 

@@ -32,6 +32,7 @@ from nerf.render.image import edge_pixels
 from nerf.render.rays import camera_rays, image_rays, ray_aabb
 from nerf.train.checkpoint import load_run
 from nerf.train.config import TrainConfig
+from nerf.train.resolution import fixed_resolutions
 from nerf.train.setup import density_for_occupancy
 
 WHITE = torch.ones(3)
@@ -542,7 +543,7 @@ def _tiny_model(loaded_sphere, **kw):
     )
     cfg = TrainConfig(**{**small, **kw})
     torch.manual_seed(0)
-    return NeRFModel(cfg, loaded_sphere.aabb, loaded_sphere.near, loaded_sphere.far), cfg
+    return NeRFModel(fixed_resolutions(cfg, 128), loaded_sphere.aabb, loaded_sphere.near, loaded_sphere.far), cfg
 
 
 def _check_finite_render(model, cfg, o, d, bg):

@@ -13,6 +13,7 @@ from nerf.fields.hull import grid_vertices, hull_inside, visual_hull_sdf
 from nerf.fields.trilinear import grid_read
 from nerf.render.rays import camera_rays, pixel_centres
 from nerf.render.volrend import MAX_TAU, median_depth, render_weights, sdf_interval_thickness
+from nerf.train.resolution import fixed_resolutions
 
 DTYPES = [torch.float32, torch.float64]
 
@@ -248,7 +249,7 @@ def _sphere_model(radius: float, width: float):
         color_channels=4, grid_hidden=8, occupancy=False,
     )  # fmt: skip
     aabb = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
-    model = NeRFModel(cfg, aabb, 0.5, 6.0)
+    model = NeRFModel(fixed_resolutions(cfg, 128), aabb, 0.5, 6.0)
     voxel = 2.0 / 63
     r = grid_vertices(aabb, 64).norm(dim=-1).view(64, 64, 64)
     model.fine.set_distance((r - radius) / voxel)

@@ -30,6 +30,13 @@ class NeRFModel(nn.Module):
 
     def __init__(self, cfg: TrainConfig, aabb, near: float, far: float):
         super().__init__()
+        from nerf.train.resolution import GRID_FIELDS
+
+        unset = [k for k in GRID_FIELDS if getattr(cfg, k) == 0]
+        if unset:
+            raise ValueError(
+                f"{unset[0]} 0 depends on the cameras: resolve it first (nerf.train.resolution.resolve_resolutions)"
+            )
         aabb = torch.as_tensor(aabb, dtype=torch.float32)
         self.register_buffer("aabb", aabb.clone())
         self.register_buffer("near", torch.tensor(float(near)))

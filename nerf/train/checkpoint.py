@@ -133,8 +133,9 @@ def config_to_dict(cfg: TrainConfig) -> dict:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
 
 
-# facts about how a run was trained that config.json records besides the fields (under torchrun)
-RUN_FACTS = ("world_size", "backend")
+# facts about how a run was trained that config.json records besides the fields: under torchrun,
+# and the rules that chose the settings left to the data (nerf.train.resolution)
+RUN_FACTS = ("world_size", "backend", "derived")
 
 
 def config_from_dict(d: dict, source: str) -> TrainConfig:

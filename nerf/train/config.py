@@ -64,10 +64,14 @@ class TrainConfig:
     skips: tuple[int, ...] = _f((5,), "mlp: layers that take the embedded input again")
     n_harmonic_xyz: int = _f(10, "mlp: harmonic functions of the position")
     n_harmonic_dir: int = _f(4, "harmonic functions of the view direction")
-    res_density: int = _f(128, "grid: resolution of the fine density grid")
-    res_color: int = _f(64, "grid: resolution of the fine colour-feature grid")
-    coarse_res_density: int = _f(64, "grid: resolution of the coarse density grid")
-    coarse_res_color: int = _f(32, "grid: resolution of the coarse colour-feature grid")
+    res_density: int = _f(
+        0,
+        "grid: resolution of the fine density grid; 0 = from the data: sqrt(2) voxels per training pixel's footprint"
+        " at the scene, fewer for few views, in [32, 256] (128 for datagen's 128 px; nerf.train.resolution)",
+    )
+    res_color: int = _f(0, "grid: resolution of the fine colour-feature grid (0 = res_density / 2)")
+    coarse_res_density: int = _f(0, "grid: resolution of the coarse density grid (0 = res_density / 2)")
+    coarse_res_color: int = _f(0, "grid: resolution of the coarse colour-feature grid (0 = res_density / 4)")
     color_channels: int = _f(12, "grid: feature channels of the colour grid")
     grid_hidden: int = _f(64, "grid: width of the colour MLP")
     tv_weight: float = _f(
@@ -102,7 +106,7 @@ class TrainConfig:
         "weight of mip-NeRF 360's distortion loss on the fine weights (ray parameter in units of far - near; 0 = off)",
     )
     occupancy: bool = _f(True, "skip empty space with an occupancy grid")
-    occ_res: int = _f(128, "occupancy grid resolution (cells per side; the default matches res_density)")
+    occ_res: int = _f(0, "occupancy grid resolution (cells per side; 0 = res_density)")
     occ_every: int = _f(8, "update the occupancy grid every N steps")
     carve: bool = _f(
         True, "before training, mark empty the occupancy cells that some training view sees as transparent (alpha 0)"

@@ -61,12 +61,30 @@ class TrainResult:
     val_psnr: float | None
 
 
-def _run_config(cfg: TrainConfig, n_ranks: int) -> dict:
-    """``config.json``: every field; under torchrun also ``world_size`` and ``backend``."""
+def _run_config(cfg: TrainConfig, n_ranks: int, derived: dict) -> dict:
+    """``config.json``: every field; under torchrun also ``world_size`` and ``backend``; and
+    ``derived``, the rule that chose each setting left to the data."""
     d = config_to_dict(cfg)
     if n_ranks > 1:
         d.update(world_size=n_ranks, backend=distributed.backend())
+    if derived:
+        d["derived"] = derived
     return d
+
+
+def _settings_from_data(cfg: TrainConfig, frames, aabb, run: Path) -> tuple[TrainConfig, dict]:
+    """The grid resolutions left to the data (``nerf.train.resolution``) and their rules; a
+    resumed run has them in its config.json already, with the rules that chose them."""
+    from nerf.train.resolution import resolve_resolutions
+
+    cfg, derived = resolve_resolutions(cfg, frames.c2w, frames.fx, frames.fy, aabb)
+    if not derived:
+        try:
+            saved = json.loads((run / "config.json").read_text()).get("derived")
+        except (OSError, ValueError, AttributeError):
+            saved = None
+        derived = saved if isinstance(saved, dict) else {}
+    return cfg, derived
 
 
 @dataclass
@@ -142,6 +160,7 @@ def _prepare(cfg: TrainConfig, resume: str, overwrite: bool, progress: bool) -> 
     # a capture without alpha (every pixel opaque) says nothing about where the object ends
     has_alpha = bool(frames.images[..., 3].min() < 1.0)
     cfg = resolve_field(cfg, has_alpha, saved_field(run) if resume != "no" else None)
+    cfg, derived = _settings_from_data(cfg, frames, ds.aabb, run)
     model = NeRFModel(cfg, ds.aabb, ds.near, ds.far).to(device)
     loop = _Loop(
         cfg,
@@ -165,13 +184,16 @@ def _prepare(cfg: TrainConfig, resume: str, overwrite: bool, progress: bool) -> 
     distributed.broadcast_module(model)  # every rank starts from rank 0's parameters
     distributed.barrier()  # every rank has checked and read the run before rank 0 writes it
     if loop.main:
-        _write_run_start(loop, overwrite and resume == "no")
+        _write_run_start(loop, overwrite and resume == "no", derived)
+        if progress and derived and not loop.resumed:
+            name, rule = next(iter(derived.items()))
+            print(f"grids from the data: {name} {rule}", file=sys.stderr)
     _carve_space(loop, progress and loop.main)
     _start_fields_from_masks(loop, progress and loop.main)
     return loop
 
 
-def _write_run_start(loop: _Loop, replace: bool) -> None:
+def _write_run_start(loop: _Loop, replace: bool, derived: dict) -> None:
     """Rank 0: the run folder, its ``config.json`` (atomically) and ``metrics.jsonl`` as of the
     start step: a new run starts it afresh; a resumed one drops the lines of steps after its
     checkpoint (logged by the attempt that was killed after it), so every step is logged once."""
@@ -181,7 +203,7 @@ def _write_run_start(loop: _Loop, replace: bool) -> None:
 
         shutil.rmtree(run)
     run.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(run / "config.json", json.dumps(_run_config(loop.cfg, loop.n_ranks), indent=2) + "\n")
+    write_text_atomic(run / "config.json", json.dumps(_run_config(loop.cfg, loop.n_ranks, derived), indent=2) + "\n")
     metrics = run / "metrics.jsonl"
     if not loop.resumed:
         metrics.unlink(missing_ok=True)

@@ -159,6 +159,12 @@ def check_config(cfg: TrainConfig) -> None:
             raise UserError(f"--{name.replace('_', '-')}: must be positive, got {value}")
     if cfg.minutes < 0:
         raise UserError(f"--minutes: must be >= 0, got {cfg.minutes}")
+    from nerf.train.resolution import GRID_FIELDS, MAX_RES
+
+    for name in GRID_FIELDS:
+        value = getattr(cfg, name)
+        if not 0 <= value <= 4 * MAX_RES or value == 1:
+            raise UserError(f"--{name.replace('_', '-')}: must be 0 (from the data) or 2 to {4 * MAX_RES}, got {value}")
     if cfg.render.n_fine_test < 0:
         raise UserError(f"--n-fine-test: must be >= 0 (0 = --n-fine), got {cfg.render.n_fine_test}")
     if not cfg.render.march_step > 0:

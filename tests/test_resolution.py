@@ -1,0 +1,136 @@
+"""The grid resolutions read from the data (``nerf.train.resolution``): the documented grid for
+stated cameras, the cap for few views, the bounds, flags that win, and the rule in config.json."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from _tiny_run import tiny_config
+
+from nerf.train import train
+from nerf.train.config import TrainConfig
+from nerf.train.resolution import (
+    MAX_RES,
+    MIN_RES,
+    fixed_resolutions,
+    grid_resolution,
+    pixel_footprint,
+    resolve_resolutions,
+)
+
+BOX = np.array([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
+
+
+def ring(n_views: int, distance: float, focal: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(c2w, fx, fy)`` of ``n_views`` cameras at ``distance`` from the origin on a circle."""
+    c2w = np.tile(np.eye(4), (n_views, 1, 1))
+    t = np.linspace(0, 2 * np.pi, n_views, endpoint=False)
+    c2w[:, :3, 3] = distance * np.stack([np.cos(t), np.sin(t), 0.3 * np.ones_like(t)], -1) / math.hypot(1, 0.3)
+    return c2w, np.full(n_views, focal), np.full(n_views, focal)
+
+
+def test_the_footprint_is_distance_over_focal_at_the_box_centre():
+    c2w, fx, fy = ring(10, 4.0, 100.0)
+    assert pixel_footprint(c2w, fx, fy, BOX) == pytest.approx(0.04)
+    # the box's centre, not the origin; fx and fy by their geometric mean
+    assert pixel_footprint(c2w, fx * 4, fy, BOX + 10.0) == pytest.approx(
+        np.median(np.linalg.norm(c2w[:, :3, 3] - 10.0, axis=1)) / 200.0
+    )
+
+
+@pytest.mark.parametrize(
+    ("n_views", "focal", "expected"),
+    [
+        # 100 views, 2 / 0.04 = 50 footprints across the box: sqrt(2) * 50 = 70.7 -> 72
+        (100, 100.0, 72),
+        # twice the focal length (twice the pixels): 141.4 -> 144
+        (100, 200.0, 144),
+        # 30 views: at most 50 * sqrt(30 / (4 * 7.5)) = 50 voxels for 7.5 rays per surface voxel
+        (30, 100.0, 48),
+        # 8 px across the box: the lower bound
+        (100, 16.0, MIN_RES),
+        # a 1000 px camera: the upper bound
+        (100, 2000.0, MAX_RES),
+    ],
+)
+def test_the_rule_gives_the_documented_grid_for_stated_cameras(n_views, focal, expected):
+    res, why = grid_resolution(*ring(n_views, 4.0, focal), BOX)
+    assert res == expected and res % 8 == 0
+    assert "pixel footprint 0.04" in why or focal != 100.0
+    assert ("rays per surface voxel" in why) == (n_views == 30)
+
+
+def test_datagen_default_cameras_get_the_128_grid_of_the_benchmarks(sphere_dataset):
+    """The geometry benchmarks ran at 128^3 on datagen's 128 px: the rule keeps that grid there
+    (the tiny sphere dataset is 32 px, so it gets a quarter of it, within the rounding)."""
+    from datagen.dataset import load_dataset
+
+    ds = load_dataset(sphere_dataset, splits=("train",))
+    f = ds.splits["train"]
+    res, _ = grid_resolution(f.c2w, f.fx, f.fy, ds.aabb)
+    assert res == 32  # 32 px, 24 views: the ray cap (7.5 rays per voxel) does not bind above 60 views
+    # the same cameras at 128 px: 128 footprints (the 24 views then cap it, 100 views would not)
+    res128, why = grid_resolution(f.c2w, f.fx * 4, f.fy * 4, ds.aabb)
+    by_pixels = float(why.split("voxels per footprint = ")[1].split(",")[0])
+    assert 124 <= by_pixels <= 132 and res128 < by_pixels and "rays per surface voxel from 24 views" in why
+
+
+def test_set_values_are_kept_and_the_other_grids_follow_the_fine_one():
+    c2w, fx, fy = ring(100, 4.0, 100.0)
+    cfg, derived = resolve_resolutions(TrainConfig(), c2w, fx, fy, BOX)
+    assert (cfg.res_density, cfg.res_color, cfg.coarse_res_density, cfg.coarse_res_color, cfg.occ_res) == (
+        72,
+        36,
+        36,
+        18,
+        72,
+    )
+    assert set(derived) == {"res_density", "res_color", "coarse_res_density", "coarse_res_color", "occ_res"}
+    assert derived["res_density"].startswith("72: box side 2")
+    given, derived = resolve_resolutions(TrainConfig(res_density=96, occ_res=50), c2w, fx, fy, BOX)
+    assert (given.res_density, given.res_color, given.occ_res) == (96, 48, 50)
+    assert (
+        "res_density" not in derived and "occ_res" not in derived and derived["res_color"] == "48: res_density 96 x 0.5"
+    )
+    full = fixed_resolutions(TrainConfig(), 128)
+    assert resolve_resolutions(full, c2w, fx, fy, BOX) == (full, {})
+
+
+def test_a_model_without_resolutions_says_how_to_get_them():
+    from nerf.fields.model import NeRFModel
+
+    with pytest.raises(ValueError, match="res_density 0 depends on the cameras"):
+        NeRFModel(TrainConfig(field="grid"), BOX, 0.5, 4.0)
+
+
+def test_the_run_records_the_rule_and_its_config_loads_back(sphere_dataset, tmp_path):
+    """config.json holds the chosen values and ``derived``; ``--config RUN/config.json`` loads
+    (``derived`` is a fact of the run, not a field) and gives the same grids."""
+    unset = dict(res_density=0, res_color=0, coarse_res_density=0, coarse_res_color=0, occ_res=0)
+    run = tmp_path / "run"
+    train(tiny_config(sphere_dataset, run, iters=2, **unset), overwrite=True, progress=False)
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["res_density"] == 32 and saved["occ_res"] == 32 and saved["coarse_res_color"] == 8
+    assert saved["derived"]["res_density"].startswith("32: box side")
+    from nerf.cli import main
+
+    again = tmp_path / "again"
+    assert (
+        main(["train", "--config", str(run / "config.json"), "--out", str(again), "--iters", "1", "--no-progress"]) == 0
+    )
+    reloaded = json.loads((again / "config.json").read_text())
+    assert (reloaded["res_density"], reloaded["occ_res"]) == (32, 32) and "derived" not in reloaded
+    # resumed, the run keeps its rules in config.json
+    train(tiny_config(sphere_dataset, run, iters=3, **unset), resume=True, progress=False)
+    assert json.loads((run / "config.json").read_text())["derived"] == saved["derived"]
+
+
+@pytest.mark.parametrize("value", [-1, 1, 4 * MAX_RES + 1])
+def test_a_resolution_out_of_range_is_one_error(sphere_dataset, tmp_path, value):
+    from nerfkit.errors import UserError
+
+    with pytest.raises(UserError, match=f"--res-color: must be 0 .from the data. or 2 to {4 * MAX_RES}, got {value}"):
+        train(tiny_config(sphere_dataset, tmp_path / "r", iters=1, res_color=value), progress=False)
