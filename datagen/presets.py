@@ -177,7 +177,7 @@ def thin() -> list:
     return parts
 
 
-def _revolved(profile) -> "object":
+def _revolved(profile) -> object:
     """A solid of revolution about +z from a closed ``(r, z)`` profile that starts and ends on the axis."""
     import trimesh
 
@@ -188,7 +188,14 @@ def cup() -> list:
     """A plain grey cup open at the top: its inside (0.82 deep, radius 0.44) is a concavity
     that no silhouette shows, so the visual hull fills it; only shading reveals it."""
     wall, bottom, radius, height = 0.06, 0.08, 0.5, 0.9
-    profile = [(0.0, 0.0), (radius, 0.0), (radius, height), (radius - wall, height), (radius - wall, bottom), (0.0, bottom)]
+    profile = [
+        (0.0, 0.0),
+        (radius, 0.0),
+        (radius, height),
+        (radius - wall, height),
+        (radius - wall, bottom),
+        (0.0, bottom),
+    ]
     return [_colored(_revolved(profile), (200, 200, 200))]
 
 
