@@ -146,10 +146,26 @@ def _train_record(scene, name, minutes, result, cpu0, t0, at, args, overrides, r
         f"psnr@{args.psnr_at:g}s": at["psnr"],
         "overrides": overrides,
     }
-    metrics = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    spr = [m["samples_per_ray"] for m in metrics if "samples_per_ray" in m]
-    rec["samples_per_ray"] = sum(spr[-20:]) / max(1, len(spr[-20:]))
+    rec["samples_per_ray"] = samples_per_ray(read_metrics(run_dir))
     return rec
+
+
+def read_metrics(run_dir: Path) -> list[dict]:
+    """The records of ``run_dir/metrics.jsonl``, in order."""
+    return [json.loads(x) for x in (Path(run_dir) / "metrics.jsonl").read_text().splitlines() if x.strip()]
+
+
+def samples_per_ray(metrics: list[dict], last: int = 20) -> float:
+    """Field evaluations per training ray: the mean of the last ``last`` logged steps."""
+    spr = [m["samples_per_ray"] for m in metrics if "samples_per_ray" in m][-last:]
+    return sum(spr) / max(1, len(spr))
+
+
+def fscores(g: dict) -> dict:
+    """F@0.5%, F@1% and F@2% of a ``compare_meshes`` result (``eval geometry``'s geometry.json):
+    its thresholds keyed by the fraction of the GT diagonal (None where it has no such tau)."""
+    f = {round(t["tau_fraction_of_diagonal"], 4): t["fscore"] for t in g["thresholds"]}
+    return {"F@0.5%": f.get(0.005), "F@1%": f.get(0.01), "F@2%": f.get(0.02)}
 
 
 def mesh_record(run, gt, method: str, n_points: int) -> dict:
@@ -161,11 +177,9 @@ def mesh_record(run, gt, method: str, n_points: int) -> dict:
     mesh = mesh_from_run(run, MeshConfig(run=str(run.run_dir), method=method, progress=False))
     t_mesh = time.perf_counter() - t1
     g = compare_meshes(mesh, gt, n_points=n_points)
-    f = {round(t["tau_fraction_of_diagonal"], 4): t["fscore"] for t in g["thresholds"]}
     return {
-        "F@0.5%": f.get(0.005),
+        **fscores(g),
         "F@1%": g["fscore"],
-        "F@2%": f.get(0.02),
         "precision": g["precision"],
         "recall": g["recall"],
         "chamfer_l1": g["chamfer_l1"],
@@ -293,20 +307,25 @@ def main(argv=None) -> None:
     write_results(Path(args.out), rows, ablations, args, argv, time.perf_counter() - t_all)
 
 
-def write_results(out: Path, rows: list, ablations: list, args, argv, elapsed_s: float) -> None:
-    """results.json, results.md and geometry.png of the default rows and the ablations."""
+def run_meta(script: str, argv, threads: int, elapsed_s: float) -> dict:
+    """The header of a benchmark's results: command line, date, CPU, cores, torch, threads, time."""
     import torch
 
-    out.mkdir(parents=True, exist_ok=True)
-    meta = {
-        "command": "python bench/bench_geometry.py " + " ".join(sys.argv[1:] if argv is None else argv),
+    return {
+        "command": f"python {script} " + " ".join(sys.argv[1:] if argv is None else argv),
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
         "machine": platform.processor() or platform.machine(),
         "cpus": os.cpu_count(),
         "torch": torch.__version__,
-        "threads": args.threads,
+        "threads": threads,
         "elapsed_min": elapsed_s / 60.0,
     }
+
+
+def write_results(out: Path, rows: list, ablations: list, args, argv, elapsed_s: float) -> None:
+    """results.json, results.md and geometry.png of the default rows and the ablations."""
+    out.mkdir(parents=True, exist_ok=True)
+    meta = run_meta("bench/bench_geometry.py", argv, args.threads, elapsed_s)
     (out / "results.json").write_text(json.dumps({"meta": meta, "default": rows, "ablations": ablations}, indent=1))
     key = f"psnr@{args.psnr_at:g}s"
     md = [
