@@ -4,7 +4,7 @@ Usage (see bench/README.md)::
 
     .venv/bin/python bench/bench_matrix.py --dry-run     # the design and its estimate, nothing run
     .venv/bin/python bench/bench_matrix.py --quick       # 2 cells, about 7 min
-    .venv/bin/python bench/bench_matrix.py               # 24 cells, about 85 min alone on 2 cores
+    .venv/bin/python bench/bench_matrix.py               # 24 cells x 2 configs, estimated 86 min alone on 2 cores
 
 **Scenes** (:data:`SCENES`, in this order): the shared meshes (``../shared/data/meshes`` beside the
 repository: spot, bob and bunny are y-up, fuze, fandisk and teapot z-up) and every built-in
@@ -250,7 +250,7 @@ def run_cell(cell: Cell, config: str, flags: str, args) -> dict:
     _sh(
         [*py, "nerf", "train", "--data", data, "--out", run, "--overwrite", "--no-progress"]
         + ["--minutes", args.minutes, "--threads", args.threads, "--seed", args.seed, "--val-every", ve]
-        + ["--background", cell.background, "--ckpt-every", 10**6, *shlex.split(flags)],
+        + ["--background", cell.background, "--ckpt-every", 10**6, "--log-every", min(25, ve), *shlex.split(flags)],
         log,
     )
     _sh([*py, "eval", "psnr", "--run", run, "--split", "test", "--save-images", "false"], log)
@@ -282,7 +282,7 @@ def cell_record(cell: Cell, config: str, flags: str, run: Path) -> dict:
         "steps": int(last["step"]),
         "train_s": float(last["time"]),
         "steps_per_s": last["step"] / max(float(last["time"]), 1e-9),
-        "evals_per_ray": samples_per_ray(metrics),
+        "evals_per_ray": samples_per_ray(metrics) if any("samples_per_ray" in m for m in metrics) else None,
         "val_psnr": val,
         "val_best": max(val) if val else None,
         "val_last": val[-1] if val else None,
