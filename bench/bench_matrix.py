@@ -4,7 +4,7 @@ Usage (see bench/README.md)::
 
     .venv/bin/python bench/bench_matrix.py --dry-run     # the design and its estimate, nothing run
     .venv/bin/python bench/bench_matrix.py --quick       # 2 cells, about 7 min
-    .venv/bin/python bench/bench_matrix.py               # 24 cells x 2 configs, estimated 86 min alone on 2 cores
+    .venv/bin/python bench/bench_matrix.py               # 24 cells x 2 configs, estimated 83 min alone on 2 cores
 
 **Scenes** (:data:`SCENES`, in this order): the shared meshes (``../shared/data/meshes`` beside the
 repository: spot, bob and bunny are y-up, fuze, fandisk and teapot z-up) and every built-in
@@ -13,7 +13,7 @@ that no silhouette shows).
 
 **Factors**: image size 64 / 96 / 128 / 200 px (:data:`SIZES`), training views 30 / 60 / 100
 (:data:`VIEWS`), background white / black (:data:`BACKGROUNDS`: ``datagen make-scene
---background`` and ``nerf train --background`` alike); 1 validation and ``--test-views`` (10)
+--background`` and ``nerf train --background`` alike); 1 validation and ``--test-views`` (5)
 test views, seed 0.
 
 **Design** (:func:`design`), a fraction of the 4 x 3 x 2 factors, deterministic: scene number
@@ -32,7 +32,8 @@ those two cells (:data:`QUICK`). ``--scenes`` keeps a scene's cells as they are 
 (``--field grid``, the baseline), plus any ``--configs 'name=FLAGS;name2=FLAGS'`` (extra
 ``nerf train`` flags). Every cell and configuration trains for the same ``--minutes``
 (:data:`DEFAULT_MINUTES`: 1.0, what lets 24 cells x 2 configurations fit 90 minutes with their
-evaluation), validating every ``--val-every`` steps (default: about 8 points per run).
+evaluation), validating every ``--val-every`` steps (default: about 6 points per run in the 64 px
+cells, whose target is on that curve; none in the others).
 
 **Estimate** (:func:`estimate`): training minutes x cells x configurations, plus per run
 :data:`RUN_OVERHEAD_S` (three process starts, carving, ``eval geometry``'s extraction and
@@ -116,15 +117,16 @@ QUICK = (("cup", 0), ("teapot", 1))
 CONFIGS = {"default": "", "grid": "--field grid"}
 BASELINE = "grid"
 DEFAULT_MINUTES = 1.0
+DEFAULT_TEST_VIEWS = 5
 BUDGET_MIN = 90.0
 #: estimate: seconds per run beside training (process starts, carving, mesh extraction and scoring)
-RUN_OVERHEAD_S = 35.0
+RUN_OVERHEAD_S = 28.0
 #: estimate: rays per second of the test renders (``eval psnr``) and of the validation
-EVAL_RAYS_PER_S = 30_000.0
+EVAL_RAYS_PER_S = 7_000.0
 #: estimate: datagen seconds per rendered subpixel (3 x 3 per pixel; 41 views/s at 128 px in
 #: bench/results/scaleout.md), plus 3 s per dataset
 DATAGEN_S_PER_PIXEL = 2e-7
-#: steps/s assumed to choose --val-every (about 8 validations per run)
+#: steps/s assumed to choose --val-every (about 6 validations per 64 px run)
 STEPS_PER_S = 10.0
 #: (name, record key, higher is better, scale for the table)
 METRICS = (
@@ -197,14 +199,15 @@ def parse_configs(spec: str) -> dict[str, str]:
 
 
 def val_every(minutes: float) -> int:
-    """Validation interval for about 8 points in ``minutes`` at :data:`STEPS_PER_S`."""
-    return max(5, int(minutes * 60 * STEPS_PER_S / 8))
+    """Validation interval for about 6 points in ``minutes`` at :data:`STEPS_PER_S`."""
+    return max(5, int(minutes * 60 * STEPS_PER_S / 6))
 
 
 def estimate(cells: list[Cell], n_configs: int, minutes: float, test_views: int) -> dict:
     """Estimated minutes of a matrix: training, the overhead of the runs, datagen, and the total."""
     train = minutes * len(cells) * n_configs
-    evals = sum((test_views + 8) * c.size**2 / EVAL_RAYS_PER_S for c in cells)  # test views + validations
+    # the test views, and at 64 px about 6 validations of the one validation view
+    evals = sum((test_views + (6 if c.size <= 64 else 0)) * c.size**2 / EVAL_RAYS_PER_S for c in cells)
     overhead = (n_configs * (len(cells) * RUN_OVERHEAD_S + evals)) / 60.0
     datagen = sum(3.0 + (c.views + 1 + test_views) * c.size**2 * 9 * DATAGEN_S_PER_PIXEL for c in cells) / 60
     return {
@@ -245,18 +248,21 @@ def run_cell(cell: Cell, config: str, flags: str, args) -> dict:
     log = run.parent / f"{run.name}.log"
     log.write_text("")
     py = [sys.executable, "-m"]
-    ve = args.val_every or val_every(args.minutes)
+    # the validation curve serves the 64 px target (best - last); larger cells skip its renders
+    ve = args.val_every or (val_every(args.minutes) if cell.size <= 64 else 10**6)
     t0 = time.perf_counter()
     _sh(
         [*py, "nerf", "train", "--data", data, "--out", run, "--overwrite", "--no-progress"]
         + ["--minutes", args.minutes, "--threads", args.threads, "--seed", args.seed, "--val-every", ve]
-        + ["--background", cell.background, "--ckpt-every", 10**6, "--log-every", min(25, ve), *shlex.split(flags)],
+        + ["--background", cell.background, "--ckpt-every", 10**6, "--log-every", min(25, ve), "--val-views", 1]
+        + shlex.split(flags),
         log,
     )
     _sh([*py, "eval", "psnr", "--run", run, "--split", "test", "--save-images", "false"], log)
-    geo = ["--tau-fractions", "0.005,0.01", "--res", args.mesh_res, "--n-points", args.n_points]
-    (run / "mesh.ply").unlink(missing_ok=True)  # eval geometry extracts it afresh
-    _sh([*py, "eval", "geometry", "--run", run, *geo], log)
+    # marching cubes (seconds) rather than TSDF fusion of every training view's depth (minutes a run)
+    mesh = ["--method", args.mesh_method, "--res", args.mesh_res, "--colors", "false", "--progress", "false"]
+    _sh([*py, "eval", "mesh", "--run", run, *mesh], log)
+    _sh([*py, "eval", "geometry", "--run", run, "--tau-fractions", "0.005,0.01", "--n-points", args.n_points], log)
     rec = cell_record(cell, config, flags, run)
     rec["minutes"] = args.minutes
     rec["wall_s"] = time.perf_counter() - t0
@@ -463,10 +469,15 @@ def parse_args(argv):
     ap.add_argument("--cells", default="", help="scene:size:views:background,... instead of the design")
     ap.add_argument("--configs", default="", help="extra configurations: 'name=FLAGS;name2=FLAGS'")
     ap.add_argument("--minutes", type=float, default=DEFAULT_MINUTES, help="training minutes of every run")
-    ap.add_argument("--val-every", type=int, default=0, help="validation interval in steps (0: about 8 per run)")
-    ap.add_argument("--test-views", type=int, default=10)
-    ap.add_argument("--mesh-res", type=int, default=256, help="eval geometry --res (the mesh extraction)")
-    ap.add_argument("--n-points", type=int, default=200_000, help="eval geometry --n-points")
+    ap.add_argument(
+        "--val-every", type=int, default=0, help="validation interval in steps (0: about 6 per 64 px run, none above)"
+    )
+    ap.add_argument("--test-views", type=int, default=DEFAULT_TEST_VIEWS)
+    ap.add_argument("--mesh-res", type=int, default=192, help="eval mesh --res (the mesh extraction)")
+    ap.add_argument(
+        "--mesh-method", default="mc", choices=("mc", "tsdf"), help="eval mesh --method (tsdf: minutes a run)"
+    )
+    ap.add_argument("--n-points", type=int, default=100_000, help="eval geometry --n-points")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--out", default=str(BENCH / "results" / "matrix"))

@@ -81,7 +81,9 @@ def _render_picture_rows(meshes, bounds, size: int) -> list[np.ndarray]:
             supersample=2,
             outputs=("rgb",),
             background="white",
-            smooth=len(mesh.faces) < 200_000,
+            # the mesh's own vertex normals: trimesh's split at sharp edges (smooth_shaded) takes
+            # minutes on a noisy 100k-face extraction, for a picture
+            smooth=False,
         ) as r:
             rows.append(np.concatenate([r.render(c)["rgba"][..., :3] for c in c2w], 1))
     return rows

@@ -54,10 +54,10 @@ def test_quick_is_a_subset_with_a_concave_scene_at_128_px_and_a_64_px_cell_withi
 
 def test_the_full_estimate_fits_the_budget_at_the_default_minutes_and_more_minutes_do_not():
     full = bm.design()
-    est = bm.estimate(full, len(bm.CONFIGS), bm.DEFAULT_MINUTES, 10)
+    est = bm.estimate(full, len(bm.CONFIGS), bm.DEFAULT_MINUTES, bm.DEFAULT_TEST_VIEWS)
     assert est["total_min"] <= bm.BUDGET_MIN
     assert est["train_min"] == len(full) * 2 * bm.DEFAULT_MINUTES
-    assert bm.estimate(full, len(bm.CONFIGS), 3.0, 10)["total_min"] > bm.BUDGET_MIN
+    assert bm.estimate(full, len(bm.CONFIGS), 3.0, bm.DEFAULT_TEST_VIEWS)["total_min"] > bm.BUDGET_MIN
 
 
 def test_configs_are_the_default_and_the_grid_plus_those_given():

@@ -63,19 +63,26 @@ def test_the_rule_gives_the_documented_grid_for_stated_cameras(n_views, focal, e
     assert ("rays per surface voxel" in why) == (n_views == 30)
 
 
-def test_datagen_default_cameras_get_the_128_grid_of_the_benchmarks(sphere_dataset):
-    """The geometry benchmarks ran at 128^3 on datagen's 128 px: the rule keeps that grid there
-    (the tiny sphere dataset is 32 px, so it gets a quarter of it, within the rounding)."""
+def test_the_grid_has_no_more_vertices_across_than_the_images_have_pixels():
+    c2w, fx, fy = ring(100, 4.0, 200.0)  # 141.4 by the footprint
+    assert grid_resolution(c2w, fx, fy, BOX)[0] == 144
+    res, why = grid_resolution(c2w, fx, fy, BOX, image_px=128)
+    assert res == 128 and why.endswith("capped at the images' 128 px; rounded to a multiple of 8 in [32, 256]")
+    assert grid_resolution(c2w, fx, fy, BOX, image_px=400)[0] == 144  # a larger image does not raise it
+
+
+def test_datagen_cameras_at_32_px_get_32_and_would_get_128_at_128_px(sphere_dataset):
+    """datagen's unit sphere fills its frame: sqrt(2) per footprint asks for 169 vertices at 128
+    px, so the image bounds it (32 at its own 32 px; 128 with the same cameras at 128 px, where
+    its 24 views cap it further)."""
     from datagen.dataset import load_dataset
 
     ds = load_dataset(sphere_dataset, splits=("train",))
     f = ds.splits["train"]
-    res, _ = grid_resolution(f.c2w, f.fx, f.fy, ds.aabb)
-    assert res == 32  # 32 px, 24 views: the ray cap (7.5 rays per voxel) does not bind above 60 views
-    # the same cameras at 128 px: 128 footprints (the 24 views then cap it, 100 views would not)
-    res128, why = grid_resolution(f.c2w, f.fx * 4, f.fy * 4, ds.aabb)
-    by_pixels = float(why.split("voxels per footprint = ")[1].split(",")[0])
-    assert 124 <= by_pixels <= 132 and res128 < by_pixels and "rays per surface voxel from 24 views" in why
+    assert grid_resolution(f.c2w, f.fx, f.fy, ds.aabb, image_px=32)[0] == 32
+    res128, why = grid_resolution(f.c2w, f.fx * 4, f.fy * 4, ds.aabb, image_px=128)
+    by_pixels = float(why.split("voxels per footprint = ")[1].split(",")[0].split(";")[0])
+    assert 160 <= by_pixels <= 175 and res128 <= 128 and "rays per surface voxel from 24 views" in why
 
 
 def test_set_values_are_kept_and_the_other_grids_follow_the_fine_one():

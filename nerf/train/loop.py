@@ -77,7 +77,8 @@ def _settings_from_data(cfg: TrainConfig, frames, aabb, run: Path) -> tuple[Trai
     resumed run has them in its config.json already, with the rules that chose them."""
     from nerf.train.resolution import resolve_resolutions
 
-    cfg, derived = resolve_resolutions(cfg, frames.c2w, frames.fx, frames.fy, aabb)
+    image_px = max(frames.width, frames.height)
+    cfg, derived = resolve_resolutions(cfg, frames.c2w, frames.fx, frames.fy, aabb, image_px)
     if not derived:
         try:
             saved = json.loads((run / "config.json").read_text()).get("derived")

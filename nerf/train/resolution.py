@@ -7,21 +7,26 @@ the values (so a resumed or a copied run has the same grids) and the rules under
 A value given by its flag or a config file is kept as it is.
 
 The rule. A training camera at distance ``d`` from the box's centre with focal length ``f``
-pixels sees one pixel as ``p = d / f`` world units there: the pixel footprint. The fine grid
-has :data:`VOXELS_PER_FOOTPRINT` (sqrt 2: a voxel's face diagonal is one footprint, so a
-trilinear read resolves what a pixel does in every direction of the face) vertices per
-footprint across the box's longest side, ``r_pix = sqrt(2) * L / median(p)``: a grid finer than
-the pixels has voxels no ray tells apart (at 64 px a 128^3 grid overfits), a coarser one blurs
-what the images show. The datasets of ``datagen`` at its default 128 px and 40 degrees get
-128^3, the grid that the geometry benchmarks measure. Few views see each voxel from few rays, so the grid is also kept to
-at least :data:`MIN_RAYS_PER_VOXEL` rays per surface voxel: by Cauchy's projection formula a
-convex surface has 4 times its mean silhouette area, so ``v`` views of ``L / p`` pixels across
-put about ``(v / 4) * (L / (p r))^2`` rays on each surface voxel of an ``r^3`` grid, and
-``r <= (L / p) * sqrt(v / (4 * MIN_RAYS_PER_VOXEL))``; at 7.5 rays this binds below 60 views. The result is rounded to a
-multiple of 8 within ``[MIN_RES, MAX_RES]`` (MAX_RES bounds the per-step Adam update over the
-dense grids, which costs ``r^3``). The other grids follow from it by the ratios that the
-128 px default has always had: colour and coarse density at half, coarse colour at a quarter,
-the occupancy grid at the fine grid's resolution.
+pixels sees one pixel as ``p = d / f`` world units there: the pixel footprint.
+
+- The fine grid has :data:`VOXELS_PER_FOOTPRINT` vertices per footprint across the box's
+  longest side ``L``: ``r_pix = sqrt(2) * L / median(p)`` (a voxel's face diagonal is one
+  footprint, so a trilinear read resolves what a pixel does in every direction of the face). A
+  finer grid has voxels no ray tells apart (at 64 px a 128^3 grid overfits), a coarser one blurs
+  what the images show.
+- Few views see each voxel from few rays: the grid keeps at least :data:`MIN_RAYS_PER_VOXEL`
+  rays per surface voxel. By Cauchy's projection formula a convex surface has 4 times its mean
+  silhouette area, so ``v`` views of ``L / p`` pixels across put about ``(v / 4) * (L / (p
+  r))^2`` rays on each surface voxel of an ``r^3`` grid, and ``r <= (L / p) * sqrt(v / (4 *
+  MIN_RAYS_PER_VOXEL))``; at 7.5 rays this binds below 60 views.
+- No more vertices across than the images have pixels across: where the box fills most of the
+  frame, sqrt(2) asks for more (160 for fuze at 128 px), which measured no better in equal time
+  with 37% fewer steps (docs/benchmarks.md). datagen's 128 px datasets get 120 or 128.
+- Rounded to a multiple of 8 within ``[MIN_RES, MAX_RES]`` (MAX_RES bounds the per-step Adam
+  update over the dense grids, which costs ``r^3``).
+
+The other grids follow by the ratios the 128 px default always had (:data:`RATIOS`): colour and
+coarse density at half, coarse colour at a quarter, the occupancy grid at the fine grid's.
 """
 
 from __future__ import annotations
@@ -61,22 +66,27 @@ def _round8(x: float) -> int:
     return int(min(MAX_RES, max(MIN_RES, 8 * round(x / 8))))
 
 
-def grid_resolution(c2w: np.ndarray, fx: np.ndarray, fy: np.ndarray, aabb: np.ndarray) -> tuple[int, str]:
+def grid_resolution(
+    c2w: np.ndarray, fx: np.ndarray, fy: np.ndarray, aabb: np.ndarray, image_px: int = 0
+) -> tuple[int, str]:
     """The fine grid's resolution for these training cameras, and the rule that chose it (one
-    line for ``config.json``). Arguments as :func:`pixel_footprint`."""
+    line for ``config.json``). Arguments as :func:`pixel_footprint`; ``image_px``: the images'
+    larger side in pixels, a bound on the grid when positive."""
     box = np.asarray(aabb, np.float64)
     side = float((box[1] - box[0]).max())
     foot = pixel_footprint(c2w, fx, fy, box)
     by_pixels = VOXELS_PER_FOOTPRINT * side / max(foot, 1e-12)
     n_views = len(c2w)
     by_rays = side / max(foot, 1e-12) * math.sqrt(n_views / (4.0 * MIN_RAYS_PER_VOXEL))
-    res = _round8(min(by_pixels, by_rays))
+    res = _round8(min(by_pixels, by_rays, image_px or float("inf")))
     why = (
         f"box side {side:.4g} / pixel footprint {foot:.4g} at the box centre (median of {n_views} training cameras)"
         f" x {VOXELS_PER_FOOTPRINT:.3g} voxels per footprint = {by_pixels:.1f}"
     )
-    if by_rays < by_pixels:
+    if by_rays < min(by_pixels, image_px or float("inf")):
         why += f", capped at {by_rays:.1f} for {MIN_RAYS_PER_VOXEL:g} rays per surface voxel from {n_views} views"
+    elif 0 < image_px < by_pixels:
+        why += f", capped at the images' {image_px} px"
     return res, why + f"; rounded to a multiple of 8 in [{MIN_RES}, {MAX_RES}]"
 
 
@@ -92,7 +102,7 @@ def fixed_resolutions(cfg, res: int):
     return dataclasses.replace(cfg, **unset) if unset else cfg
 
 
-def resolve_resolutions(cfg, c2w: np.ndarray, fx: np.ndarray, fy: np.ndarray, aabb: np.ndarray):
+def resolve_resolutions(cfg, c2w: np.ndarray, fx: np.ndarray, fy: np.ndarray, aabb: np.ndarray, image_px: int = 0):
     """``(cfg, derived)``: ``cfg`` with its unset grid resolutions chosen for these training
     cameras (:func:`grid_resolution`), and ``{field: "value: rule"}`` for each one chosen."""
     unset = [k for k in GRID_FIELDS if getattr(cfg, k) == 0]
@@ -101,7 +111,7 @@ def resolve_resolutions(cfg, c2w: np.ndarray, fx: np.ndarray, fy: np.ndarray, aa
     if cfg.res_density > 0:  # given: the other grids follow it
         res, why = cfg.res_density, "given"
     else:
-        res, why = grid_resolution(c2w, fx, fy, aabb)
+        res, why = grid_resolution(c2w, fx, fy, aabb, image_px)
     out = fixed_resolutions(cfg, res)
     derived = {
         k: f"{getattr(out, k)}: " + (why if k == "res_density" else f"res_density {res} x {RATIOS[k]:g}") for k in unset
