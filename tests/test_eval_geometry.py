@@ -193,8 +193,9 @@ def ball_run(tmp_path_factory):
     gt = trimesh.load(ds.mesh_path, force="mesh")
     centre = gt.bounds.mean(0)
     radius = float(np.linalg.norm(gt.vertices - centre, axis=1).mean())
-    cfg = TrainConfig(data=str(data), out=str(run), field="grid", grow_steps=())  # a full-size grid
-    model = NeRFModel(fixed_resolutions(cfg, 128), torch.as_tensor(ds.aabb), ds.near, ds.far)
+    # a full-size grid
+    cfg = fixed_resolutions(TrainConfig(data=str(data), out=str(run), field="grid", grow_steps=()), 128)
+    model = NeRFModel(cfg, torch.as_tensor(ds.aabb), ds.near, ds.far)
     g = model.fine.density_grid
     r = g.shape[-1]
     lo, hi = np.asarray(ds.aabb[0]), np.asarray(ds.aabb[1])

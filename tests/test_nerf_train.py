@@ -246,8 +246,9 @@ def test_train_cli_precedence(data_dir, tmp_path):
     assert c["preset"] == "mlp-small" and c["field"] == "mlp"
     for key in ("hidden_dir", "n_harmonic_xyz", "lr_final", "lr_decay_steps", "tv_weight"):
         assert c[key] == preset[key] != getattr(default, key), key
-    # the rest are the defaults
-    assert c["res_density"] == default.res_density and c["seed"] == default.seed
+    # the rest are the defaults (the grids' 0, "from the data", resolved for its cameras)
+    assert default.res_density == 0 and c["res_density"] > 0 and "res_density" in c["derived"]
+    assert c["seed"] == default.seed
     assert c["occ_every"] == default.occ_every and c["log_every"] == default.log_every
 
 

@@ -44,14 +44,14 @@ def test_the_footprint_is_distance_over_focal_at_the_box_centre():
 @pytest.mark.parametrize(
     ("n_views", "focal", "expected"),
     [
-        # 100 views, 2 / 0.04 = 50 footprints across the box: sqrt(2) * 50 = 70.7 -> 72
-        (100, 100.0, 72),
-        # twice the focal length (twice the pixels): 141.4 -> 144
+        # 100 views at distance 4, f 200: 2 / 0.02 = 100 footprints across the box, sqrt(2) x 100 -> 144
         (100, 200.0, 144),
-        # 30 views: at most 50 * sqrt(30 / (4 * 7.5)) = 50 voxels for 7.5 rays per surface voxel
-        (30, 100.0, 48),
-        # 8 px across the box: the lower bound
-        (100, 16.0, MIN_RES),
+        # f 300: 212.1 -> 216
+        (100, 300.0, 216),
+        # 30 views: at most 150 * sqrt(30 / (4 * 7.5)) = 150 for 7.5 rays per surface voxel
+        (30, 300.0, 152),
+        # 50 footprints (70.7 by the rule): the floor, 128
+        (100, 100.0, MIN_RES),
         # a 1000 px camera: the upper bound
         (100, 2000.0, MAX_RES),
     ],
@@ -59,44 +59,44 @@ def test_the_footprint_is_distance_over_focal_at_the_box_centre():
 def test_the_rule_gives_the_documented_grid_for_stated_cameras(n_views, focal, expected):
     res, why = grid_resolution(*ring(n_views, 4.0, focal), BOX)
     assert res == expected and res % 8 == 0
-    assert "pixel footprint 0.04" in why or focal != 100.0
+    assert f"pixel footprint {4.0 / focal:.4g}" in why
     assert ("rays per surface voxel" in why) == (n_views == 30)
 
 
 def test_the_grid_has_no_more_vertices_across_than_the_images_have_pixels():
-    c2w, fx, fy = ring(100, 4.0, 200.0)  # 141.4 by the footprint
-    assert grid_resolution(c2w, fx, fy, BOX)[0] == 144
-    res, why = grid_resolution(c2w, fx, fy, BOX, image_px=128)
-    assert res == 128 and why.endswith("capped at the images' 128 px; rounded to a multiple of 8 in [32, 256]")
-    assert grid_resolution(c2w, fx, fy, BOX, image_px=400)[0] == 144  # a larger image does not raise it
+    c2w, fx, fy = ring(100, 4.0, 250.0)  # 176.8 by the footprint
+    assert grid_resolution(c2w, fx, fy, BOX)[0] == 176
+    res, why = grid_resolution(c2w, fx, fy, BOX, image_px=160)
+    assert res == 160 and why.endswith("capped at the images' 160 px; rounded to a multiple of 8 in [128, 256]")
+    assert grid_resolution(c2w, fx, fy, BOX, image_px=400)[0] == 176  # a larger image does not raise it
+    assert grid_resolution(c2w, fx, fy, BOX, image_px=64)[0] == MIN_RES  # the floor wins
 
 
-def test_datagen_cameras_at_32_px_get_32_and_would_get_128_at_128_px(sphere_dataset):
-    """datagen's unit sphere fills its frame: sqrt(2) per footprint asks for 169 vertices at 128
-    px, so the image bounds it (32 at its own 32 px; 128 with the same cameras at 128 px, where
-    its 24 views cap it further)."""
+def test_datagen_cameras_at_small_sizes_keep_the_128_floor(sphere_dataset):
+    """datagen's unit sphere fills its frame: sqrt(2) per footprint asks for about 169 vertices
+    at 128 px and 42 at its own 32 px; the floor keeps 128 (and 24 views cap it)."""
     from datagen.dataset import load_dataset
 
     ds = load_dataset(sphere_dataset, splits=("train",))
     f = ds.splits["train"]
-    assert grid_resolution(f.c2w, f.fx, f.fy, ds.aabb, image_px=32)[0] == 32
-    res128, why = grid_resolution(f.c2w, f.fx * 4, f.fy * 4, ds.aabb, image_px=128)
+    assert grid_resolution(f.c2w, f.fx, f.fy, ds.aabb, image_px=32)[0] == MIN_RES
+    res, why = grid_resolution(f.c2w, f.fx * 8, f.fy * 8, ds.aabb, image_px=256)  # the cameras at 256 px
     by_pixels = float(why.split("voxels per footprint = ")[1].split(",")[0].split(";")[0])
-    assert 160 <= by_pixels <= 175 and res128 <= 128 and "rays per surface voxel from 24 views" in why
+    assert 320 <= by_pixels <= 350 and "rays per surface voxel from 24 views" in why and res < 256
 
 
 def test_set_values_are_kept_and_the_other_grids_follow_the_fine_one():
-    c2w, fx, fy = ring(100, 4.0, 100.0)
+    c2w, fx, fy = ring(100, 4.0, 200.0)
     cfg, derived = resolve_resolutions(TrainConfig(), c2w, fx, fy, BOX)
     assert (cfg.res_density, cfg.res_color, cfg.coarse_res_density, cfg.coarse_res_color, cfg.occ_res) == (
+        144,
+        72,
         72,
         36,
-        36,
-        18,
-        72,
+        144,
     )
     assert set(derived) == {"res_density", "res_color", "coarse_res_density", "coarse_res_color", "occ_res"}
-    assert derived["res_density"].startswith("72: box side 2")
+    assert derived["res_density"].startswith("144: box side 2")
     given, derived = resolve_resolutions(TrainConfig(res_density=96, occ_res=50), c2w, fx, fy, BOX)
     assert (given.res_density, given.res_color, given.occ_res) == (96, 48, 50)
     assert (
@@ -120,8 +120,8 @@ def test_the_run_records_the_rule_and_its_config_loads_back(sphere_dataset, tmp_
     run = tmp_path / "run"
     train(tiny_config(sphere_dataset, run, iters=2, **unset), overwrite=True, progress=False)
     saved = json.loads((run / "config.json").read_text())
-    assert saved["res_density"] == 32 and saved["occ_res"] == 32 and saved["coarse_res_color"] == 8
-    assert saved["derived"]["res_density"].startswith("32: box side")
+    assert saved["res_density"] == 128 and saved["occ_res"] == 128 and saved["coarse_res_color"] == 32
+    assert saved["derived"]["res_density"].startswith("128: box side")
     from nerf.cli import main
 
     again = tmp_path / "again"
@@ -129,7 +129,7 @@ def test_the_run_records_the_rule_and_its_config_loads_back(sphere_dataset, tmp_
         main(["train", "--config", str(run / "config.json"), "--out", str(again), "--iters", "1", "--no-progress"]) == 0
     )
     reloaded = json.loads((again / "config.json").read_text())
-    assert (reloaded["res_density"], reloaded["occ_res"]) == (32, 32) and "derived" not in reloaded
+    assert (reloaded["res_density"], reloaded["occ_res"]) == (128, 128) and "derived" not in reloaded
     # resumed, the run keeps its rules in config.json
     train(tiny_config(sphere_dataset, run, iters=3, **unset), resume=True, progress=False)
     assert json.loads((run / "config.json").read_text())["derived"] == saved["derived"]

@@ -67,7 +67,7 @@ class TrainConfig:
     res_density: int = _f(
         0,
         "grid: resolution of the fine density grid; 0 = from the data: sqrt(2) voxels per training pixel's footprint"
-        " at the scene, fewer for few views, in [32, 256] (128 for datagen's 128 px; nerf.train.resolution)",
+        " at the scene, fewer for few views, at most the image's pixels, in [128, 256] (nerf.train.resolution)",
     )
     res_color: int = _f(0, "grid: resolution of the fine colour-feature grid (0 = res_density / 2)")
     coarse_res_density: int = _f(0, "grid: resolution of the coarse density grid (0 = res_density / 2)")

@@ -1,4 +1,4 @@
-"""Grid resolutions read from the data: a voxel the size of a training pixel at the scene.
+"""Grid resolutions read from the data: finer grids for images that show finer detail.
 
 The grid fields' resolutions (``res_density``, ``res_color``, ``coarse_res_density``,
 ``coarse_res_color``, ``occ_res``) default to 0, "from the data": :func:`resolve_resolutions`
@@ -21,9 +21,13 @@ pixels sees one pixel as ``p = d / f`` world units there: the pixel footprint.
   MIN_RAYS_PER_VOXEL))``; at 7.5 rays this binds below 60 views.
 - No more vertices across than the images have pixels across: where the box fills most of the
   frame, sqrt(2) asks for more (160 for fuze at 128 px), which measured no better in equal time
-  with 37% fewer steps (docs/benchmarks.md). datagen's 128 px datasets get 120 or 128.
-- Rounded to a multiple of 8 within ``[MIN_RES, MAX_RES]`` (MAX_RES bounds the per-step Adam
-  update over the dense grids, which costs ``r^3``).
+  with 37% fewer steps (docs/benchmarks.md).
+- Never below :data:`MIN_RES` (128): the views together see finer than one pixel (each at its
+  own sub-pixel offset), and at 64 px a 64^3 grid lost 3.4 and 3.7 dB of test PSNR at equal
+  steps to 128^3 (dent, teapot; docs/benchmarks.md). So the rule raises the grid for large
+  images and keeps 128^3 for small ones.
+- Rounded to a multiple of 8, at most :data:`MAX_RES` (which bounds the per-step Adam update
+  over the dense grids, a cost of ``r^3``).
 
 The other grids follow by the ratios the 128 px default always had (:data:`RATIOS`): colour and
 coarse density at half, coarse colour at a quarter, the occupancy grid at the fine grid's.
@@ -36,7 +40,7 @@ import math
 
 import numpy as np
 
-MIN_RES = 32
+MIN_RES = 128  # the rule's floor (a flag may set any resolution from 2 up)
 MAX_RES = 256
 MIN_RAYS_PER_VOXEL = 7.5
 VOXELS_PER_FOOTPRINT = math.sqrt(2.0)
@@ -63,7 +67,7 @@ def pixel_footprint(c2w: np.ndarray, fx: np.ndarray, fy: np.ndarray, aabb: np.nd
 
 
 def _round8(x: float) -> int:
-    return int(min(MAX_RES, max(MIN_RES, 8 * round(x / 8))))
+    return int(min(MAX_RES, max(MIN_RES, 8 * round(x / 8))))  # the floor wins over the image bound
 
 
 def grid_resolution(
