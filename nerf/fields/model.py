@@ -30,9 +30,9 @@ class NeRFModel(nn.Module):
 
     def __init__(self, cfg: TrainConfig, aabb, near: float, far: float):
         super().__init__()
-        from nerf.train.resolution import GRID_FIELDS
+        from nerf.train.resolution import unset_resolutions
 
-        unset = [k for k in GRID_FIELDS if getattr(cfg, k) == 0]
+        unset = unset_resolutions(cfg)
         if unset:
             raise ValueError(
                 f"{unset[0]} 0 depends on the cameras: resolve it first (nerf.train.resolution.resolve_resolutions)"

@@ -79,17 +79,19 @@ def grid_resolution(
     box = np.asarray(aabb, np.float64)
     side = float((box[1] - box[0]).max())
     foot = pixel_footprint(c2w, fx, fy, box)
-    by_pixels = VOXELS_PER_FOOTPRINT * side / max(foot, 1e-12)
+    across = side / max(foot, 1e-12)  # footprints across the box
+    by_pixels = VOXELS_PER_FOOTPRINT * across
     n_views = len(c2w)
-    by_rays = side / max(foot, 1e-12) * math.sqrt(n_views / (4.0 * MIN_RAYS_PER_VOXEL))
-    res = _round8(min(by_pixels, by_rays, image_px or float("inf")))
+    by_rays = across * math.sqrt(n_views / (4.0 * MIN_RAYS_PER_VOXEL))
+    by_image = float(image_px) if image_px > 0 else float("inf")
+    res = _round8(min(by_pixels, by_rays, by_image))
     why = (
         f"box side {side:.4g} / pixel footprint {foot:.4g} at the box centre (median of {n_views} training cameras)"
         f" x {VOXELS_PER_FOOTPRINT:.3g} voxels per footprint = {by_pixels:.1f}"
     )
-    if by_rays < min(by_pixels, image_px or float("inf")):
+    if by_rays < min(by_pixels, by_image):
         why += f", capped at {by_rays:.1f} for {MIN_RAYS_PER_VOXEL:g} rays per surface voxel from {n_views} views"
-    elif 0 < image_px < by_pixels:
+    elif by_image < by_pixels:
         why += f", capped at the images' {image_px} px"
     return res, why + f"; rounded to a multiple of 8 in [{MIN_RES}, {MAX_RES}]"
 
@@ -98,18 +100,22 @@ def grid_resolution(
 RATIOS = {"res_density": 1.0, "res_color": 0.5, "coarse_res_density": 0.5, "coarse_res_color": 0.25, "occ_res": 1.0}
 
 
+def unset_resolutions(cfg) -> list[str]:
+    """The grid resolutions of ``cfg`` left to the data (0), in :data:`GRID_FIELDS` order."""
+    return [k for k in GRID_FIELDS if getattr(cfg, k) == 0]
+
+
 def fixed_resolutions(cfg, res: int):
     """``cfg`` with its unset (0) grid resolutions derived from a fine resolution ``res`` by
     :data:`RATIOS` (at least 8)."""
-    ratios = RATIOS
-    unset = {k: max(8, int(round(res * ratios[k]))) for k in GRID_FIELDS if getattr(cfg, k) == 0}
+    unset = {k: max(8, int(round(res * RATIOS[k]))) for k in unset_resolutions(cfg)}
     return dataclasses.replace(cfg, **unset) if unset else cfg
 
 
 def resolve_resolutions(cfg, c2w: np.ndarray, fx: np.ndarray, fy: np.ndarray, aabb: np.ndarray, image_px: int = 0):
     """``(cfg, derived)``: ``cfg`` with its unset grid resolutions chosen for these training
     cameras (:func:`grid_resolution`), and ``{field: "value: rule"}`` for each one chosen."""
-    unset = [k for k in GRID_FIELDS if getattr(cfg, k) == 0]
+    unset = unset_resolutions(cfg)
     if not unset:
         return cfg, {}
     if cfg.res_density > 0:  # given: the other grids follow it
