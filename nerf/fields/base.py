@@ -84,9 +84,10 @@ class FieldBase(nn.Module):
     def on_step(self, step: int) -> None:
         """Set the field's own schedule to training step ``step`` (the SDF's surface width)."""
 
-    def start_from_masks(self, c2w: Tensor, intrinsics: Tensor, alpha: Tensor) -> str | None:
-        """Start the field from the training masks ``alpha (n, h, w)`` seen by cameras ``c2w
-        (n, 4, 4)``, ``intrinsics (n, 4)``; returns a line saying what was done, or None."""
+    def start_from_masks(self, c2w: Tensor, intrinsics: Tensor, alpha: Tensor, rgb: Tensor | None = None) -> str | None:
+        """Start the field from the training masks ``alpha (n, h, w)`` (and their colours ``rgb
+        (n, h, w, 3)``, straight) seen by cameras ``c2w (n, 4, 4)``, ``intrinsics (n, 4)``;
+        returns a line saying what was done, or None."""
         return None
 
     def interval_density(self, pts_mid: Tensor, pts_edges: Tensor, deltas: Tensor) -> Tensor:

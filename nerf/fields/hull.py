@@ -61,14 +61,22 @@ def visual_hull_sdf(c2w: Tensor, intrinsics: Tensor, alpha: Tensor, aabb: Tensor
     voxels of the grid (negative inside), or None where the hull has no boundary on the grid (no
     vertex inside, e.g. an object thinner than a voxel, or every vertex inside).
     """
-    from scipy.ndimage import distance_transform_edt
-
     aabb = torch.as_tensor(aabb, dtype=torch.float32, device=alpha.device)
     inside = hull_inside(grid_vertices(aabb, res), c2w.float(), intrinsics.float(), alpha.float())
-    ins = inside.view(res, res, res).cpu().numpy()
+    return signed_distance(inside.view(res, res, res))
+
+
+def signed_distance(inside: Tensor) -> Tensor | None:
+    """Signed distance (r, r, r) float32 in voxels (negative inside) of the boolean vertex set
+    ``inside (r, r, r)``, on the CPU; None where it has no boundary (all or none inside).
+
+    The distance to the nearest vertex of the other set less half a voxel: +-0.5 on either side
+    of the boundary, so the zero level is half-way and the gradient is one voxel per voxel.
+    """
+    from scipy.ndimage import distance_transform_edt
+
+    ins = inside.cpu().numpy()
     if not ins.any() or ins.all():
         return None
-    # distance to the nearest vertex of the other set, less half a voxel: +-0.5 on either side
-    # of the boundary, so the zero level is half-way and the gradient is one voxel per voxel
     dist = np.where(ins, 0.5 - distance_transform_edt(ins), distance_transform_edt(~ins) - 0.5)
     return torch.from_numpy(dist.astype(np.float32))

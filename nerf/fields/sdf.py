@@ -37,16 +37,25 @@ class SDFGridField(GridField):
     ``sigmoid(-s / width) / width`` per voxel: the occupancy grid, the coarse-to-fine bounds and
     marching cubes use it as any density. The colour grid and MLP are :class:`GridField`'s. A new
     field holds a sphere of 0.8 of the box (:meth:`start_from_masks` replaces it with the visual
-    hull of the training masks, :meth:`set_distance` with any distance).
+    hull of the training masks, carved by plane-sweep stereo where ``stereo_carve``;
+    :meth:`set_distance` with any distance).
     """
 
     needs_interval_edges = True
     width: Tensor
 
     def __init__(
-        self, aabb: Tensor, *, width: float = 1.0, width_end: float | None = None, width_steps: int = 0, **kwargs
+        self,
+        aabb: Tensor,
+        *,
+        width: float = 1.0,
+        width_end: float | None = None,
+        width_steps: int = 0,
+        stereo_carve: bool = False,
+        **kwargs,
     ):
         super().__init__(aabb, **kwargs)
+        self.stereo_carve = bool(stereo_carve)
         self.register_buffer("width", torch.tensor(float(width)))
         self.schedule = (float(width), float(width if width_end is None else width_end), int(width_steps))
 
@@ -107,17 +116,32 @@ class SDFGridField(GridField):
         """Replace the distance grid: ``sdf_voxels (r, r, r)`` indexed ``[z, y, x]``, in voxels."""
         self.distance_grid.copy_(sdf_voxels.to(self.distance_grid).view_as(self.distance_grid))
 
-    def start_from_masks(self, c2w: Tensor, intrinsics: Tensor, alpha: Tensor) -> str:
+    def start_from_masks(self, c2w: Tensor, intrinsics: Tensor, alpha: Tensor, rgb: Tensor | None = None) -> str:
         """Start from the visual hull of the training masks (``nerf.fields.hull``), where it has a
-        surface on the grid; else keep the sphere."""
-        from nerf.fields.hull import visual_hull_sdf
+        surface on the grid, else keep the sphere; with ``stereo_carve`` and the images' colours
+        ``rgb (n, h, w, 3)``, the hull carved by plane-sweep stereo (``nerf.fields.stereo``)."""
+        if self.stereo_carve and rgb is not None:
+            from nerf.fields.stereo import stereo_hull_sdf
 
-        sdf = visual_hull_sdf(c2w, intrinsics, alpha, self.aabb, self.res_density)
+            rgba = torch.cat([rgb, alpha[..., None]], dim=-1)
+            found = stereo_hull_sdf(rgba, c2w, intrinsics, self.aabb, self.res_density)
+            sdf, facts = found if found is not None else (None, {})
+        else:
+            from nerf.fields.hull import visual_hull_sdf
+
+            sdf, facts = visual_hull_sdf(c2w, intrinsics, alpha, self.aabb, self.res_density), {}
         if sdf is None:
             return "sdf field: the masks' visual hull has no surface on the grid; starting from a sphere"
         self.set_distance(sdf)
         inside = 100 * float((sdf < 0).float().mean())
-        return f"sdf field: starts from the visual hull of the training masks ({inside:.1f}% of the box)"
+        said = f"sdf field: starts from the visual hull of the training masks ({inside:.1f}% of the box)"
+        if facts:
+            carved = 100 * facts["carved_vertices"] / max(1, facts["hull_vertices"])
+            said += (
+                f"; stereo carved {carved:.1f}% of it ({facts['consistent_pixels']} consistent depths of"
+                f" {facts['swept_pixels']} pixels whose hull disagrees with their neighbours)"
+            )
+        return said
 
     def on_step(self, step: int) -> None:
         self.width.fill_(width_at(step, *self.schedule))

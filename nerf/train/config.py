@@ -80,6 +80,12 @@ class TrainConfig:
     sdf_width_start: float = _f(1.0, "sdf: thickness of the surface (1 / NeuS's sharpness) at step 0, in voxels")
     sdf_width_end: float = _f(0.2, "sdf: thickness of the surface from sdf_width_steps on, in voxels")
     sdf_width_steps: int = _f(1000, "sdf: steps over which the thickness narrows linearly from start to end")
+    stereo_carve: bool = _f(
+        False,
+        "sdf: before training, carve the masks' visual hull by plane-sweep stereo (nerf.fields.stereo): opens "
+        "concavities no silhouette shows where their shading or texture tells the depth (off: a plain cup's flat "
+        "bottom is carved only part of the way, which lowers its F-score; docs/benchmarks.md)",
+    )
     density_act: str = _f(
         "softplus",
         "density activation: relu, softplus or trunc_exp (exp clamped at e^15)",

@@ -238,7 +238,7 @@ def _start_fields_from_masks(loop: _Loop, verbose: bool) -> None:
     if loop.has_alpha and not loop.resumed:
         alpha = src.rgba[:, 3].view(src.n, src.h, src.w)
         for f in loop.model.fields:
-            said = f.start_from_masks(src.c2w, src.K, alpha)
+            said = f.start_from_masks(src.c2w, src.K, alpha, src.rgba[:, :3].view(src.n, src.h, src.w, 3))
             if verbose and said:
                 print(said, file=sys.stderr)
     if verbose and not loop.has_alpha and (loop.cfg.opacity_weight > 0 or loop.cfg.random_background):
