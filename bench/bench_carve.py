@@ -41,17 +41,15 @@ CASES = (
 def surface_scores(sdf, aabb, gt) -> dict:
     """F-scores of the zero level of ``sdf (r, r, r)`` (``[z, y, x]``, negative inside) over
     ``aabb`` against the mesh ``gt``."""
-    import trimesh
-    from skimage.measure import marching_cubes
-
     from eval.geometry import compare_meshes
+    from eval.marching_cubes import marching_cubes_grid
 
     res = sdf.shape[0]
     lo, hi = np.asarray(aabb[0], float), np.asarray(aabb[1], float)
-    verts, faces, _, _ = marching_cubes(-sdf.numpy(), 0.0)
-    verts = verts[:, ::-1] / (res - 1) * (hi - lo) + lo
+    axes = [np.linspace(lo[i], hi[i], res) for i in range(3)]
+    mesh = marching_cubes_grid(-sdf.numpy().transpose(2, 1, 0), axes, 0.0, pad=False)  # [z, y, x] -> [x, y, z]
     diag = float(np.linalg.norm(gt.bounds[1] - gt.bounds[0]))
-    out = compare_meshes(trimesh.Trimesh(verts, faces), gt, n_points=60_000, taus=[0.005 * diag, 0.01 * diag])
+    out = compare_meshes(mesh, gt, n_points=60_000, taus=[0.005 * diag, 0.01 * diag])
     t05, t1 = out["thresholds"]
     return {"F@0.5%": t05["fscore"], "F@1%": t1["fscore"], "P@1%": t1["precision"], "R@1%": t1["recall"]}
 

@@ -148,19 +148,29 @@ class SweepOptions:
     n_best: int = 0  # comparisons that count (photo_cost); 0: the better half
 
 
-def _read_grid(grid: Tensor, xyz: Tensor, aabb: Tensor) -> Tensor:
-    """Trilinear read of ``grid (r, r, r)`` indexed ``[z, y, x]`` over ``aabb`` at ``xyz (..., 3)``."""
-    from torch.nn import functional as F
+def _swept_pixels(hs: int, ws: int, stride: int, device) -> tuple[Tensor, Tensor]:
+    """The image coordinates ``u, v (hs * ws,)`` of the swept pixels' centres, row by row: every
+    ``stride``-th pixel, at ``stride * i + stride / 2``."""
+    js, is_ = torch.meshgrid(torch.arange(hs), torch.arange(ws), indexing="ij")
+    return (is_.reshape(-1).float() * stride + stride / 2).to(device), (
+        js.reshape(-1).float() * stride + stride / 2
+    ).to(device)
 
-    unit = (xyz - aabb[0]) / (aabb[1] - aabb[0]) * 2 - 1
-    out = F.grid_sample(grid[None, None], unit.reshape(1, -1, 1, 1, 3), align_corners=True, padding_mode="border")
-    return out.view(xyz.shape[:-1])
+
+def _swept_cell(u: Tensor, v: Tensor, z: Tensor, stride: int, hs: int, ws: int) -> tuple[Tensor, Tensor, Tensor]:
+    """The swept pixel ``row, col`` (clamped) that image coordinates ``u, v`` at z-depth ``z``
+    fall in, and whether they do (in front of the camera, inside the swept image)."""
+    col, row = torch.floor(u / stride).long(), torch.floor(v / stride).long()
+    ok = (z > 1e-6) & (col >= 0) & (col < ws) & (row >= 0) & (row < hs)
+    return row.clamp(0, hs - 1), col.clamp(0, ws - 1), ok
 
 
 def _sweep_view(i, ref_rgb, u, v, rgba, c2w, intrinsics, w2c, nbrs, hull_sdf, aabb, frac, voxel, opts):
     """:func:`sweep_depths` for the object pixels ``u, v (m,)`` of view ``i`` with colours
     ``ref_rgb (m, 3)`` and neighbours ``nbrs (k,)``. Returns which of them got a confident depth
     ``(m,)`` bool, those depths (z-depth), and how many pixels were swept."""
+    from nerf.fields.encoding import normalize_to_box
+    from nerf.fields.trilinear import grid_read
     from nerf.render.rays import camera_rays, ray_aabb
 
     k = intrinsics[i]
@@ -168,7 +178,8 @@ def _sweep_view(i, ref_rgb, u, v, rgba, c2w, intrinsics, w2c, nbrs, hull_sdf, aa
     t0, t1, hit = ray_aabb(o, d, aabb)
     t = t0[:, None] + frac[None, :] * (t1 - t0)[:, None]  # (m, n_depths)
     pts = o[:, None, :] + t[..., None] * d[:, None, :]
-    inside = (_read_grid(hull_sdf, pts, aabb) < 0) & hit[:, None]
+    hull = grid_read(hull_sdf[None, None], normalize_to_box(pts.reshape(-1, 3), aabb)).view(pts.shape[:-1])
+    inside = (hull < 0) & hit[:, None]
     entry = inside.float().argmax(-1)  # the first candidate inside the hull
     # only a pixel whose hull entry disagrees with its neighbours can gain: sweep those
     p_entry = pts[torch.arange(len(u), device=pts.device), entry]
@@ -212,9 +223,7 @@ def sweep_depths(
     hs, ws = h // stride, w // stride
     w2c = torch.linalg.inv(c2w.double()).to(c2w.dtype)
     nbrs = view_neighbours(c2w, opts.n_neighbours)
-    js, is_ = torch.meshgrid(torch.arange(hs), torch.arange(ws), indexing="ij")
-    u = (is_.reshape(-1).float() * stride + stride / 2).to(rgba.device)
-    v = (js.reshape(-1).float() * stride + stride / 2).to(rgba.device)
+    u, v = _swept_pixels(hs, ws, stride, rgba.device)
     depth = torch.zeros(n_views, hs * ws, device=rgba.device)
     confident = torch.zeros(n_views, hs * ws, dtype=torch.bool, device=rgba.device)
     frac = torch.linspace(0.0, 1.0, opts.n_depths, device=rgba.device)
@@ -251,13 +260,10 @@ def consistent_depths(
     neighbours ``nbrs (v, m)``, it lands on a confident depth of theirs within ``margin`` voxels
     (z-depth). A depth found by chance on a textureless face agrees with no other view's.
     Returns ``(v, hs, ws)`` bool."""
-    from nerf.render.rays import camera_rays
+    from nerf.render.rays import camera_rays, world_to_pixels
 
     n_views, hs, ws = depth.shape
-    w2c = torch.linalg.inv(c2w.double()).to(c2w.dtype)
-    js, is_ = torch.meshgrid(torch.arange(hs), torch.arange(ws), indexing="ij")
-    u = (is_.reshape(-1).float() * stride + stride / 2).to(depth.device)
-    v = (js.reshape(-1).float() * stride + stride / 2).to(depth.device)
+    u, v = _swept_pixels(hs, ws, stride, depth.device)
     keep = torch.zeros_like(confident)
     for i in range(n_views):
         idx = confident[i].view(-1).nonzero().squeeze(-1)
@@ -268,10 +274,8 @@ def consistent_depths(
         x = o + depth[i].view(-1)[idx, None] * d
         agree = torch.zeros(idx.numel(), dtype=torch.int32, device=depth.device)
         for j in nbrs[i].tolist():
-            uj, vj, zj = project(x, w2c[j].expand(len(x), 4, 4), intrinsics[j].expand(len(x), 4))
-            col, row = torch.floor(uj / stride).long(), torch.floor(vj / stride).long()
-            ok = (zj > 1e-6) & (col >= 0) & (col < ws) & (row >= 0) & (row < hs)
-            col, row = col.clamp(0, ws - 1), row.clamp(0, hs - 1)
+            uj, vj, zj = world_to_pixels(x, c2w[j], intrinsics[j].tolist())
+            row, col, ok = _swept_cell(uj, vj, zj, stride, hs, ws)
             ok &= confident[j][row, col] & ((depth[j][row, col] - zj).abs() < opts.margin * voxel)
             agree += ok.int()
         keep[i].view(-1)[idx[agree >= opts.min_consistent]] = True
@@ -305,10 +309,7 @@ def carve_hull(
         if not confident[i].any():
             continue
         u, v, z = world_to_pixels(xyz, c2w[i], intrinsics[i].tolist())
-        col = torch.floor(u / stride).long()
-        row = torch.floor(v / stride).long()
-        ok = (z > 1e-6) & (col >= 0) & (col < ws) & (row >= 0) & (row < hs)
-        col, row = col.clamp(0, ws - 1), row.clamp(0, hs - 1)
+        row, col, ok = _swept_cell(u, v, z, stride, hs, ws)
         conf = confident[i][row, col] & ok
         # the ray's length per unit of z-depth at this vertex, to put the margin in world units
         per_z = torch.sqrt(
