@@ -264,7 +264,7 @@ BIG_SCENE = [
     "--size",
     "96",
     "--views",
-    "150",
+    "600",
     "--val-views",
     "0",
     "--test-views",
@@ -286,14 +286,15 @@ def test_datagen_killed_leaves_no_output(sig, tmp_path):
     out = tmp_path / "scene"
     proc = popen_cli("datagen", *BIG_SCENE, "--out", out)
     try:
-        # inside the render loop: the temporary folder has its first views
+        # inside the render loop: the temporary folder has its first rendered view (not only the
+        # split folders, made before the renderer starts); signalled at once, so the 600 views
+        # cannot all be written first
         _wait_for(
-            lambda: any(t.joinpath("train").is_dir() for t in _temps(tmp_path, "scene")),
+            lambda: any(next(t.joinpath("train").glob("r_*.png"), None) for t in _temps(tmp_path, "scene")),
             120,
-            "the temporary folder",
+            "the temporary folder's first view",
             proc,
         )
-        time.sleep(0.5)
         assert proc.poll() is None, "datagen finished before the signal: make BIG_SCENE bigger"
         proc.send_signal(sig)
         _, err = proc.communicate(timeout=60)

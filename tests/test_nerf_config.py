@@ -19,7 +19,15 @@ from nerf.fields.encoding import harmonic_dim
 from nerf.fields.model import NeRFModel
 from nerf.render.options import RENDER_KEYS, RenderOptions
 from nerf.train.checkpoint import config_from_dict, config_to_dict
-from nerf.train.config import PRESETS, TrainConfig, lr_at, preset_config, resolve_field
+from nerf.train.config import (
+    DEFAULT_ITERS,
+    PRESETS,
+    TrainConfig,
+    budget_fraction,
+    lr_at,
+    preset_config,
+    resolve_field,
+)
 from nerf.train.resolution import fixed_resolutions
 from nerfkit.errors import UserError
 
@@ -46,8 +54,45 @@ def test_lr_at_is_a_pure_exponential(lr, lr_final, steps):
 
 def test_lr_at_default_schedule_values():
     cfg = TrainConfig()
-    assert (cfg.lr, cfg.lr_final, cfg.lr_decay_steps) == (1e-3, 1e-4, 3000)
+    assert (cfg.lr, cfg.lr_final, cfg.lr_decay_steps) == (1e-3, 1e-4, 0)
+    # no --iters, no --minutes: the budget is DEFAULT_ITERS steps, the fixed schedule of before
+    assert DEFAULT_ITERS == 3000
     assert lr_at(cfg, 1500) == pytest.approx(1e-3 * 0.1**0.5, rel=1e-12)
+    assert lr_at(cfg, 3000) == pytest.approx(1e-4, rel=1e-12)
+
+
+@pytest.mark.parametrize(
+    "iters, minutes, step, wall, expected",
+    [
+        (0, 0.0, 750, 99.0, 0.25),  # neither: DEFAULT_ITERS steps; the clock is not read
+        (200, 0.0, 50, 1e6, 0.25),  # --iters: the steps only
+        (0, 2.0, 10**6, 30.0, 0.25),  # --minutes: the clock only (no step limit)
+        (100, 1.0, 10, 45.0, 0.75),  # both: the nearer end
+        (100, 1.0, 90, 6.0, 0.9),
+        (100, 0.0, 250, 0.0, 1.0),  # clipped to [0, 1]
+        (0, 0.0, 0, 0.0, 0.0),
+    ],
+)
+def test_budget_fraction(iters, minutes, step, wall, expected):
+    cfg = TrainConfig(iters=iters, minutes=minutes)
+    assert budget_fraction(cfg, step, wall) == pytest.approx(expected, rel=1e-12)
+
+
+@pytest.mark.parametrize("iters", [7, 60, 3000, 20000])
+def test_lr_left_to_the_budget_reaches_lr_final_at_its_end(iters):
+    cfg = TrainConfig(iters=iters)
+    lrs = [lr_at(cfg, s) for s in range(0, iters + 1, max(1, iters // 50))]
+    assert lrs[0] == pytest.approx(cfg.lr, rel=1e-12)
+    assert lr_at(cfg, iters) == pytest.approx(cfg.lr_final, rel=1e-12)
+    half = iters // 2  # an exponential in the budget's fraction
+    assert lr_at(cfg, half) == pytest.approx(cfg.lr * 0.1 ** (half / iters), rel=1e-12)
+    assert all(b < a for a, b in zip(lrs, lrs[1:]))
+    # the clock's fraction, when given, decides (--minutes): half-way by the clock at step 0
+    timed = TrainConfig(minutes=1.0)
+    assert lr_at(timed, 0, fraction=budget_fraction(timed, 0, 30.0)) == pytest.approx(math.sqrt(1e-3 * 1e-4))
+    # a fixed lr_decay_steps ignores the budget, as before
+    fixed = TrainConfig(iters=iters, lr_decay_steps=3000)
+    assert lr_at(fixed, 1500, fraction=1.0) == pytest.approx(1e-3 * 0.1**0.5, rel=1e-12)
 
 
 # ----------------------------------------------------------------------------- presets

@@ -128,6 +128,20 @@ def test_interval_thickness_of_the_field_is_that_of_its_distance():
     torch.testing.assert_close(f.interval_thickness(pts), expected)
 
 
+@pytest.mark.parametrize("steps", [0, 40])
+def test_width_schedule_follows_the_steps_or_the_budget(steps):
+    """``width_steps`` > 0: linear over those steps, whatever the budget; 0: over the first
+    third of the budget (``fraction`` done), whatever the step; constant after."""
+    aabb = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
+    f = SDFGridField(aabb, width=1.0, width_end=0.2, width_steps=steps, res_density=8, res_color=4, hidden=8)
+    seen = []
+    for step, fraction in [(0, 0.0), (10, 1.0 / 6), (20, 0.05), (40, 1.0 / 3), (400, 1.0)]:
+        f.on_step(step, fraction)
+        seen.append(float(f.width))
+    expected = [1.0, 0.8, 0.6, 0.2, 0.2] if steps == 40 else [1.0, 0.6, 0.88, 0.2, 0.2]
+    assert seen == pytest.approx(expected, abs=1e-6)
+
+
 def test_state_dict_carries_the_width():
     f = _field(width=0.3)
     f.width.fill_(0.25)

@@ -81,8 +81,9 @@ class FieldBase(nn.Module):
         """A loss the field weighs itself (the SDF's eikonal term), or None."""
         return None
 
-    def on_step(self, step: int) -> None:
-        """Set the field's own schedule to training step ``step`` (the SDF's surface width)."""
+    def on_step(self, step: int, fraction: float) -> None:
+        """Set the field's own schedule to training step ``step``, ``fraction`` of the budget done
+        (``nerf.train.config.budget_fraction``; the SDF's surface width)."""
 
     def start_from_masks(self, c2w: Tensor, intrinsics: Tensor, alpha: Tensor, rgb: Tensor | None = None) -> str | None:
         """Start the field from the training masks ``alpha (n, h, w)`` (and their colours ``rgb

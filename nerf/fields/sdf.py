@@ -18,10 +18,17 @@ DISTANCE_LR_SCALE = 10.0
 EIKONAL_WEIGHT = 0.1
 
 
-def width_at(step: int, start: float, end: float, steps: int) -> float:
+# sdf_width_steps 0: the surface narrows over this part of the training budget (1000 of the
+# 3000 default steps, the fixed schedule before it followed the budget)
+WIDTH_BUDGET_FRACTION = 1.0 / 3.0
+
+
+def width_at(step: int, start: float, end: float, steps: int, fraction: float = 1.0) -> float:
     """The surface thickness at ``step``: linear from ``start`` to ``end`` over ``steps``, then
-    constant (``TrainConfig.sdf_width_*``)."""
-    f = min(1.0, step / steps) if steps > 0 else 1.0
+    constant (``TrainConfig.sdf_width_*``); ``steps`` 0: over the first ``WIDTH_BUDGET_FRACTION``
+    of the budget, ``fraction`` of which is done."""
+    f = step / steps if steps > 0 else fraction / WIDTH_BUDGET_FRACTION
+    f = min(1.0, max(0.0, f))
     return start + f * (end - start)
 
 
@@ -33,9 +40,9 @@ class SDFGridField(GridField):
     each interval's opacity from the distance at its two ends (:meth:`interval_density`, NeuS's
     unbiased opacity) with ``sharpness = 1 / width``; ``width`` (a buffer, in voxels) is how thick
     the surface is, narrowed by training from ``width`` to ``width_end`` over ``width_steps``
-    (:meth:`on_step`). :meth:`density` is what a ray that crosses the surface head-on sees,
-    ``sigmoid(-s / width) / width`` per voxel: the occupancy grid, the coarse-to-fine bounds and
-    marching cubes use it as any density. The colour grid and MLP are :class:`GridField`'s. A new
+    (0: over the first third of the training budget; :meth:`on_step`). :meth:`density` is what a
+    ray that crosses the surface head-on sees, ``sigmoid(-s / width) / width`` per voxel: the
+    occupancy grid, the coarse-to-fine bounds and marching cubes use it as any density. The colour grid and MLP are :class:`GridField`'s. A new
     field holds a sphere of 0.8 of the box (:meth:`start_from_masks` replaces it with the visual
     hull of the training masks, carved by plane-sweep stereo where ``stereo_carve``;
     :meth:`set_distance` with any distance).
@@ -143,8 +150,8 @@ class SDFGridField(GridField):
             )
         return said
 
-    def on_step(self, step: int) -> None:
-        self.width.fill_(width_at(step, *self.schedule))
+    def on_step(self, step: int, fraction: float) -> None:
+        self.width.fill_(width_at(step, *self.schedule, fraction=fraction))
 
     def param_groups(self) -> list[ParamGroup]:
         rest = [p for n, p in self.named_parameters() if n not in ("distance_grid", "color_grid")]

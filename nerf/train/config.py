@@ -43,7 +43,10 @@ class TrainConfig:
         1e-4, "learning rate reached at step lr_decay_steps (exponential decay, pure function of the step)"
     )
     lr_decay_steps: int = _f(
-        3000, "steps (or epochs, see lr_decay_unit) over which lr decays to lr_final (continues decaying after)"
+        0,
+        "steps (or epochs, see lr_decay_unit) over which lr decays to lr_final (continues decaying after); 0 = over "
+        "the training budget: lr_final at the last of the --iters steps or of the --minutes, whichever is nearer "
+        f"({DEFAULT_ITERS} steps without either)",
     )
     lr_decay_unit: str = _f(
         "step",
@@ -79,7 +82,11 @@ class TrainConfig:
     )
     sdf_width_start: float = _f(1.0, "sdf: thickness of the surface (1 / NeuS's sharpness) at step 0, in voxels")
     sdf_width_end: float = _f(0.2, "sdf: thickness of the surface from sdf_width_steps on, in voxels")
-    sdf_width_steps: int = _f(1000, "sdf: steps over which the thickness narrows linearly from start to end")
+    sdf_width_steps: int = _f(
+        0,
+        "sdf: steps over which the thickness narrows linearly from start to end; 0 = over the first third of the "
+        "training budget (as lr_decay_steps 0)",
+    )
     stereo_carve: bool = _f(
         False,
         "sdf: before training, carve the masks' visual hull by plane-sweep stereo (nerf.fields.stereo): opens "
@@ -269,15 +276,34 @@ def preset_config(name: str) -> TrainConfig:
     return dataclasses.replace(TrainConfig(), preset=name, **PRESETS[name])
 
 
-def decay_at(cfg: TrainConfig, step: int, factor: float, n_images: int = 1) -> float:
+def budget_fraction(cfg: TrainConfig, step: int, wall: float = 0.0) -> float:
+    """How far a run at ``step``, after ``wall`` training seconds, is through its budget, in
+    [0, 1]: ``step / iters`` and ``wall / (60 minutes)``, the larger of those given; without
+    either, ``step / DEFAULT_ITERS``. The schedules left to the budget (``lr_decay_steps`` 0,
+    ``sdf_width_steps`` 0) follow it, so that a short run narrows and decays as a long one does;
+    with ``--minutes`` it is the clock's (rank 0's under torchrun), hence not bitwise repeatable."""
+    parts = []
+    if cfg.iters > 0:
+        parts.append(step / cfg.iters)
+    if cfg.minutes > 0:
+        parts.append(wall / (60.0 * cfg.minutes))
+    if not parts:
+        parts.append(step / DEFAULT_ITERS)
+    return min(1.0, max(0.0, max(parts)))
+
+
+def decay_at(cfg: TrainConfig, step: int, factor: float, n_images: int = 1, fraction: float | None = None) -> float:
     """The training's exponential schedule: ``factor ** (u / lr_decay_steps)``.
 
     ``u`` is the step, or with ``lr_decay_unit="epoch"`` the number of whole epochs done,
     ``step // n_images`` (PyTorch3D's ``LambdaLR`` is stepped once per epoch, an epoch being one
-    step per training image).
+    step per training image). ``lr_decay_steps`` 0: ``factor ** fraction``, the budget's fraction
+    done (:func:`budget_fraction`; from the step alone when ``fraction`` is None).
     """
+    if cfg.lr_decay_steps <= 0:
+        return factor ** (budget_fraction(cfg, step) if fraction is None else fraction)
     u = step if cfg.lr_decay_unit == "step" else step // max(1, n_images)
-    return factor ** (u / max(1, cfg.lr_decay_steps))
+    return factor ** (u / cfg.lr_decay_steps)
 
 
 def resolve_field(cfg: TrainConfig, has_alpha: bool, saved: str | None = None) -> TrainConfig:
@@ -301,7 +327,7 @@ def step_limit(cfg: TrainConfig) -> float:
     return float("inf") if cfg.minutes > 0 else float(DEFAULT_ITERS)
 
 
-def lr_at(cfg: TrainConfig, step: int, n_images: int = 1) -> float:
-    """Exponential decay, a pure function of the step: ``lr * (lr_final / lr) ** (u / lr_decay_steps)``
-    (:func:`decay_at`)."""
-    return cfg.lr * decay_at(cfg, step, cfg.lr_final / cfg.lr, n_images)
+def lr_at(cfg: TrainConfig, step: int, n_images: int = 1, fraction: float | None = None) -> float:
+    """Exponential decay: ``lr * (lr_final / lr) ** (u / lr_decay_steps)``, a pure function of
+    the step; with ``lr_decay_steps`` 0, of the budget's ``fraction`` done (:func:`decay_at`)."""
+    return cfg.lr * decay_at(cfg, step, cfg.lr_final / cfg.lr, n_images, fraction)

@@ -17,8 +17,9 @@ How the ranks stay one model:
   the global mean loss, so this is the gradient of the 1-process loss on the same rays;
 * the occupancy grid's new densities are combined with an all-reduce max
   (:func:`max_over_ranks`) before they are thresholded, so every rank keeps the same grid;
-* the stop decision of ``--minutes`` is rank 0's, broadcast (:func:`rank0_decides`), and a
-  non-finite loss anywhere stops every rank at the same step (:func:`all_ranks_true`).
+* the training clock is rank 0's, broadcast (:func:`rank0_value`): the stop of ``--minutes`` and
+  the schedules that follow the budget are the same on every rank; and a non-finite loss
+  anywhere stops every rank at the same step (:func:`all_ranks_true`).
 """
 
 from __future__ import annotations
@@ -233,13 +234,13 @@ def all_ranks_true(flag: bool, device: torch.device) -> bool:
     return bool(t.item())
 
 
-def rank0_decides(flag: bool, device: torch.device) -> bool:
-    """Rank 0's ``flag`` on every rank (``flag`` itself with one process)."""
+def rank0_value(value: float, device: torch.device) -> float:
+    """Rank 0's ``value`` on every rank (``value`` itself with one process)."""
     if world_size() == 1:
-        return bool(flag)
-    t = torch.tensor([1 if flag else 0], dtype=torch.int32, device=device)
+        return float(value)
+    t = torch.tensor([float(value)], dtype=torch.float64, device=device)
     dist.broadcast(t, 0)
-    return bool(t.item())
+    return float(t.item())
 
 
 def gather_objects(obj):

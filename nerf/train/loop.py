@@ -25,7 +25,7 @@ from nerf.train.checkpoint import (
     load_latest,
     save_checkpoint,
 )
-from nerf.train.config import TrainConfig, lr_at, resolve_field, step_limit
+from nerf.train.config import TrainConfig, budget_fraction, lr_at, resolve_field, step_limit
 from nerf.train.logger import NullLogger, open_logger
 from nerf.train.losses import training_loss
 from nerf.train.progress import Progress
@@ -110,6 +110,7 @@ class _Loop:
     start_step: int = 0
     wall: float = 0.0
     resumed: bool = False
+    lr: float = 0.0  # the base learning rate of the last step
     logger: NullLogger = NullLogger()  # nerf.train.logger: opened with metrics.jsonl
 
 
@@ -276,15 +277,17 @@ def _diverged(loop: _Loop, step: int, ok: bool, why) -> None:
     raise TrainingDiverged(f"step {step}: {why()}; last good checkpoint kept in {loop.run / 'checkpoints'}")
 
 
-def train_step(loop: _Loop, step: int) -> tuple[RenderResult, torch.Tensor, torch.Tensor]:
-    """One optimisation step at ``step``: draw rays, render, loss, gradients (averaged over the
-    ranks under torchrun), Adam, and the occupancy grid's own schedule. Returns the render, the
-    colour MSE and the loss."""
+def train_step(loop: _Loop, step: int, fraction: float) -> tuple[RenderResult, torch.Tensor, torch.Tensor]:
+    """One optimisation step at ``step``, ``fraction`` of the budget done (the schedules': see
+    :func:`nerf.train.config.budget_fraction`): draw rays, render, loss, gradients (averaged over
+    the ranks under torchrun), Adam, and the occupancy grid's own schedule. Returns the render,
+    the colour MSE and the loss."""
     cfg, model, gen = loop.cfg, loop.model, loop.gen
+    loop.lr = lr_at(cfg, step, loop.src.n, fraction)
     for g in loop.opt.param_groups:
-        g["lr"] = lr_at(cfg, step, loop.src.n) * g["scale"]
+        g["lr"] = loop.lr * g["scale"]
     for f in model.fields:
-        f.on_step(step)
+        f.on_step(step, fraction)
     o, d, rgba = loop.src.sample(loop.local_rays, gen)
     if cfg.random_background and loop.has_alpha:
         bg = torch.rand(loop.local_rays, 3, generator=gen, device=loop.device)
@@ -320,7 +323,7 @@ def _log_record(loop: _Loop, step: int, out: RenderResult, shown_loss: float, ps
         "psnr": psnr,
         "samples_per_ray": float(out.n_evals.float().mean()),
         "color_per_ray": float(out.n_color.float().mean()),
-        "lr": lr_at(loop.cfg, step, loop.src.n),
+        "lr": loop.lr,
     }
     if loop.model.occupancy is not None:
         rec["occupied"] = loop.model.occupancy.occupied_fraction()
@@ -397,15 +400,18 @@ def train(
     step, mse, shown = loop.start_step, None, _Shown()
     loop.model.train()
 
-    def out_of_time() -> bool:  # rank 0's clock decides for every rank
-        return budget < float("inf") and distributed.rank0_decides(loop.wall >= budget, loop.device)
+    def clock() -> float:  # rank 0's training clock decides the budget and the schedules for every rank
+        return distributed.rank0_value(loop.wall, loop.device) if budget < float("inf") else loop.wall
 
     loop.logger = open_logger(cfg.logger, loop.run, loop.main)
     with open(loop.run / "metrics.jsonl" if loop.main else os.devnull, "a") as mfh:
         try:
-            while step < step_limit(cfg) and not out_of_time():
+            while step < step_limit(cfg):
+                wall = clock()
+                if wall >= budget:
+                    break
                 t0 = time.perf_counter()
-                out, mse, loss = train_step(loop, step)
+                out, mse, loss = train_step(loop, step, budget_fraction(cfg, step, wall))
                 step += 1
                 dt = time.perf_counter() - t0
                 loop.wall += dt
