@@ -226,9 +226,11 @@ def _train_in_process(cfg, **kw):
 
 
 def test_resumed_equals_uninterrupted(cli_dataset, tmp_path):
-    """A runs 20 steps; B runs 10 and is resumed to 20 through the CLI: bit-identical."""
+    """A runs 20 steps; B runs 10 and is resumed to 20 through the CLI: bit-identical. (With a
+    fixed width schedule: by default the SDF's width follows the budget, which B's first 10
+    steps saw as 10; a run killed and resumed on its own budget is the kill loop's test.)"""
     a, b = tmp_path / "a", tmp_path / "b"
-    cfg = dict(ckpt_every=5, occ_every=4, occ_warmup=4, iters=20)
+    cfg = dict(ckpt_every=5, occ_every=4, occ_warmup=4, iters=20, sdf_width_steps=6)
     _train_in_process(_tiny_cfg(cli_dataset, a, **cfg))
     _train_in_process(_tiny_cfg(cli_dataset, b, **{**cfg, "iters": 10}))
     # the CLI resumes with the run's own config.json; only --iters changes

@@ -54,11 +54,12 @@ def test_lr_at_is_a_pure_exponential(lr, lr_final, steps):
 
 def test_lr_at_default_schedule_values():
     cfg = TrainConfig()
-    assert (cfg.lr, cfg.lr_final, cfg.lr_decay_steps) == (1e-3, 1e-4, 0)
-    # no --iters, no --minutes: the budget is DEFAULT_ITERS steps, the fixed schedule of before
-    assert DEFAULT_ITERS == 3000
+    assert (cfg.lr, cfg.lr_final, cfg.lr_decay_steps) == (1e-3, 1e-4, 3000)
     assert lr_at(cfg, 1500) == pytest.approx(1e-3 * 0.1**0.5, rel=1e-12)
-    assert lr_at(cfg, 3000) == pytest.approx(1e-4, rel=1e-12)
+    # left to the budget without --iters or --minutes: DEFAULT_ITERS steps, the same schedule
+    budget = TrainConfig(lr_decay_steps=0)
+    assert DEFAULT_ITERS == 3000
+    assert [lr_at(budget, s) for s in (0, 1500, 3000)] == pytest.approx([lr_at(cfg, s) for s in (0, 1500, 3000)])
 
 
 @pytest.mark.parametrize(
@@ -80,7 +81,7 @@ def test_budget_fraction(iters, minutes, step, wall, expected):
 
 @pytest.mark.parametrize("iters", [7, 60, 3000, 20000])
 def test_lr_left_to_the_budget_reaches_lr_final_at_its_end(iters):
-    cfg = TrainConfig(iters=iters)
+    cfg = TrainConfig(iters=iters, lr_decay_steps=0)
     lrs = [lr_at(cfg, s) for s in range(0, iters + 1, max(1, iters // 50))]
     assert lrs[0] == pytest.approx(cfg.lr, rel=1e-12)
     assert lr_at(cfg, iters) == pytest.approx(cfg.lr_final, rel=1e-12)
@@ -88,7 +89,7 @@ def test_lr_left_to_the_budget_reaches_lr_final_at_its_end(iters):
     assert lr_at(cfg, half) == pytest.approx(cfg.lr * 0.1 ** (half / iters), rel=1e-12)
     assert all(b < a for a, b in zip(lrs, lrs[1:]))
     # the clock's fraction, when given, decides (--minutes): half-way by the clock at step 0
-    timed = TrainConfig(minutes=1.0)
+    timed = TrainConfig(minutes=1.0, lr_decay_steps=0)
     assert lr_at(timed, 0, fraction=budget_fraction(timed, 0, 30.0)) == pytest.approx(math.sqrt(1e-3 * 1e-4))
     # a fixed lr_decay_steps ignores the budget, as before
     fixed = TrainConfig(iters=iters, lr_decay_steps=3000)
@@ -319,6 +320,29 @@ def test_an_old_sdf_checkpoint_loads_its_distance_under_the_new_name():
     model = NeRFModel(fixed_resolutions(cfg, 128), AABB, 0.5, 4.0)
     model.load_state_dict(old)
     assert torch.equal(model.fine.distance_grid, saved.fine.distance_grid)
+
+
+def test_a_run_saved_before_the_density_residual_loads_and_resumes_without_one(tmp_path):
+    """config.json and checkpoints written before ``sdf_residual`` existed were built without
+    the residual: ``read_run_config`` says so, and resuming them with a residual is refused with
+    the field named (the optimiser's groups would not match)."""
+    import json
+
+    from nerf.train.checkpoint import ARCH_BEFORE, check_compatible, read_run_config
+
+    assert ARCH_BEFORE == {"sdf_residual": False}
+    run = tmp_path / "run"
+    run.mkdir()
+    old = config_to_dict(TrainConfig(field="sdf"))
+    del old["sdf_residual"]
+    (run / "config.json").write_text(json.dumps(old))
+    assert read_run_config(run).sdf_residual is False
+    check_compatible(old, TrainConfig(field="sdf", sdf_residual=False), "ckpt.pt")  # no error
+    with pytest.raises(UserError, match=r"ckpt.pt: config.sdf_residual is False in the checkpoint but True now"):
+        check_compatible(old, TrainConfig(field="sdf", sdf_residual=True), "ckpt.pt")
+    # a run that says what it was built with keeps it
+    (run / "config.json").write_text(json.dumps({**old, "sdf_residual": True}))
+    assert read_run_config(run).sdf_residual is True
 
 
 def test_an_old_config_json_loads_with_one_line_per_removed_field(capsys):

@@ -90,9 +90,9 @@ def test_interval_thickness_gradcheck():
 # ---------------------------------------------------------------------------------------- field
 
 
-def _field(res=32, width=0.5):
+def _field(res=32, width=0.5, residual=False):
     aabb = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
-    return SDFGridField(aabb, width=width, res_density=res, res_color=8, color_channels=4, hidden=8)
+    return SDFGridField(aabb, width=width, res_density=res, res_color=8, color_channels=4, hidden=8, residual=residual)
 
 
 def test_new_field_is_a_sphere_of_unit_gradient():
@@ -107,10 +107,13 @@ def test_new_field_is_a_sphere_of_unit_gradient():
     assert float(f.eikonal_loss().detach()) == pytest.approx(1.0, abs=1e-4)
 
 
-def test_cell_max_density_bounds_the_density_in_every_cell():
-    f = _field(res=20)
+@pytest.mark.parametrize("residual", [False, True])
+def test_cell_max_density_bounds_the_density_in_every_cell(residual):
+    f = _field(res=20, residual=residual)
     with torch.no_grad():
         f.distance_grid.add_(torch.randn(f.distance_grid.shape, generator=torch.Generator().manual_seed(2)))
+        if residual:
+            f.residual_grid.copy_(4 * torch.randn(f.residual_grid.shape, generator=torch.Generator().manual_seed(5)))
     res = 8
     bound = f.cell_max_density(res)  # [ix, iy, iz]
     g = torch.Generator().manual_seed(3)
@@ -140,6 +143,45 @@ def test_width_schedule_follows_the_steps_or_the_budget(steps):
         seen.append(float(f.width))
     expected = [1.0, 0.8, 0.6, 0.2, 0.2] if steps == 40 else [1.0, 0.6, 0.88, 0.2, 0.2]
     assert seen == pytest.approx(expected, abs=1e-6)
+
+
+def test_density_residual_adds_to_the_surface_opacity():
+    """``residual=True``: the interval's thickness is the surface's plus the residual density at
+    its midpoint times its length (a naive twin), starting near 0; its L1 term is in the prior."""
+    plain, f = _field(res=24), _field(res=24, residual=True)
+    f.load_state_dict({**plain.state_dict(), "residual_grid": f.residual_grid.detach().clone()})
+    g = torch.Generator().manual_seed(6)
+    edges = torch.sort(torch.rand(9, 12, generator=g) * 3.0, dim=-1).values
+    o = torch.tensor([-1.5, 0.1, -0.2]).expand(9, 3)
+    d = torch.nn.functional.normalize(torch.tensor([[1.0, 0.05, 0.1]]) + 0.1 * torch.randn(9, 3, generator=g), dim=-1)
+    pts_e = o[:, None] + d[:, None] * edges[..., None]
+    mid = 0.5 * (edges[:, 1:] + edges[:, :-1])
+    pts_m = o[:, None] + d[:, None] * mid[..., None]
+    deltas = edges[:, 1:] - edges[:, :-1]
+    # at the start the residual is invisible: < 1e-3 of a voxel's optical thickness per voxel
+    start = f.interval_density(pts_m, pts_e, deltas) - plain.interval_density(pts_m, pts_e, deltas)
+    voxel = 2.0 / 23
+    start = start.detach()
+    assert bool((start >= 0).all()) and float((start * voxel).max()) < 1e-3
+    with torch.no_grad():
+        f.residual_grid.copy_(torch.randn(f.residual_grid.shape, generator=g))
+    tau = f.interval_density(pts_m, pts_e, deltas) * deltas
+    raw = grid_read(f.residual_grid, pts_m.reshape(-1, 3)).view(9, 11)
+    naive = (
+        plain.interval_thickness(pts_e) + torch.nn.functional.softplus(raw) * 12.0 * deltas
+    )  # per world unit: (res / 2) / box half extent
+    torch.testing.assert_close(tau, naive, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(
+        f.density(pts_m.reshape(-1, 3)),
+        plain.density(pts_m.reshape(-1, 3)) + (torch.nn.functional.softplus(raw.reshape(-1)) * 12.0),
+    )
+    # the L1 term: a denser residual costs more; without a residual the prior is the eikonal term
+    low = float(f.prior_loss(0, None))
+    with torch.no_grad():
+        f.residual_grid.add_(3.0)
+    assert float(f.prior_loss(0, None)) > low
+    assert float(plain.prior_loss(0, None)) == pytest.approx(0.1 * float(plain.eikonal_loss()), rel=1e-6)
+    assert any(p is f.residual_grid for grp in f.param_groups() if grp.name == "grid" for p in grp.params)
 
 
 def test_state_dict_carries_the_width():

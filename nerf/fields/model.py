@@ -78,7 +78,13 @@ def make_field(cfg: TrainConfig, aabb, coarse: bool) -> FieldBase:
         )
         if cfg.field == "sdf" and not coarse:
             width = dict(width=cfg.sdf_width_start, width_end=cfg.sdf_width_end, width_steps=cfg.sdf_width_steps)
-            return SDFGridField(aabb, **width, stereo_carve=cfg.stereo_carve, **kw)  # type: ignore[arg-type]
+            return SDFGridField(
+                aabb,
+                **width,
+                stereo_carve=cfg.stereo_carve,
+                residual=cfg.sdf_residual,
+                **kw,  # type: ignore[arg-type]
+            )
         return GridField(aabb, **kw)  # type: ignore[arg-type]
     if cfg.field == "auto":
         raise ValueError("field 'auto' depends on the dataset: resolve it first (nerf.train.config.resolve_field)")

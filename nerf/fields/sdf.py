@@ -16,6 +16,11 @@ from nerf.fields.trilinear import grid_read, window_max
 DISTANCE_LR_SCALE = 10.0
 # weight of the eikonal loss (was TrainConfig.eikonal_weight, set by no run)
 EIKONAL_WEIGHT = 0.1
+# the density residual (``residual=True``): its raw start (softplus(-8) = 3e-4 per voxel, nothing
+# seen) and the weight of its L1 term (the mean residual density per voxel): the surface explains
+# what it can
+RESIDUAL_INIT = -8.0
+RESIDUAL_WEIGHT = 1e-3
 
 
 # sdf_width_steps 0: the surface narrows over this part of the training budget (1000 of the
@@ -42,10 +47,13 @@ class SDFGridField(GridField):
     the surface is, narrowed by training from ``width`` to ``width_end`` over ``width_steps``
     (0: over the first third of the training budget; :meth:`on_step`). :meth:`density` is what a
     ray that crosses the surface head-on sees, ``sigmoid(-s / width) / width`` per voxel: the
-    occupancy grid, the coarse-to-fine bounds and marching cubes use it as any density. The colour grid and MLP are :class:`GridField`'s. A new
-    field holds a sphere of 0.8 of the box (:meth:`start_from_masks` replaces it with the visual
-    hull of the training masks, carved by plane-sweep stereo where ``stereo_carve``;
-    :meth:`set_distance` with any distance).
+    occupancy grid, the coarse-to-fine bounds and marching cubes use it as any density. With
+    ``residual``, a density grid at the colour grid's resolution adds to both (what a surface does
+    not explain: sub-voxel thin parts, semi-transparency), kept small by an L1 term
+    (:meth:`prior_loss`). The colour grid and MLP are :class:`GridField`'s. A new field holds a
+    sphere of 0.8 of the box (:meth:`start_from_masks` replaces it with the visual hull of the
+    training masks, carved by plane-sweep stereo where ``stereo_carve``; :meth:`set_distance` with
+    any distance).
     """
 
     needs_interval_edges = True
@@ -59,10 +67,17 @@ class SDFGridField(GridField):
         width_end: float | None = None,
         width_steps: int = 0,
         stereo_carve: bool = False,
+        residual: bool = False,
+        residual_weight: float = RESIDUAL_WEIGHT,
         **kwargs,
     ):
         super().__init__(aabb, **kwargs)
         self.stereo_carve = bool(stereo_carve)
+        self.residual_weight = float(residual_weight)
+        # at the colour grid's resolution (half the distance grid's by default): at the distance
+        # grid's, its dense gradient and Adam update cost 15-40% of the steps/s
+        r = self.color_grid.shape[-1]
+        self.residual_grid = nn.Parameter(torch.full((1, 1, r, r, r), RESIDUAL_INIT)) if residual else None
         self.register_buffer("width", torch.tensor(float(width)))
         self.schedule = (float(width), float(width if width_end is None else width_end), int(width_steps))
 
@@ -85,8 +100,17 @@ class SDFGridField(GridField):
         """Signed distance (n,) in voxels at world points (n, 3)."""
         return grid_read(self.distance_grid, normalize_to_box(xyz_world, self.aabb)).squeeze(-1)
 
+    def residual_density(self, xyz_world: Tensor) -> Tensor | None:
+        """The density residual (n,) per world unit at world points (n, 3), or None without one."""
+        if self.residual_grid is None:
+            return None
+        raw = grid_read(self.residual_grid, normalize_to_box(xyz_world, self.aabb)).squeeze(-1)
+        return torch.nn.functional.softplus(raw) * self._per_world()
+
     def density(self, xyz_world: Tensor) -> Tensor:
-        return self._frontal_density(self.sdf(xyz_world)) * self._per_world()
+        sigma = self._frontal_density(self.sdf(xyz_world)) * self._per_world()
+        res = self.residual_density(xyz_world)
+        return sigma if res is None else sigma + res
 
     def zero_level_density(self) -> float:
         """:meth:`density` on the zero level (marching cubes' iso-level for this field)."""
@@ -103,6 +127,9 @@ class SDFGridField(GridField):
     def interval_density(self, pts_mid: Tensor, pts_edges: Tensor, deltas: Tensor) -> Tensor:
         """NeuS's opacity from the distance at the edges, as the constant density ``tau / delta``."""
         tau = self.interval_thickness(pts_edges)
+        res = self.residual_density(pts_mid.reshape(-1, 3))
+        if res is not None:
+            tau = tau + res.view_as(deltas) * deltas
         check_finite(tau, "density")
         return torch.where(deltas > 0, tau / deltas.clamp_min(1e-30), torch.zeros_like(tau))
 
@@ -116,7 +143,13 @@ class SDFGridField(GridField):
         neg = -self.distance_grid[0, 0]
         for axis in range(3):
             neg = window_max(neg, axis, resolution)
-        return self._frontal_density(-neg.permute(2, 1, 0).contiguous()) * self._per_world()
+        bound = self._frontal_density(-neg.permute(2, 1, 0).contiguous()) * self._per_world()
+        if self.residual_grid is not None:  # the sum's maximum is at most the sum of the maxima
+            raw = self.residual_grid[0, 0]
+            for axis in range(3):
+                raw = window_max(raw, axis, resolution)
+            bound = bound + torch.nn.functional.softplus(raw.permute(2, 1, 0).contiguous()) * self._per_world()
+        return bound
 
     @torch.no_grad()
     def set_distance(self, sdf_voxels: Tensor) -> None:
@@ -154,9 +187,10 @@ class SDFGridField(GridField):
         self.width.fill_(width_at(step, *self.schedule, fraction=fraction))
 
     def param_groups(self) -> list[ParamGroup]:
-        rest = [p for n, p in self.named_parameters() if n not in ("distance_grid", "color_grid")]
+        rest = [p for n, p in self.named_parameters() if n not in ("distance_grid", "color_grid", "residual_grid")]
+        grids = [self.color_grid] + ([self.residual_grid] if self.residual_grid is not None else [])
         return [
-            ParamGroup("grid", [self.color_grid], GRID_LR_SCALE),
+            ParamGroup("grid", grids, GRID_LR_SCALE),
             ParamGroup("distance", [self.distance_grid], DISTANCE_LR_SCALE),
             ParamGroup("mlp", rest, 1.0),
         ]
@@ -166,7 +200,11 @@ class SDFGridField(GridField):
 
     def prior_loss(self, crop: int, generator) -> Tensor:
         """``EIKONAL_WEIGHT`` times :meth:`eikonal_loss` on a random ``crop^3`` block."""
-        return EIKONAL_WEIGHT * self.eikonal_loss(crop, generator)
+        loss = EIKONAL_WEIGHT * self.eikonal_loss(crop, generator)
+        if self.residual_grid is not None and self.residual_weight > 0:
+            block = random_block(self.residual_grid[0, 0], crop, generator)
+            loss = loss + self.residual_weight * torch.nn.functional.softplus(block).mean()
+        return loss
 
     def eikonal_loss(self, crop: int = 0, generator: torch.Generator | None = None) -> Tensor:
         """Mean of ``(|grad s| - 1)^2`` over the grid's interior vertices (central differences, in

@@ -162,15 +162,26 @@ ARCH_FIELDS = (
     "view_dependent",
     "occupancy",
     "occ_res",
+    "sdf_residual",
 )
+# what a run saved before an architecture field existed was built with
+ARCH_BEFORE = {"sdf_residual": False}
+
+
+def _with_arch_before(saved: dict) -> dict:
+    """A saved config with :data:`ARCH_BEFORE` for the fields it lacks, where it is a whole one
+    (it names its ``field``: not the empty config.json of a run killed before its first step)."""
+    return {**ARCH_BEFORE, **saved} if "field" in saved else saved
 
 
 def check_compatible(saved: dict, cfg: TrainConfig, where: str) -> None:
     now = config_to_dict(cfg)
+    saved = _with_arch_before(saved)
     for k in ARCH_FIELDS:
-        if k in saved and saved[k] != now[k]:
+        was = saved.get(k, now[k])
+        if was != now[k]:
             raise UserError(
-                f"{where}: config.{k} is {saved[k]!r} in the checkpoint but {now[k]!r} now; incompatible checkpoint"
+                f"{where}: config.{k} is {was!r} in the checkpoint but {now[k]!r} now; incompatible checkpoint"
             )
 
 
@@ -226,7 +237,8 @@ def read_run_json(run_dir: str | Path) -> dict:
 
 def read_run_config(run_dir: str | Path) -> TrainConfig:
     """A run's ``config.json`` as a TrainConfig (see :func:`read_run_json` for the errors)."""
-    return config_from_dict(read_run_json(run_dir), str(Path(run_dir) / "config.json"))
+    values = _with_arch_before(read_run_json(run_dir))  # an older run: built without what it lacks
+    return config_from_dict(values, str(Path(run_dir) / "config.json"))
 
 
 def load_run(run_dir: str | Path, device="cpu") -> Run:

@@ -43,10 +43,10 @@ class TrainConfig:
         1e-4, "learning rate reached at step lr_decay_steps (exponential decay, pure function of the step)"
     )
     lr_decay_steps: int = _f(
-        0,
+        3000,
         "steps (or epochs, see lr_decay_unit) over which lr decays to lr_final (continues decaying after); 0 = over "
         "the training budget: lr_final at the last of the --iters steps or of the --minutes, whichever is nearer "
-        f"({DEFAULT_ITERS} steps without either)",
+        f"({DEFAULT_ITERS} steps without either; lost 0.4-1.8 dB on 4 of 6 one-minute cells, docs/benchmarks.md)",
     )
     lr_decay_unit: str = _f(
         "step",
@@ -85,13 +85,18 @@ class TrainConfig:
     sdf_width_steps: int = _f(
         0,
         "sdf: steps over which the thickness narrows linearly from start to end; 0 = over the first third of the "
-        "training budget (as lr_decay_steps 0)",
+        "training budget (--iters or --minutes, as lr_decay_steps 0; 1000 of the 3000 steps without either)",
     )
     stereo_carve: bool = _f(
         False,
         "sdf: before training, carve the masks' visual hull by plane-sweep stereo (nerf.fields.stereo): opens "
         "concavities no silhouette shows where their shading or texture tells the depth (off: a plain cup's flat "
         "bottom is carved only part of the way, which lowers its F-score; docs/benchmarks.md)",
+    )
+    sdf_residual: bool = _f(
+        True,
+        "sdf: a density grid (at res_color) added to the surface's opacity, for what a surface does not explain "
+        "(sub-voxel thin parts, semi-transparency, fuzz), kept small by an L1 term; marching cubes sees it too",
     )
     density_act: str = _f(
         "softplus",
