@@ -77,10 +77,11 @@ def make_field(cfg: TrainConfig, aabb, coarse: bool) -> FieldBase:
             view_dependent=cfg.view_dependent,
         )
         if cfg.field == "sdf" and not coarse:
-            width = dict(width=cfg.sdf_width_start, width_end=cfg.sdf_width_end, width_steps=cfg.sdf_width_steps)
             return SDFGridField(
                 aabb,
-                **width,
+                width=cfg.sdf_width_start,
+                width_end=cfg.sdf_width_end,
+                width_steps=cfg.sdf_width_steps,
                 stereo_carve=cfg.stereo_carve,
                 residual=cfg.sdf_residual,
                 **kw,  # type: ignore[arg-type]
