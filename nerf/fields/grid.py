@@ -19,7 +19,7 @@ from nerf.fields.encoding import (
     harmonic_frequencies,
     normalize_to_box,
 )
-from nerf.fields.trilinear import grid_read, window_max
+from nerf.fields.trilinear import cell_max, grid_read
 
 # the grids' learning rate is lr * GRID_LR_SCALE (was TrainConfig.grid_lr_scale, set by no run)
 GRID_LR_SCALE = 100.0
@@ -113,10 +113,7 @@ class GridField(FieldBase):
         -------
         (resolution, resolution, resolution) indexed ``[ix, iy, iz]``, per world unit.
         """
-        raw = self.density_grid[0, 0]  # (z, y, x)
-        for axis in range(3):
-            raw = window_max(raw, axis, resolution)
-        raw = raw.permute(2, 1, 0).contiguous()  # -> [ix, iy, iz]
+        raw = cell_max(self.density_grid[0, 0], resolution)  # (z, y, x) -> [ix, iy, iz]
         return density_activation(raw, self.density_act) * (self.res_density / 2.0) / box_scale(self.aabb)
 
     def smoothness_loss(self, crop: int, generator) -> Tensor | None:

@@ -9,7 +9,7 @@ from torch import Tensor, nn
 from nerf.fields.base import ParamGroup, check_finite
 from nerf.fields.encoding import normalize_to_box
 from nerf.fields.grid import GRID_LR_SCALE, GridField, random_block
-from nerf.fields.trilinear import grid_read, window_max
+from nerf.fields.trilinear import cell_max, grid_read
 
 # the distance grid's learning rate = lr * DISTANCE_LR_SCALE: voxels per Adam step at the start
 # (100, as the density grids: a noisier surface; was TrainConfig.sdf_lr_scale, set by no run)
@@ -100,16 +100,17 @@ class SDFGridField(GridField):
         """Signed distance (n,) in voxels at world points (n, 3)."""
         return grid_read(self.distance_grid, normalize_to_box(xyz_world, self.aabb)).squeeze(-1)
 
-    def residual_density(self, xyz_world: Tensor) -> Tensor | None:
-        """The density residual (n,) per world unit at world points (n, 3), or None without one."""
+    def _residual_density(self, x_box: Tensor) -> Tensor | None:
+        """The density residual (n,) per world unit at box points ``x_box (n, 3)`` in [-1, 1], or
+        None without one."""
         if self.residual_grid is None:
             return None
-        raw = grid_read(self.residual_grid, normalize_to_box(xyz_world, self.aabb)).squeeze(-1)
-        return torch.nn.functional.softplus(raw) * self._per_world()
+        return torch.nn.functional.softplus(grid_read(self.residual_grid, x_box).squeeze(-1)) * self._per_world()
 
     def density(self, xyz_world: Tensor) -> Tensor:
-        sigma = self._frontal_density(self.sdf(xyz_world)) * self._per_world()
-        res = self.residual_density(xyz_world)
+        x = normalize_to_box(xyz_world, self.aabb)  # once, for the distance and the residual
+        sigma = self._frontal_density(grid_read(self.distance_grid, x).squeeze(-1)) * self._per_world()
+        res = self._residual_density(x)
         return sigma if res is None else sigma + res
 
     def zero_level_density(self) -> float:
@@ -127,7 +128,7 @@ class SDFGridField(GridField):
     def interval_density(self, pts_mid: Tensor, pts_edges: Tensor, deltas: Tensor) -> Tensor:
         """NeuS's opacity from the distance at the edges, as the constant density ``tau / delta``."""
         tau = self.interval_thickness(pts_edges)
-        res = self.residual_density(pts_mid.reshape(-1, 3))
+        res = self._residual_density(normalize_to_box(pts_mid.reshape(-1, 3), self.aabb))
         if res is not None:
             tau = tau + res.view_as(deltas) * deltas
         check_finite(tau, "density")
@@ -140,15 +141,10 @@ class SDFGridField(GridField):
     def cell_max_density(self, resolution: int) -> Tensor:
         """As :meth:`GridField.cell_max_density`: the density falls with the distance, so its
         maximum over a cell is at the smallest distance, which trilinear reads take at a vertex."""
-        neg = -self.distance_grid[0, 0]
-        for axis in range(3):
-            neg = window_max(neg, axis, resolution)
-        bound = self._frontal_density(-neg.permute(2, 1, 0).contiguous()) * self._per_world()
+        bound = self._frontal_density(-cell_max(-self.distance_grid[0, 0], resolution)) * self._per_world()
         if self.residual_grid is not None:  # the sum's maximum is at most the sum of the maxima
-            raw = self.residual_grid[0, 0]
-            for axis in range(3):
-                raw = window_max(raw, axis, resolution)
-            bound = bound + torch.nn.functional.softplus(raw.permute(2, 1, 0).contiguous()) * self._per_world()
+            raw = cell_max(self.residual_grid[0, 0], resolution)
+            bound = bound + torch.nn.functional.softplus(raw) * self._per_world()
         return bound
 
     @torch.no_grad()

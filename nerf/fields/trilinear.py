@@ -107,3 +107,12 @@ def window_max(values: Tensor, axis: int, n_cells: int) -> Tensor:
     for k in range(1, int((hi - lo).max()) + 1):
         out = torch.maximum(out, v[torch.minimum(lo + k, hi)])
     return out.movedim(0, axis).contiguous()
+
+
+def cell_max(values: Tensor, n_cells: int) -> Tensor:
+    """The max of a grid's vertex ``values (r, r, r)``, indexed ``[z, y, x]``, over each cell of an
+    ``n_cells^3`` grid over the same box (:func:`window_max` along every axis), indexed
+    ``[ix, iy, iz]`` as the occupancy grid's cells."""
+    for axis in range(3):
+        values = window_max(values, axis, n_cells)
+    return values.permute(2, 1, 0).contiguous()
