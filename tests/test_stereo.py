@@ -13,11 +13,17 @@ from torch.nn import functional as F
 
 from nerf.fields.stereo import (
     SweepOptions,
+    _harmonic_inverse_depth,
     bilinear,
     carved_region,
     consistent_depths,
+    fill_ambiguous,
+    ncc_cost,
+    patch_cost,
+    patch_offsets,
     photo_cost,
     project,
+    refine_minimum,
     smooth_near,
     stereo_hull_sdf,
     view_neighbours,
@@ -46,7 +52,14 @@ def texture(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     )
 
 
-def plane_views(eyes, size=48, focal=50.0):
+def fine_texture(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """A pattern that varies within a few pixels (a smooth one is a linear ramp to a small
+    patch, which correlates with itself shifted)."""
+    g = 0.5 + 0.2 * torch.sin(17 * x) * torch.cos(13 * y) + 0.2 * torch.sin(11 * (x + y))
+    return torch.stack([g, g, g], -1)
+
+
+def plane_views(eyes, size=48, focal=50.0, pattern=texture):
     """Exact renders of the textured square |x|, |y| < 1.2 on z = 0 (alpha 1 there, 0 outside)."""
     c2w = torch.stack([look_at(e) for e in eyes])
     K = torch.tensor([[focal, focal, size / 2, size / 2]] * len(eyes))
@@ -58,7 +71,7 @@ def plane_views(eyes, size=48, focal=50.0):
         t = -o[:, 2] / d[:, 2]
         x = o + t[:, None] * d
         on = (x[:, 0].abs() < 1.2) & (x[:, 1].abs() < 1.2) & (t > 0)
-        rgb = torch.where(on[:, None], texture(x[:, 0], x[:, 1]), torch.ones(3))
+        rgb = torch.where(on[:, None], pattern(x[:, 0], x[:, 1]), torch.ones(3))
         images.append(torch.cat([rgb, on[:, None].float()], -1).view(size, size, 4))
     return torch.stack(images), c2w, K
 
@@ -178,9 +191,9 @@ def preset_views(tmp_path_factory):
 
     from datagen.dataset import load_dataset
 
-    def make(name: str):
+    def make(name: str, views: int = 60):
         out = tmp_path_factory.mktemp(name) / "data"
-        args = ["--preset", name, "--size", "64", "--views", "60", "--val-views", "1", "--test-views", "1"]
+        args = ["--preset", name, "--size", "64", "--views", str(views), "--val-views", "1", "--test-views", "1"]
         p = run_cli("datagen", "make-scene", *args, "--supersample", "2", "--quiet", "--out", out)
         assert p.returncode == 0, p.stderr
         ds = load_dataset(out, splits=("train",))
@@ -254,3 +267,128 @@ def test_trained_briefly_the_surface_stays_in_the_dent(preset_views, tmp_path):
     z_hull = found["false"]
     assert z_hull > z_true + 0.08, found  # the hull's lid stays without carving
     assert (z_hull - found["true"]) >= 0.5 * (z_hull - z_true), (found, z_true)
+
+
+def test_ncc_cost_against_numpy_corrcoef():
+    g = torch.Generator().manual_seed(5)
+    a, b = torch.rand(40, 9, generator=g, dtype=torch.float64), torch.rand(40, 9, generator=g, dtype=torch.float64)
+    ref = torch.tensor([1.0 - np.corrcoef(x, y)[0, 1] for x, y in zip(a.numpy(), b.numpy())], dtype=torch.float64)
+    torch.testing.assert_close(ncc_cost(a, b), ref)
+    torch.testing.assert_close(ncc_cost(a, 0.3 * a + 0.2), torch.zeros(40, dtype=torch.float64))  # gain, offset
+    torch.testing.assert_close(ncc_cost(a, -a), torch.full((40,), 2.0, dtype=torch.float64))
+    flat = torch.full((40, 9), 0.5, dtype=torch.float64)
+    assert (ncc_cost(a, flat) == 1.0).all() and (ncc_cost(flat, flat) == 1.0).all()  # a flat patch tells nothing
+
+
+def test_refine_minimum_finds_a_parabola_vertex():
+    t = torch.linspace(0.0, 1.0, 11).expand(3, 11)
+    vertex = torch.tensor([0.43, 0.71, 0.05])
+    cost = (t - vertex[:, None]) ** 2
+    best = cost.argmin(-1)
+    got = refine_minimum(t, cost, best)
+    torch.testing.assert_close(got[:2], vertex[:2])
+    # at the first candidate there is no left neighbour: the candidate itself
+    cost[2, 0] = -1.0
+    assert float(refine_minimum(t, cost, cost.argmin(-1))[2]) == 0.0
+    # an infinite neighbour (outside the hull): the candidate itself
+    cost = (t - 0.43) ** 2
+    cost[:, 5] = float("inf")
+    torch.testing.assert_close(refine_minimum(t, cost, cost.argmin(-1)), torch.full((3,), 0.4))
+
+
+def test_patch_cost_is_least_at_the_true_depth_of_a_textured_plane():
+    eyes = [(0.0, 0.0, 3.0), (1.2, 0.0, 2.8), (-1.2, 0.0, 2.8), (0.0, 1.2, 2.8), (0.0, -1.2, 2.8)]
+    images, c2w, K = plane_views(eyes, pattern=fine_texture)
+    grey = torch.stack([images[..., :3].mean(-1), images[..., 3]], -1)
+    w2c = torch.linalg.inv(c2w)
+    offs = patch_offsets(1) * 2.0
+    u = torch.tensor([20.5, 24.5, 28.5])[:, None] + offs[:, 0]
+    v = torch.tensor([22.5, 24.5, 26.5])[:, None] + offs[:, 1]
+    o, d = camera_rays(c2w[0], K[0, 0], K[0, 1], K[0, 2], K[0, 3], u, v)  # (3, 9, 3)
+    t_true = -o[:, 4, 2] / d[:, 4, 2]  # the centre's z-depth: the patch is fronto-parallel to view 0
+    ref = bilinear(grey, torch.zeros_like(u, dtype=torch.long), u, v)[..., 0]
+    src = torch.tensor([[1, 2, 3, 4]]).expand(3, 4)
+    cost = {dt: patch_cost(o + (t_true + dt)[:, None, None] * d, ref, src, grey, w2c, K) for dt in (-0.3, 0.0, 0.3)}
+    assert float(cost[0.0].max()) < 0.05, cost
+    for dt in (-0.3, 0.3):
+        assert bool((cost[dt] > cost[0.0] + 0.2).all()), (dt, cost[dt], cost[0.0])
+    off = o + t_true[:, None, None] * d + torch.tensor([20.0, 0.0, 0.0])  # outside every source image
+    assert torch.isinf(patch_cost(off, ref, src, grey, w2c, K)).all()
+
+
+def _plane_depth_map(c2w, K, size, plane_z=0.0):
+    """The exact z-depth ``(size, size)`` of the plane ``z = plane_z`` in the view ``c2w``."""
+    j, i = torch.meshgrid(torch.arange(size), torch.arange(size), indexing="ij")
+    o, d = camera_rays(c2w, K[0], K[1], K[2], K[3], i.reshape(-1) + 0.5, j.reshape(-1) + 0.5)
+    return ((plane_z - o[:, 2]) / d[:, 2]).view(size, size).double()
+
+
+def test_fill_ambiguous_recovers_a_plane_from_its_edges():
+    """A tilted plane's ambiguous inside is given the plane through its confident edge; a span
+    that excludes the plane, or edges on no plane, fill nothing."""
+    c2w, K, size = look_at((0.9, -0.6, 2.5)), torch.tensor([30.0, 30.0, 12.0, 12.0]), 24
+    depth = _plane_depth_map(c2w, K, size)[None]
+    inner = torch.zeros(1, size, size, dtype=torch.bool)
+    inner[0, 6:18, 5:19] = True
+    edge = torch.zeros_like(inner)
+    edge[0, 4:20, 3:21] = True
+    edge &= ~inner
+    lo, hi = depth - 1.0, depth + 1.0
+    got, filled = fill_ambiguous(torch.where(edge, depth, 0), edge, inner, lo, hi, tol=0.01)
+    assert filled.equal(inner)
+    torch.testing.assert_close(got[inner], depth[inner], atol=1e-6, rtol=0)
+    # the images allow only depths nearer than the plane: nothing is filled
+    _, filled = fill_ambiguous(torch.where(edge, depth, 0), edge, inner, lo, depth - 0.1, tol=0.01, harmonic=False)
+    assert not filled.any()
+    # edges at random depths lie on no plane: without the harmonic fallback nothing is filled
+    noisy = depth + torch.rand(depth.shape, generator=torch.Generator().manual_seed(6), dtype=torch.float64)
+    _, filled = fill_ambiguous(torch.where(edge, noisy, 0), edge, inner, lo - 2, hi + 2, tol=0.01, harmonic=False)
+    assert not filled.any()
+    # no anchor near the region: nothing is filled
+    _, filled = fill_ambiguous(depth, torch.zeros_like(edge), inner, lo, hi, tol=0.01)
+    assert not filled.any()
+
+
+def test_harmonic_inverse_depth_matches_jacobi_iterations():
+    g = torch.Generator().manual_seed(7)
+    mask = np.zeros((9, 11), dtype=bool)
+    mask[2:7, 3:9] = True
+    mask[4, 8] = False  # an anchor inside the region's box
+    anchor = np.zeros_like(mask)
+    anchor[1, 3:9], anchor[7, 3:6], anchor[4, 8] = True, True, True  # two sides and a point
+    t = 2.0 + torch.rand(mask.shape, generator=g, dtype=torch.float64).numpy()
+    got = _harmonic_inverse_depth(mask, anchor, t)
+    x = np.where(anchor, 1.0 / t, 0.0)
+    for _ in range(5000):  # Jacobi: each region pixel the mean of its neighbours in the region or anchors
+        p = np.pad(x, 1)
+        known = np.pad(mask | anchor, 1)
+        s = sum(np.roll(np.roll(p, dy, 0), dx, 1) for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)))
+        n = sum(np.roll(np.roll(known, dy, 0), dx, 1) for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)))
+        x = np.where(mask, (s / np.maximum(n, 1))[1:-1, 1:-1], x)
+    np.testing.assert_allclose(got, x[mask], rtol=1e-6)
+
+
+@pytest.mark.stress
+def test_stereo_opens_the_cup_down_to_its_flat_bottom(preset_views):
+    """The plain cup's inside bottom is one colour, the same from every depth in front of it:
+    only the plane through its confident edge (the crease where it meets the wall) places it
+    (100 views: with 60 at 64 px too little of the crease is confident, and nothing is filled)."""
+    from nerf.fields.hull import visual_hull_sdf
+
+    _, rgba, c2w, K, aabb, to_world = preset_views("cup", views=100)
+    res = 96
+    voxel = float((aabb[1] - aabb[0]).max()) / (res - 1)
+    hull = visual_hull_sdf(c2w, K, rgba[..., 3], aabb, res)
+    found = {
+        fill: stereo_hull_sdf(rgba, c2w, K, aabb, res, SweepOptions(fill_ambiguous=fill)) for fill in (True, False)
+    }
+    for r in (0.0, 0.25):  # on the axis and half-way to the inside wall (radius 0.44)
+        bottom = to_world @ np.array([r, 0.0, 0.08, 1.0])  # datagen.presets.cup: the inside bottom
+        rim = to_world @ np.array([r, 0.0, 0.9, 1.0])
+        z_hull = _axis_surface(hull, aabb, bottom[0], bottom[1])
+        assert z_hull > rim[2] - 2 * voxel  # the hull's lid
+        z_fill = _axis_surface(found[True][0], aabb, bottom[0], bottom[1])
+        assert abs(z_fill - bottom[2]) <= 2 * voxel, (r, z_fill, bottom[2], found[True][1])
+        if r == 0.0:  # without the fill, the photo hull's cone of solid stands over the bottom
+            z_no_fill = _axis_surface(found[False][0], aabb, bottom[0], bottom[1])
+            assert z_no_fill > z_fill + 0.25 * (z_hull - bottom[2]), (z_no_fill, z_fill)

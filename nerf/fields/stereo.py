@@ -5,32 +5,41 @@ a ball), and an SDF grid started there cannot move its surface that far: each ve
 fraction of a voxel per step, and only while the surface is within a voxel of it. This module
 finds those surfaces before training, by a plane sweep along each training pixel's ray:
 
-1. **Photo-consistency** (:func:`photo_cost`): a point on a diffuse surface under fixed lights
-   has the same colour in every view that sees it. A candidate point is projected into the
-   pixel's ``n_neighbours`` nearest views (by the angle between optical axes); its cost is the
-   mean absolute colour difference of the better half of the valid comparisons (in front of
-   the camera, inside the image, on an alpha > 0.5 pixel), so that views that do not see the
-   point (occluded) do not count, as in multi-view stereo.
-2. **Sweep** (:func:`sweep_depths`): ``n_depths`` candidates inside the hull along each ray
-   of an object pixel; the depth of least cost is kept where it is *confident*: deeper than the
-   hull's entry by more than a voxel, the entry's cost larger than it by at least
-   ``min_gain``, and the least cost below ``max_cost``. A textureless flat face has the same
-   cost at every depth and keeps its hull; a specular one has no low cost.
+1. **Photo-consistency.** A point on a diffuse surface under fixed lights has the same colour in
+   every view that sees it. A candidate point is projected into the pixel's ``n_neighbours``
+   nearest views (by the angle between optical axes) and scored on the better half of the valid
+   comparisons (in front of the camera, inside the image, on an alpha > 0.5 pixel), so that
+   views that do not see it (occluded) do not count, as in multi-view stereo: by its colour
+   (:func:`photo_cost`, the mean absolute difference) and by a fronto-parallel patch around it
+   (:func:`patch_cost`, one minus the normalised cross-correlation of grey values), which scores
+   an edge or a texture where single colours match at many depths.
+2. **Sweep** (:func:`sweep_depths`): ``n_depths`` candidates inside the hull along each ray of
+   an object pixel whose hull entry disagrees in colour with its neighbours. A depth is
+   *confident* where its patch is textured and its least patch cost is good and either at the
+   hull's entry or deeper and clearly better than the entry (refined between candidates:
+   :func:`refine_minimum`), or where its least colour cost is deeper than the entry, clearly
+   better, good, and reached over a short part of the ray. A pixel whose patch is flat and whose
+   colour matches over a long part of the ray is *ambiguous*: the images allow any depth in the
+   span of its near-least colour cost.
 3. **Consistency** (:func:`consistent_depths`): a confident depth is kept where at least
    ``min_consistent`` neighbours have a confident depth that agrees with it (within ``margin``
-   voxels), as multi-view stereo filters its depth maps: a depth found by chance on a
-   textureless face agrees with no other view's.
-4. **Carving** (:func:`carve_hull`, :func:`carved_region`): a hull vertex in front of a kept
+   voxels), as multi-view stereo filters its depth maps.
+4. **Fill** (:func:`fill_ambiguous`): each region of ambiguous pixels gets the plane through
+   the kept depths deeper than the hull on its edge (the inside bottom of a cup, bounded by the
+   crease where it meets the wall), else their harmonic interpolation with every kept depth on
+   its edge, where that lies in each pixel's span; the filled depths pass step 3 again with the
+   kept ones. A flat bottom of one colour looks the same from every depth in front of it, so
+   photo-consistency alone leaves a cone of solid over it (the photo hull); its edges do not.
+5. **Carving** (:func:`carve_hull`, :func:`carved_region`): a hull vertex in front of a kept
    depth (by more than ``margin`` voxels) in at least ``min_votes`` views, and in more views than
    it lies behind one, is outside; that set is opened by ``open_voxels`` (spikes) and kept only
    where it connects to the outside (no bubbles inside the solid). The signed distance is taken
    of what is left (:func:`nerf.fields.hull.signed_distance`) and blurred by ``smooth_voxels``
    near what was carved (:func:`smooth_near`: the carved surface is a staircase of voxels).
 
-Where photo-consistency cannot decide, nothing is carved: a flat bottom of one colour (the
-inside of a plain cup) looks the same from every depth in front of it, so the sweep finds the
-first consistent depth, not the bottom (the cup is carved part of the way, and its F-score
-falls: docs/benchmarks.md, so ``TrainConfig.stereo_carve`` is off by default).
+What it does not carve: the inside walls of a plain cup. Their shading varies only around the
+cup, which a small patch sees as a ramp (that matches itself shifted), so they keep the hull's
+air beside them (docs/benchmarks.md; ``TrainConfig.stereo_carve`` is off by default).
 """
 
 from __future__ import annotations
@@ -131,6 +140,67 @@ def photo_cost(
     return torch.where(n_valid >= 2, cost, torch.full_like(cost, float("inf")))
 
 
+def patch_offsets(radius: int) -> Tensor:
+    """Pixel offsets ``(p, 2)`` (du, dv) of a ``(2 radius + 1)^2`` patch, row by row."""
+    r = torch.arange(-radius, radius + 1, dtype=torch.float32)
+    dv, du = torch.meshgrid(r, r, indexing="ij")
+    return torch.stack([du.reshape(-1), dv.reshape(-1)], dim=-1)
+
+
+def ncc_cost(ref: Tensor, src: Tensor) -> Tensor:
+    """``1 -`` the normalised cross-correlation of patches ``ref (..., p)`` and ``src (..., p)``
+    (grey values), in [0, 2]; 1 where either patch is flat."""
+    a = ref - ref.mean(-1, keepdim=True)
+    b = src - src.mean(-1, keepdim=True)
+    den = torch.sqrt((a * a).sum(-1) * (b * b).sum(-1))
+    ncc = torch.where(den > 1e-10, (a * b).sum(-1) / den.clamp_min(1e-10), torch.zeros_like(den))
+    return 1.0 - ncc.clamp(-1.0, 1.0)
+
+
+def patch_cost(
+    patch_pts: Tensor,
+    ref_patch: Tensor,
+    src_view: Tensor,
+    grey: Tensor,
+    w2c: Tensor,
+    intrinsics: Tensor,
+    n_best: int = 0,
+) -> Tensor:
+    """Photo-consistency of fronto-parallel patches by normalised cross-correlation, as
+    multi-view stereo scores a depth where single colours cannot (an edge, a texture).
+
+    Parameters
+    ----------
+    patch_pts : (n, p, 3) world points of each candidate's patch (its centre at ``p // 2``)
+    ref_patch : (n, p) the reference view's grey values of the patch
+    src_view : (n, k) each candidate's source views
+    grey : (v, h, w, 2) grey value and alpha of every view
+    w2c, intrinsics, n_best : as :func:`photo_cost`
+
+    Returns
+    -------
+    (n,): the mean :func:`ncc_cost` of the ``n_best`` best valid source views (the patch centre in
+    front of the camera, inside the image, on alpha > 0.5), ``inf`` where fewer than two are.
+    """
+    n, p, _ = patch_pts.shape
+    k = src_view.shape[1]
+    h, w = grey.shape[1:3]
+    pts = patch_pts[:, None].expand(n, k, p, 3)
+    views = src_view[:, :, None].expand(n, k, p)
+    u, v, z = project(pts, w2c[views], intrinsics[views])
+    src = bilinear(grey, views, u, v)  # (n, k, p, 2)
+    c = p // 2
+    inside = (z[..., c] > 1e-6) & (u[..., c] >= 0) & (u[..., c] <= w) & (v[..., c] >= 0) & (v[..., c] <= h)
+    valid = inside & (src[..., c, 1] > 0.5)
+    err = ncc_cost(ref_patch[:, None, :].expand(n, k, p), src[..., 0])
+    ranked = torch.where(valid, err, torch.full_like(err, float("inf"))).sort(dim=-1).values
+    n_valid = valid.sum(-1)
+    keep = (((n_valid + 1) // 2) if n_best <= 0 else n_valid.clamp(max=n_best)).clamp(min=1)
+    use = torch.arange(k, device=err.device) < keep.unsqueeze(-1)
+    cost = torch.where(use, ranked, torch.zeros_like(ranked)).sum(-1) / keep
+    return torch.where(n_valid >= 2, cost, torch.full_like(cost, float("inf")))
+
+
 @dataclass(frozen=True)
 class SweepOptions:
     """The plane sweep's constants (module docstring); lengths in voxels of the grid."""
@@ -146,6 +216,14 @@ class SweepOptions:
     open_voxels: int = 1
     smooth_voxels: float = 1.0
     n_best: int = 0  # comparisons that count (photo_cost); 0: the better half
+    ambiguous_fraction: float = 0.25  # a least cost reached over more of the ray inside the hull: ambiguous
+    fill_ambiguous: bool = True  # fill_ambiguous: depths for textureless regions from their edges
+    fill_harmonic: bool = True  # where no plane holds, fill_ambiguous interpolates harmonically
+    patch_radius: int = 1  # confident depths by patch NCC (patch_cost), (2 r + 1)^2 samples
+    patch_step: float = 2.0  # pixels between a patch's samples
+    min_texture: float = 0.01  # the reference patch's grey standard deviation for a confident depth
+    max_ncc_cost: float = 0.3
+    min_ncc_gain: float = 0.2  # the hull entry's patch cost less the least
 
 
 def _swept_pixels(hs: int, ws: int, stride: int, device) -> tuple[Tensor, Tensor]:
@@ -165,10 +243,29 @@ def _swept_cell(u: Tensor, v: Tensor, z: Tensor, stride: int, hs: int, ws: int) 
     return row.clamp(0, hs - 1), col.clamp(0, ws - 1), ok
 
 
-def _sweep_view(i, ref_rgb, u, v, rgba, c2w, intrinsics, w2c, nbrs, hull_sdf, aabb, frac, voxel, opts):
+@dataclass
+class ViewSweep:
+    """What :func:`_sweep_view` finds for ``m`` object pixels of one view: ``found (m,)`` bool, a
+    confident depth ``depth (m,)`` (z-depth; 0 elsewhere) and whether it is deeper than the
+    hull's entry ``deep (m,)``; ``ambiguous (m,)`` bool, pixels swept
+    whose least cost is good but reached over a span of depths, ``lo, hi (m,)`` that span (the
+    depths of cost within ``min_gain`` of the least; 0 elsewhere); ``swept``, how many pixels were
+    swept."""
+
+    found: Tensor
+    depth: Tensor
+    deep: Tensor
+    ambiguous: Tensor
+    lo: Tensor
+    hi: Tensor
+    swept: int
+
+
+def _sweep_view(
+    i, ref_rgb, u, v, nbrs, rgba, grey, c2w, intrinsics, w2c, hull_sdf, aabb, frac, voxel, opts
+) -> ViewSweep:
     """:func:`sweep_depths` for the object pixels ``u, v (m,)`` of view ``i`` with colours
-    ``ref_rgb (m, 3)`` and neighbours ``nbrs (k,)``. Returns which of them got a confident depth
-    ``(m,)`` bool, those depths (z-depth), and how many pixels were swept."""
+    ``ref_rgb (m, 3)`` and neighbours ``nbrs (k,)``."""
     from nerf.fields.encoding import normalize_to_box
     from nerf.fields.trilinear import grid_read
     from nerf.render.rays import camera_rays, ray_aabb
@@ -185,9 +282,11 @@ def _sweep_view(i, ref_rgb, u, v, rgba, c2w, intrinsics, w2c, nbrs, hull_sdf, aa
     p_entry = pts[torch.arange(len(u), device=pts.device), entry]
     entry_cost = photo_cost(p_entry, ref_rgb, nbrs.expand(len(u), -1), rgba, w2c, intrinsics, opts.n_best)
     go = inside.any(-1) & torch.isfinite(entry_cost) & (entry_cost >= opts.min_gain)
-    found = torch.zeros_like(go)
+    zeros = torch.zeros(len(u), device=t.device)
+    no = torch.zeros_like(go)
+    out = ViewSweep(no, zeros, no.clone(), no.clone(), zeros.clone(), zeros.clone(), int(go.sum()))
     if not go.any():
-        return found, t[:0, 0], 0
+        return out
     t, pts, inside, entry, entry_cost, d = t[go], pts[go], inside[go], entry[go], entry_cost[go], d[go]
     ray, cand = inside.nonzero(as_tuple=True)
     cost = torch.full_like(t, float("inf"))
@@ -195,12 +294,91 @@ def _sweep_view(i, ref_rgb, u, v, rgba, c2w, intrinsics, w2c, nbrs, hull_sdf, aa
         pts[ray, cand], ref_rgb[go][ray], nbrs.expand(len(ray), -1), rgba, w2c, intrinsics, opts.n_best
     )
     best_cost, best = cost.min(-1)
+    good = best_cost <= opts.max_cost
+    near_best = cost <= (best_cost + opts.min_gain)[:, None]
+    lo = torch.where(near_best, t, torch.full_like(t, float("inf"))).min(-1).values
+    hi = torch.where(near_best, t, torch.full_like(t, -float("inf"))).max(-1).values
+    # by colour: a least cost deeper than the hull, clearly better than its entry, and good
     t_best = t.gather(1, best[:, None]).squeeze(1)
     t_entry = t.gather(1, entry[:, None]).squeeze(1)
-    deeper = (t_best - t_entry) * d.norm(dim=-1) > voxel  # t is z-depth along a non-unit d
-    ok = deeper & (entry_cost - best_cost >= opts.min_gain) & (best_cost <= opts.max_cost)
-    found[go.nonzero().squeeze(-1)[ok]] = True
-    return found, t_best[ok], int(go.sum())
+    by_colour = ((t_best - t_entry) * d.norm(dim=-1) > voxel) & (entry_cost - best_cost >= opts.min_gain) & good
+    # by patches: edges and texture, which single colours miss
+    ok, t_ok, deep, textured = _patch_depths(
+        i, u[go], v[go], t, inside, entry, grey, c2w, intrinsics, w2c, nbrs, voxel, opts
+    )
+    # a flat patch whose colour matches over a long part of the ray: any depth there may be it
+    wide = good & ~textured & ~ok & (near_best.sum(-1) > opts.ambiguous_fraction * inside.sum(-1))
+    t_ok = torch.where(ok, t_ok, t_best)
+    deep = (ok & deep) | (~ok & by_colour)
+    ok = ok | by_colour
+    at = go.nonzero().squeeze(-1)
+    out.found[at[ok]] = True
+    out.depth[at[ok]] = t_ok[ok]
+    out.deep[at[deep]] = True
+    out.ambiguous[at[wide]] = True
+    out.lo[at[wide]], out.hi[at[wide]] = lo[wide], hi[wide]
+    return out
+
+
+def refine_minimum(t: Tensor, cost: Tensor, best: Tensor) -> Tensor:
+    """The least of ``cost (g, d)`` at candidates ``t (g, d)`` (evenly spaced per row) to a
+    fraction of a step: the vertex of the parabola through the least ``best (g,)`` and its two
+    neighbours, within half a step of it; the candidate itself where a neighbour is missing
+    (the ends, infinite costs) or the parabola is not convex."""
+    g, d = t.shape
+    rows = torch.arange(g, device=t.device)
+    left, right = (best - 1).clamp(min=0), (best + 1).clamp(max=d - 1)
+    c0, cl, cr = cost[rows, best], cost[rows, left], cost[rows, right]
+    curv = cl - 2 * c0 + cr
+    usable = (best > 0) & (best < d - 1) & torch.isfinite(cl) & torch.isfinite(cr) & (curv > 1e-12)
+    shift = torch.where(usable, 0.5 * (cl - cr) / curv.clamp_min(1e-12), torch.zeros_like(c0)).clamp(-0.5, 0.5)
+    step = t[rows, right] - t[rows, best]
+    step = torch.where(best < d - 1, step, t[rows, best] - t[rows, left])
+    return t[rows, best] + shift * step
+
+
+def _patch_depths(i, u, v, t, inside, entry, grey, c2w, intrinsics, w2c, nbrs, voxel, opts):
+    """The confident depths of the swept pixels ``u, v (g,)`` of view ``i`` (candidates ``t (g,
+    d)`` z-depth, ``inside (g, d)`` the hull, ``entry (g,)`` the first inside): the least
+    :func:`patch_cost` of a textured patch (grey standard deviation over ``min_texture``) where
+    it is good (``max_ncc_cost``) and either at the hull's entry with no other depth close (the
+    hull is right there) or
+    deeper than it by a voxel and better than the entry by ``min_ncc_gain``. Returns ``ok (g,)``
+    bool, the depths ``(g,)``, which of them are deeper ``(g,)`` and which patches are textured
+    ``(g,)`` bool."""
+    from nerf.render.rays import camera_rays
+
+    offs = patch_offsets(opts.patch_radius).to(u.device) * opts.patch_step
+    uu, vv = u[:, None] + offs[:, 0], v[:, None] + offs[:, 1]  # (g, p)
+    ref = bilinear(grey, torch.full_like(uu, i, dtype=torch.long), uu, vv)[..., 0]
+    textured = ref.std(-1) > opts.min_texture
+    ok, t_ok, is_deep = torch.zeros_like(textured), torch.zeros_like(u), torch.zeros_like(textured)
+    tx = textured.nonzero().squeeze(-1)
+    if tx.numel() == 0:
+        return ok, t_ok, is_deep, textured
+    k = intrinsics[i]
+    o, dp = camera_rays(c2w[i], k[0], k[1], k[2], k[3], uu[tx], vv[tx])  # (q, p, 3)
+    ray, cand = inside[tx].nonzero(as_tuple=True)
+    pts = o[ray] + t[tx][ray, cand][:, None, None] * dp[ray]  # fronto-parallel: t is z-depth
+    cost = torch.full_like(t[tx], float("inf"))
+    cost[ray, cand] = patch_cost(pts, ref[tx][ray], nbrs.expand(len(ray), -1), grey, w2c, intrinsics, opts.n_best)
+    best_cost, best = cost.min(-1)
+    t_best = refine_minimum(t[tx], cost, best)
+    e = entry[tx]
+    t_entry = t[tx].gather(1, e[:, None]).squeeze(1)
+    entry_cost = cost.gather(1, e[:, None]).squeeze(1)
+    per_t = dp[:, dp.shape[1] // 2].norm(dim=-1)  # world length per unit of t
+    offset = (t_best - t_entry) * per_t
+    deeper = (offset > voxel) & (entry_cost - best_cost >= opts.min_ncc_gain)
+    # at the entry only where no other depth comes close (a shading ramp correlates with itself
+    # shifted, and would outvote the colour's depth)
+    n_close = (cost <= (best_cost + 0.5 * opts.min_ncc_gain)[:, None]).sum(-1)
+    at_entry = (offset <= voxel) & (n_close <= opts.ambiguous_fraction * inside[tx].sum(-1))
+    good = torch.isfinite(best_cost) & (best_cost <= opts.max_ncc_cost) & (deeper | at_entry)
+    ok[tx[good]] = True
+    t_ok[tx[good]] = t_best[good]
+    is_deep[tx[good & deeper]] = True
+    return ok, t_ok, is_deep, textured
 
 
 def sweep_depths(
@@ -210,9 +388,11 @@ def sweep_depths(
 
     ``rgba (v, h, w, 4)``, ``c2w (v, 4, 4)``, ``intrinsics (v, 4)``; ``hull_sdf (r, r, r)`` in
     voxels over ``aabb (2, 3)``. Returns ``depth (v, hs, ws)`` z-depth at the swept pixels (a
-    stride ``s`` of the image, pixel centres ``s * i + s / 2``), 0 where not confident;
-    ``confident (v, hs, ws)`` bool (after :func:`consistent_depths`); the stride ``s``; and the
-    counts of pixels swept (their hull entry disagrees), confident and consistent.
+    stride ``s`` of the image, pixel centres ``s * i + s / 2``), 0 where not kept;
+    ``confident (v, hs, ws)`` bool, the kept depths deeper than the hull's entry (after
+    :func:`consistent_depths`, with the filled ones of :func:`fill_ambiguous` where
+    ``fill_ambiguous``); the stride ``s``; and the counts of pixels swept (their hull entry
+    disagrees), confident, consistent and filled.
     """
     n_views, h, w, _ = rgba.shape
     res = hull_sdf.shape[0]
@@ -227,22 +407,179 @@ def sweep_depths(
     depth = torch.zeros(n_views, hs * ws, device=rgba.device)
     confident = torch.zeros(n_views, hs * ws, dtype=torch.bool, device=rgba.device)
     frac = torch.linspace(0.0, 1.0, opts.n_depths, device=rgba.device)
+    grey = torch.stack([rgba[..., :3].mean(-1), rgba[..., 3]], dim=-1)  # for patch_cost
+    scene = (rgba, grey, c2w, intrinsics, w2c, hull_sdf, aabb, frac, voxel, opts)
+    ambiguous, deep_map = torch.zeros_like(confident), torch.zeros_like(confident)
+    lo, hi = torch.zeros_like(depth), torch.zeros_like(depth)
     swept = 0
     for i in range(n_views):
         ref = rgba[i][(v.long()).clamp(max=h - 1), (u.long()).clamp(max=w - 1)]  # nearest pixel
         idx = (ref[:, 3] > 0.99).nonzero().squeeze(-1)
         if idx.numel() == 0:
             continue
-        found, t_found, n_swept = _sweep_view(
-            i, ref[idx, :3], u[idx], v[idx], rgba, c2w, intrinsics, w2c, nbrs[i], hull_sdf, aabb, frac, voxel, opts
-        )
-        swept += n_swept
-        depth[i, idx[found]] = t_found
-        confident[i, idx[found]] = True
-    depth, confident = depth.view(n_views, hs, ws), confident.view(n_views, hs, ws)
+        got = _sweep_view(i, ref[idx, :3], u[idx], v[idx], nbrs[i], *scene)
+        swept += got.swept
+        depth[i, idx], confident[i, idx] = got.depth, got.found
+        ambiguous[i, idx], lo[i, idx], hi[i, idx], deep_map[i, idx] = got.ambiguous, got.lo, got.hi, got.deep
+    shape = (n_views, hs, ws)
+    depth, confident = depth.view(shape), confident.view(shape)
     keep = consistent_depths(depth, confident, stride, c2w, intrinsics, nbrs, voxel, opts)
     counts = {"swept_pixels": swept, "confident_pixels": int(confident.sum()), "consistent_pixels": int(keep.sum())}
+    deep = deep_map.view(shape)
+    if opts.fill_ambiguous:
+        depth, keep, filled = _fill_and_recheck(
+            depth, keep, deep, ambiguous, lo, hi, stride, c2w, intrinsics, nbrs, voxel, opts
+        )
+        counts["filled_pixels"] = int((keep & filled).sum())
+        deep = deep | filled
+    keep = keep & deep  # a depth at the hull's entry carves nothing, and outvotes no carving
     return torch.where(keep, depth, torch.zeros_like(depth)), keep, stride, counts
+
+
+def _fill_and_recheck(depth, keep, deep, ambiguous, lo, hi, stride, c2w, intrinsics, nbrs, voxel, opts):
+    """:func:`sweep_depths`' step 4: :func:`fill_ambiguous` from the kept depths that are not
+    ambiguous (those deeper than the hull's entry for the planes), and the consistency check of
+    the kept and filled depths together. Returns the depth, the kept pixels and the filled ones,
+    each ``(v, hs, ws)``."""
+    shape = depth.shape
+    ambiguous = ambiguous.view(shape)
+    sure = keep & ~ambiguous  # a depth of an ambiguous pixel is one of many: the fill may move it
+    fill, filled = fill_ambiguous(
+        torch.where(sure, depth, torch.zeros_like(depth)),
+        sure & deep,  # a depth at the hull's entry may be an occluding edge
+        ambiguous,
+        lo.view(shape),
+        hi.view(shape),
+        opts.margin * voxel,
+        every=sure,
+        harmonic=opts.fill_harmonic,
+    )
+    depth = torch.where(filled, fill, depth)
+    keep = consistent_depths(depth, keep | filled, stride, c2w, intrinsics, nbrs, voxel, opts)
+    return depth, keep, filled
+
+
+def fill_ambiguous(
+    depth: Tensor,
+    anchor: Tensor,
+    ambiguous: Tensor,
+    lo: Tensor,
+    hi: Tensor,
+    tol: float,
+    every: Tensor | None = None,
+    min_anchors: int = 8,
+    harmonic: bool = True,
+) -> tuple[Tensor, Tensor]:
+    """Depths for the pixels that photo-consistency leaves ambiguous, from the confident ones
+    on their edges, as multi-view stereo propagates planes into textureless regions.
+
+    Per view, each connected region (4-neighbours) of ``ambiguous (v, hs, ws)`` pixels is given
+    the plane through the ``anchor`` pixels within two pixels of it: the inverse depth of a
+    plane is affine in the pixel coordinates, fitted by least squares and refitted on the
+    anchors within ``3 tol`` of it (z-depth). A region is filled only where the fit holds: at
+    least ``min_anchors`` anchors, four in five within ``tol``, spread over both image axes (not
+    a line); and a filled depth is kept only where it lies in the pixel's span of near-least
+    cost ``[lo, hi] (v, hs, ws)``: the fill only chooses among the depths the images allow.
+
+    ``depth (v, hs, ws)``: z-depth, read at the anchors. Returns the depth with the filled pixels
+    set, and which pixels were filled ``(v, hs, ws)`` bool.
+    """
+    from scipy import ndimage
+
+    out, filled = depth.clone(), torch.zeros_like(anchor)
+    every = anchor if every is None else every
+    for i in range(depth.shape[0]):
+        a, known = anchor[i].cpu().numpy(), every[i].cpu().numpy()
+        region = ambiguous[i].cpu().numpy() & ~known
+        if a.sum() < min_anchors or not region.any():
+            continue
+        t_view = depth[i].cpu().numpy().astype(np.float64)
+        lo_i, hi_i = lo[i].cpu().numpy(), hi[i].cpu().numpy()
+        labels, _ = ndimage.label(region)
+        for j, box in enumerate(ndimage.find_objects(labels), start=1):
+            crop = tuple(slice(max(0, sl.start - 2), sl.stop + 2) for sl in box)
+            mask = labels[crop] == j
+            t, ok = _fill_region(
+                mask, a[crop], known[crop], t_view[crop], lo_i[crop], hi_i[crop], tol, min_anchors, harmonic
+            )
+            rc = np.argwhere(mask)[ok]
+            rows, cols = rc[:, 0] + crop[0].start, rc[:, 1] + crop[1].start
+            out[i, rows, cols] = torch.as_tensor(t[ok], dtype=out.dtype, device=out.device)
+            filled[i, rows, cols] = True
+    return out, filled
+
+
+def _fill_region(mask, deep, known, t, lo, hi, tol, min_anchors, harmonic) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`fill_ambiguous` for one region ``mask (h, w)`` of a crop: the plane through the
+    ``deep`` anchors within two pixels where the span ``[lo, hi]`` allows four in five of its
+    pixels, else the harmonic interpolation of every ``known`` anchor (``harmonic``, with enough
+    deep anchors near). Returns the depths and which are allowed, ``(mask.sum(),)`` each in the
+    order of ``np.argwhere(mask)``."""
+    from scipy import ndimage
+
+    rc = np.argwhere(mask)
+    lo, hi = lo[mask], hi[mask]
+
+    def allowed(inv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        depth = 1.0 / np.maximum(inv, 1e-12)
+        return depth, (inv > 0) & (depth >= lo) & (depth <= hi)
+
+    near = ndimage.binary_dilation(mask, iterations=2) & deep
+    plane = _fit_inverse_depth_plane(np.argwhere(near), t[near], tol, min_anchors)
+    if plane is not None:  # the plane of the deep anchors, where the images allow it
+        depth, ok = allowed(plane[0] * rc[:, 0] + plane[1] * rc[:, 1] + plane[2])
+        if ok.mean() >= 0.8:
+            return depth, ok
+    if harmonic and near.sum() >= min_anchors:
+        return allowed(_harmonic_inverse_depth(mask, known, t))
+    return np.zeros(len(rc)), np.zeros(len(rc), dtype=bool)
+
+
+def _harmonic_inverse_depth(mask: np.ndarray, anchor: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """The harmonic interpolation (Laplace's equation, 4-neighbours) of the inverse depth of the
+    ``anchor (h, w)`` pixels (depths ``t (h, w)``) into the ``mask (h, w)`` pixels, no flux across
+    the mask's other edges. Returns ``(mask.sum(),)`` in the order of ``np.argwhere(mask)``."""
+    import scipy.sparse
+    import scipy.sparse.linalg
+
+    n = int(mask.sum())
+    index = np.full(mask.shape, -1)
+    index[mask] = np.arange(n)
+    ys, xs = np.nonzero(mask)
+    index_p, anchor_p = np.pad(index, 1, constant_values=-1), np.pad(anchor & ~mask, 1)
+    inv_p = np.pad(np.where(anchor, 1.0 / np.maximum(t, 1e-12), 0.0), 1)
+    diag, rhs, rows, cols = np.zeros(n), np.zeros(n), [], []
+    for dy, dx in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+        nb, nb_anchor = index_p[ys + dy + 1, xs + dx + 1], anchor_p[ys + dy + 1, xs + dx + 1]
+        diag += (nb >= 0) | nb_anchor
+        rhs += np.where(nb_anchor, inv_p[ys + dy + 1, xs + dx + 1], 0.0)
+        rows.append(np.arange(n)[nb >= 0])
+        cols.append(nb[nb >= 0])
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    lap = scipy.sparse.csr_matrix((-np.ones(len(r)), (r, c)), shape=(n, n)) + scipy.sparse.diags(diag)
+    # a part of the mask that touches no anchor is singular: pin it to zero (no depth)
+    lap = lap + scipy.sparse.diags(np.where(diag == 0, 1.0, 0.0))
+    return scipy.sparse.linalg.spsolve(lap.tocsc(), rhs)
+
+
+def _fit_inverse_depth_plane(rc: np.ndarray, t: np.ndarray, tol: float, min_anchors: int) -> np.ndarray | None:
+    """``(a, b, c)`` with ``1 / t ~ a row + b col + c`` at the anchors ``rc (n, 2)`` of depths ``t
+    (n,)`` (see :func:`fill_ambiguous`), or None where no plane holds."""
+    if len(t) < min_anchors or min(np.ptp(rc[:, 0]), np.ptp(rc[:, 1])) < 2:
+        return None
+    design = np.column_stack([rc.astype(np.float64), np.ones(len(t))])
+    use = np.ones(len(t), dtype=bool)
+    for _ in range(3):
+        coef = np.linalg.lstsq(design[use], 1.0 / t[use], rcond=None)[0]
+        inv = design @ coef
+        err = np.where(inv > 0, np.abs(1.0 / np.maximum(inv, 1e-12) - t), np.inf)
+        use = err < 3 * tol
+        if use.sum() < min_anchors:
+            return None
+    spread = rc[err < tol]
+    if (err < tol).mean() < 0.8 or len(spread) < min_anchors or min(np.ptp(spread, axis=0)) < 2:
+        return None
+    return coef
 
 
 def consistent_depths(
