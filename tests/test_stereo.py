@@ -14,6 +14,7 @@ from torch.nn import functional as F
 from nerf.fields.stereo import (
     SweepOptions,
     _harmonic_inverse_depth,
+    better_half,
     bilinear,
     carved_region,
     consistent_depths,
@@ -110,6 +111,21 @@ def test_bilinear_matches_grid_sample():
         grid = torch.stack([2 * u[m] / 7 - 1, 2 * v[m] / 5 - 1], -1).view(1, 1, -1, 2)
         ref = F.grid_sample(images[k].permute(2, 0, 1)[None], grid, align_corners=False, padding_mode="border")
         torch.testing.assert_close(got[m], ref[0, :, 0].T)
+
+
+def test_better_half_matches_a_naive_loop():
+    g = torch.Generator().manual_seed(8)
+    err = torch.rand(60, 6, generator=g, dtype=torch.float64)
+    valid = torch.rand(60, 6, generator=g) > 0.4
+    for n_best in (0, 2):
+        got = better_half(err, valid, n_best)
+        for i in range(60):
+            ok = sorted(float(e) for e, v in zip(err[i], valid[i]) if v)
+            if len(ok) < 2:
+                assert torch.isinf(got[i])
+                continue
+            m = (len(ok) + 1) // 2 if n_best == 0 else min(n_best, len(ok))
+            assert float(got[i]) == pytest.approx(sum(ok[:m]) / m, rel=1e-12)
 
 
 def test_photo_cost_is_least_at_the_true_depth_of_a_textured_plane():

@@ -105,6 +105,20 @@ def bilinear(images: Tensor, view: Tensor, u: Tensor, v: Tensor) -> Tensor:
     return top * (1 - fy) + bottom * fy
 
 
+def better_half(err: Tensor, valid: Tensor, n_best: int = 0) -> Tensor:
+    """The mean of the ``n_best`` least of the ``valid`` comparisons ``err (n, k)`` of each
+    candidate (0: half of the valid ones, rounded up; all of them where fewer are valid), as
+    multi-view stereo discounts views that do not see the point; ``inf`` where fewer than two
+    are valid. Returns ``(n,)``."""
+    k = err.shape[-1]
+    ranked = torch.where(valid, err, torch.full_like(err, float("inf"))).sort(dim=-1).values
+    n_valid = valid.sum(-1)
+    keep = (((n_valid + 1) // 2) if n_best <= 0 else n_valid.clamp(max=n_best)).clamp(min=1)
+    use = torch.arange(k, device=err.device) < keep.unsqueeze(-1)
+    cost = torch.where(use, ranked, torch.zeros_like(ranked)).sum(-1) / keep
+    return torch.where(n_valid >= 2, cost, torch.full_like(cost, float("inf")))
+
+
 def photo_cost(
     points: Tensor, ref_rgb: Tensor, src_view: Tensor, images: Tensor, w2c: Tensor, intrinsics: Tensor, n_best: int = 0
 ) -> Tensor:
@@ -131,13 +145,7 @@ def photo_cost(
     src = bilinear(images, src_view, u, v)  # (n, k, 4)
     valid = inside & (src[..., 3] > 0.5)
     err = (src[..., :3] - ref_rgb[:, None, :]).abs().mean(-1)
-    ranked = torch.where(valid, err, torch.full_like(err, float("inf"))).sort(dim=-1).values
-    n_valid = valid.sum(-1)
-    keep = ((n_valid + 1) // 2) if n_best <= 0 else n_valid.clamp(max=n_best)
-    keep = keep.clamp(min=1)
-    use = torch.arange(k, device=err.device) < keep.unsqueeze(-1)
-    cost = torch.where(use, ranked, torch.zeros_like(ranked)).sum(-1) / keep
-    return torch.where(n_valid >= 2, cost, torch.full_like(cost, float("inf")))
+    return better_half(err, valid, n_best)
 
 
 def patch_offsets(radius: int) -> Tensor:
@@ -193,12 +201,7 @@ def patch_cost(
     inside = (z[..., c] > 1e-6) & (u[..., c] >= 0) & (u[..., c] <= w) & (v[..., c] >= 0) & (v[..., c] <= h)
     valid = inside & (src[..., c, 1] > 0.5)
     err = ncc_cost(ref_patch[:, None, :].expand(n, k, p), src[..., 0])
-    ranked = torch.where(valid, err, torch.full_like(err, float("inf"))).sort(dim=-1).values
-    n_valid = valid.sum(-1)
-    keep = (((n_valid + 1) // 2) if n_best <= 0 else n_valid.clamp(max=n_best)).clamp(min=1)
-    use = torch.arange(k, device=err.device) < keep.unsqueeze(-1)
-    cost = torch.where(use, ranked, torch.zeros_like(ranked)).sum(-1) / keep
-    return torch.where(n_valid >= 2, cost, torch.full_like(cost, float("inf")))
+    return better_half(err, valid, n_best)
 
 
 @dataclass(frozen=True)
