@@ -12,6 +12,7 @@ from nerf.fields.encoding import (
     harmonic_dim,
     harmonic_embedding,
     harmonic_frequencies,
+    inverse_density_activation,
     normalize_to_box,
 )
 
@@ -123,6 +124,18 @@ def test_trunc_exp_gradient_is_exp_inside_the_range():
     torch.testing.assert_close(g, torch.exp(x.detach()))
 
 
+@pytest.mark.parametrize("kind", ["relu", "softplus", "trunc_exp"])
+def test_inverse_density_activation_round_trips(kind):
+    sigma = torch.tensor([1e-30, 1e-8, 1e-3, 0.5, 1.0, 7.0, 40.0, 1e3], dtype=torch.float64)
+    raw = inverse_density_activation(sigma, kind)
+    assert bool(torch.isfinite(raw).all())
+    torch.testing.assert_close(density_activation(raw, kind), sigma, rtol=1e-9, atol=0.0)
+    sigma32 = sigma[1:].float()  # float32 from 1e-8 (the softplus of -18.4) up
+    torch.testing.assert_close(density_activation(inverse_density_activation(sigma32, kind), kind), sigma32)
+
+
 def test_unknown_activation_raises():
     with pytest.raises(ValueError, match="exp2"):
         density_activation(torch.zeros(3), "exp2")
+    with pytest.raises(ValueError, match="exp2"):
+        inverse_density_activation(torch.ones(3), "exp2")

@@ -591,6 +591,41 @@ def test_extreme_grid_densities_are_finite(loaded_sphere, act, raw, bf16, sample
         assert float((out["rgb"] - bg).abs().max()) <= 1e-5
 
 
+def test_coarse_started_from_the_fine_sdf_stops_the_march_at_its_surface(loaded_sphere):
+    """The SDF's proposal started as the fine field's density (``GridField.start_from_field``,
+    ``--coarse-from-fine``): the coarse pass stops within a group of samples past the surface
+    instead of crossing the whole solid, and the fine pass still finds the same surface."""
+    from nerf.render.options import points_at
+    from nerf.render.sparse import coarse_samples, densities_until_opaque
+
+    fr = loaded_sphere.splits["val"]
+    o, d = image_rays(torch.from_numpy(fr.c2w[0]), fr.intrinsics(0), fr.width, fr.height)
+    model, cfg = _tiny_model(loaded_sphere, field="sdf", res_density=64, coarse_res_density=32, occupancy=False)
+    opts, bg = dataclasses.replace(cfg.render, n_fine_test=0), torch.ones(3)
+
+    def coarse_behind_the_surface(depth):
+        """Coarse samples evaluated per ray beyond the depth ``depth (n,)``."""
+        s = coarse_samples(model, o, d, opts, False)
+        pts = points_at(o[s.ray_indices], d[s.ray_indices], s.t_mid)
+        idx, _ = densities_until_opaque(model.coarse, pts, s, opts.early_stop)
+        behind = s.t_starts[idx] > depth[s.ray_indices[idx]]
+        return torch.bincount(s.ray_indices[idx][behind], minlength=len(o)).float()
+
+    with torch.no_grad():
+        before = render_rays(model, o, d, opts, background=bg)
+        hit = before["opacity"] > 0.5  # the field's start: a sphere of 0.8 of the box
+        behind_before = coarse_behind_the_surface(before["depth"])[hit].mean()
+        model.coarse.start_from_field(model.fine)
+        after = render_rays(model, o, d, opts, background=bg)
+        behind_after = coarse_behind_the_surface(before["depth"])[hit].mean()
+    assert 0.2 < float(hit.float().mean()) < 0.9
+    assert float(behind_before) > 15  # the whole chord through the sphere
+    # at most a group of 4, 8 or 16 samples past the surface
+    assert float(behind_after) < 0.7 * float(behind_before), (float(behind_before), float(behind_after))
+    assert bool((after["n_evals"][hit] <= before["n_evals"][hit]).all())
+    assert float((after["opacity"] - before["opacity"]).abs().mean()) < 0.01  # the same surface (edges: +-0.1)
+
+
 @pytest.mark.parametrize("bias", [1e4, -1e4])
 @pytest.mark.parametrize("bf16", [False, True])
 def test_extreme_mlp_densities_are_finite(loaded_sphere, bias, bf16):

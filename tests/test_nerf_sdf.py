@@ -123,6 +123,24 @@ def test_cell_max_density_bounds_the_density_in_every_cell(residual):
     assert bool((dens <= bound[cell[:, 0], cell[:, 1], cell[:, 2]] * (1 + 1e-5)).all())
 
 
+@pytest.mark.parametrize("act", ["softplus", "trunc_exp"])
+def test_coarse_grid_starts_as_the_fine_fields_density(act):
+    """``GridField.start_from_field``: at its vertices the coarse density is the fine SDF's
+    density where that is above the coarse grid's start, and the start elsewhere."""
+    fine = _field(res=33, width=1.0, residual=True)
+    aabb = fine.aabb
+    coarse = GridField(aabb, res_density=17, res_color=4, color_channels=4, hidden=8, density_act=act)
+    start = float(coarse.density(torch.zeros(1, 3)))
+    said = coarse.start_from_field(fine)
+    assert "coarse field" in said
+    x = grid_vertices(aabb, 17)
+    want = torch.maximum(fine.density(x).detach(), torch.tensor(start))
+    torch.testing.assert_close(coarse.density(x).detach(), want, rtol=1e-4, atol=1e-6)
+    inside, outside = torch.zeros(1, 3), torch.tensor([[0.95, 0.95, 0.95]])
+    assert float(coarse.density(inside)) > 100 * start  # inside the fine field's sphere: opaque
+    assert float(coarse.density(outside)) == pytest.approx(start, rel=1e-4)  # outside: unchanged
+
+
 def test_interval_thickness_of_the_field_is_that_of_its_distance():
     f = _field()
     g = torch.Generator().manual_seed(4)

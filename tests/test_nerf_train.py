@@ -331,6 +331,26 @@ def sdf_run_dir(data_dir, tmp_path_factory) -> Path:
     return out
 
 
+@pytest.mark.parametrize("coarse_from_fine", [True, False])
+def test_sdf_run_starts_its_proposal_on_the_visual_hull(data_dir, tmp_path, coarse_from_fine):
+    """``--coarse-from-fine``: after one step the coarse grid's density is the SDF's (which
+    starts as the sphere's visual hull) wherever the SDF is opaque; without it the coarse grid
+    starts empty everywhere."""
+    out = tmp_path / "run"
+    cfg = tiny_config(data_dir, out, iters=1, field="sdf", coarse_from_fine=coarse_from_fine)
+    train(cfg, overwrite=True, progress=False)
+    model = load_run(out).model
+    x = torch.rand(4000, 3, generator=torch.Generator().manual_seed(0)) * 2.2 - 1.1
+    with torch.no_grad():
+        coarse, fine = model.coarse.density(x), model.fine.density(x)
+    opaque = fine > 0.5 * float(fine.max())  # inside the hull
+    assert 0.2 < float(opaque.float().mean()) < 0.8
+    if coarse_from_fine:
+        torch.testing.assert_close(coarse[opaque], fine[opaque], rtol=0.3, atol=0.0)
+    else:
+        assert float(coarse.max()) < 0.05 * float(fine.max())
+
+
 def test_tiny_sdf_run_depth_on_the_sphere(sdf_run_dir):
     """The SDF field on the tiny run's setting: measured 0.71% (expected) / 0.73% (median) of the
     diagonal, against the density grid's 1.89 / 1.92% (its test above), at 28.9 dB (31.3); with

@@ -10,7 +10,8 @@ The renderer, the trainer and ``eval`` use a field through :class:`Field` only::
 and what a field needs of the others: its optimiser groups with their learning-rate scales
 (:meth:`FieldBase.param_groups`), its regularisers (:meth:`FieldBase.smoothness_loss`,
 :meth:`FieldBase.prior_loss`), its per-step schedule (:meth:`FieldBase.on_step`), its start from
-the training masks (:meth:`FieldBase.start_from_masks`), the opacity of an interval
+the training masks (:meth:`FieldBase.start_from_masks`) or from another field's density
+(:meth:`FieldBase.start_from_field`), the opacity of an interval
 (:meth:`FieldBase.interval_density`), its grid resolution and per-cell density bound.
 :class:`FieldBase` gives the defaults of a plain density field.
 """
@@ -89,6 +90,11 @@ class FieldBase(nn.Module):
         """Start the field from the training masks ``alpha (n, h, w)`` (and their colours ``rgb
         (n, h, w, 3)``, straight) seen by cameras ``c2w (n, 4, 4)``, ``intrinsics (n, 4)``;
         returns a line saying what was done, or None."""
+        return None
+
+    def start_from_field(self, other: FieldBase) -> str | None:
+        """Start the field's density as ``other``'s (the proposal from the surface that the fine
+        field started from); returns a line saying what was done, or None (not supported)."""
         return None
 
     def interval_density(self, pts_mid: Tensor, pts_edges: Tensor, deltas: Tensor) -> Tensor:

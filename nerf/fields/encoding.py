@@ -77,6 +77,18 @@ def density_activation(raw: Tensor, kind: str) -> Tensor:
     raise ValueError(f"unknown density activation {kind!r} (relu, softplus, trunc_exp)")
 
 
+def inverse_density_activation(sigma: Tensor, kind: str) -> Tensor:
+    """The raw value whose :func:`density_activation` is ``sigma (...) > 0`` (relu: itself;
+    softplus: ``log(expm1(sigma))``, computed stably; trunc_exp: ``log(sigma)``, at most 15)."""
+    if kind == "relu":
+        return sigma
+    if kind == "softplus":
+        return sigma + torch.log(-torch.expm1(-sigma))
+    if kind == "trunc_exp":
+        return torch.log(sigma).clamp(max=15.0)
+    raise ValueError(f"unknown density activation {kind!r} (relu, softplus, trunc_exp)")
+
+
 def box_scale(aabb: Tensor) -> Tensor:
     """World units per box unit (the largest half extent of ``aabb (2, 3)``)."""
     return (0.5 * (aabb[1] - aabb[0])).amax()

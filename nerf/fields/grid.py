@@ -17,6 +17,7 @@ from nerf.fields.encoding import (
     harmonic_dim,
     harmonic_embedding,
     harmonic_frequencies,
+    inverse_density_activation,
     normalize_to_box,
 )
 from nerf.fields.trilinear import cell_max, grid_read
@@ -115,6 +116,20 @@ class GridField(FieldBase):
         """
         raw = cell_max(self.density_grid[0, 0], resolution)  # (z, y, x) -> [ix, iy, iz]
         return density_activation(raw, self.density_act) * (self.res_density / 2.0) / box_scale(self.aabb)
+
+    @torch.no_grad()
+    def start_from_field(self, other) -> str:
+        """Set the density grid so that :meth:`density` at its vertices is ``other.density``
+        there, where that is above this grid's start (the empty space keeps it)."""
+        from nerf.fields.hull import grid_vertices
+
+        r = self.res_density
+        sigma = torch.cat([other.density(x) for x in grid_vertices(self.aabb, r).split(2**18)])
+        floor = density_activation(self.density_grid.detach(), self.density_act).view(-1)
+        per_voxel = torch.maximum(sigma.float() / self._per_world(), floor)
+        self.density_grid.copy_(inverse_density_activation(per_voxel, self.density_act).view_as(self.density_grid))
+        opaque = 100 * float((per_voxel > 1.0).float().mean())
+        return f"coarse field: starts as the fine field's density ({opaque:.1f}% of the box over 1 per voxel)"
 
     def smoothness_loss(self, crop: int, generator) -> Tensor | None:
         return self.tv_loss(crop, generator)

@@ -123,6 +123,11 @@ class TrainConfig:
         0.3,
         "weight of mip-NeRF 360's distortion loss on the fine weights (ray parameter in units of far - near; 0 = off)",
     )
+    coarse_from_fine: bool = _f(
+        True,
+        "where the fine field starts from the training masks (the SDF's visual hull), the coarse field's density "
+        "starts as the fine field's",
+    )
     occupancy: bool = _f(True, "skip empty space with an occupancy grid")
     occ_res: int = _f(0, "occupancy grid resolution (cells per side; 0 = res_density)")
     occ_every: int = _f(8, "update the occupancy grid every N steps")

@@ -238,10 +238,16 @@ def _start_fields_from_masks(loop: _Loop, verbose: bool) -> None:
     src = loop.src
     if loop.has_alpha and not loop.resumed:
         alpha = src.rgba[:, 3].view(src.n, src.h, src.w)
-        for f in loop.model.fields:
-            said = f.start_from_masks(src.c2w, src.K, alpha, src.rgba[:, :3].view(src.n, src.h, src.w, 3))
-            if verbose and said:
-                print(said, file=sys.stderr)
+        rgb = src.rgba[:, :3].view(src.n, src.h, src.w, 3)
+        model = loop.model
+        said = [model.fine.start_from_masks(src.c2w, src.K, alpha, rgb)]
+        if said[0] is not None and loop.cfg.coarse_from_fine:  # the proposal starts on that surface
+            said.append(model.coarse.start_from_field(model.fine))
+        else:
+            said.append(model.coarse.start_from_masks(src.c2w, src.K, alpha, rgb))
+        for line in said:
+            if verbose and line:
+                print(line, file=sys.stderr)
     if verbose and not loop.has_alpha and (loop.cfg.opacity_weight > 0 or loop.cfg.random_background):
         print("the training images have no transparent pixels: opacity loss and random background off", file=sys.stderr)
 
