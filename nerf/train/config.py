@@ -124,7 +124,7 @@ class TrainConfig:
         "weight of mip-NeRF 360's distortion loss on the fine weights (ray parameter in units of far - near; 0 = off)",
     )
     coarse_from_fine: bool = _f(
-        True,
+        False,
         "where the fine field starts from the training masks (the SDF's visual hull), the coarse field's density "
         "starts as the fine field's",
     )
