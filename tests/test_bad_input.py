@@ -489,7 +489,7 @@ CASES = {
     "rays_0": _flag_case("--rays", 0),
     "rays_neg": _flag_case("--rays", -5),
     "iters_neg": _flag_case("--iters", -1, "must be >= 0"),
-    "sdf_width_end_0": _flag_case("--sdf-width-end", 0.0),
+    "sdf_width_end_neg": _flag_case("--sdf-width-end", -0.1),
     "sdf_width_start_neg": _flag_case("--sdf-width-start", -1.0),
     "sdf_dense_sampler": case_sdf_dense_sampler,
     "make_scene_size_0": case_make_scene_size_0,

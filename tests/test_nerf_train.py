@@ -91,7 +91,9 @@ def test_run_directory_files(run_dir):
     cfg_json = json.loads((run_dir / "config.json").read_text())
     # every field, the render options flat beside the others (their flags' names)
     own = {f.name for f in dataclasses.fields(TrainConfig)} - {"render"}
-    assert set(cfg_json) == own | {f.name for f in dataclasses.fields(RenderOptions)}
+    # and the rule of each setting left to the data (the tiny run sets every grid resolution)
+    assert set(cfg_json) == own | {f.name for f in dataclasses.fields(RenderOptions)} | {"derived"}
+    assert list(cfg_json["derived"]) == ["sdf_width_end"]
     cfg = config_from_dict(cfg_json, "config.json")
     assert cfg.iters == TRAIN_STEPS and cfg.rays == TINY["rays"] and cfg.res_density == TINY["res_density"]
 
@@ -109,7 +111,7 @@ def test_run_directory_files(run_dir):
     assert ckpts and ckpts[0].name == f"ckpt_{TRAIN_STEPS:07d}.pt"
     data = read_checkpoint(ckpts[0])
     assert data["step"] == TRAIN_STEPS
-    assert data["config"] == cfg_json
+    assert data["config"] == {k: v for k, v in cfg_json.items() if k != "derived"}  # the fields, not the rules
     r = load_run(run_dir)
     assert r.step == TRAIN_STEPS and not r.model.training
     assert int(r.model.occupancy.n_updates) > 0

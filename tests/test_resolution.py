@@ -15,10 +15,12 @@ from nerf.train.config import TrainConfig
 from nerf.train.resolution import (
     MAX_RES,
     MIN_RES,
+    SDF_WIDTH_END,
     fixed_resolutions,
     grid_resolution,
     pixel_footprint,
     resolve_resolutions,
+    sdf_width_end,
 )
 
 BOX = np.array([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
@@ -95,7 +97,8 @@ def test_set_values_are_kept_and_the_other_grids_follow_the_fine_one():
         36,
         144,
     )
-    assert set(derived) == {"res_density", "res_color", "coarse_res_density", "coarse_res_color", "occ_res"}
+    grids = {"res_density", "res_color", "coarse_res_density", "coarse_res_color", "occ_res"}
+    assert set(derived) == grids | {"sdf_width_end"}
     assert derived["res_density"].startswith("144: box side 2")
     given, derived = resolve_resolutions(TrainConfig(res_density=96, occ_res=50), c2w, fx, fy, BOX)
     assert (given.res_density, given.res_color, given.occ_res) == (96, 48, 50)
@@ -103,7 +106,45 @@ def test_set_values_are_kept_and_the_other_grids_follow_the_fine_one():
         "res_density" not in derived and "occ_res" not in derived and derived["res_color"] == "48: res_density 96 x 0.5"
     )
     full = fixed_resolutions(TrainConfig(), 128)
+    assert full.sdf_width_end == SDF_WIDTH_END
     assert resolve_resolutions(full, c2w, fx, fy, BOX) == (full, {})
+
+
+@pytest.mark.parametrize(
+    ("focal", "image_px", "res_density", "expected"),
+    [
+        # f 200: the rule's own 144^3 grid: a fifth of a voxel
+        (200.0, 0, 0, 0.2),
+        # f 100 (datagen's framing at about 64 px): 70.7 by the pixels, rounded 72; the floor's
+        # 128^3 is 1.78x finer: the surface keeps 0.2 of the rule's voxel, 0.356 of the floor's
+        (100.0, 0, 0, 0.356),
+        # the same cameras' 64 px images bound the grid the pixels ask for at 64: 0.4
+        (100.0, 64, 0, 0.4),
+        # a given 256^3 grid on cameras that ask for 144: as thick in world units as 0.2 of theirs
+        (200.0, 0, 256, 0.356),
+        # a coarser given grid is not made thinner than 0.2 of its own voxel
+        (200.0, 0, 64, 0.2),
+    ],
+)
+def test_the_sdf_surface_keeps_its_world_thickness_on_a_grid_finer_than_the_pixels(
+    focal, image_px, res_density, expected
+):
+    c2w, fx, fy = ring(100, 4.0, focal)
+    cfg, derived = resolve_resolutions(TrainConfig(res_density=res_density), c2w, fx, fy, BOX, image_px)
+    assert cfg.sdf_width_end == pytest.approx(expected, abs=1e-9)
+    assert derived["sdf_width_end"].startswith(f"{expected}: 0.2 voxels")
+    assert ("finer than the pixels" in derived["sdf_width_end"]) == (expected > 0.2)
+    res = res_density or cfg.res_density
+    assert sdf_width_end(res, c2w, fx, fy, BOX, image_px)[0] == cfg.sdf_width_end
+    # in world units the final surface is never thinner than 0.2 of a voxel of the pixels' grid
+    free = 8 * round(min(math.sqrt(2) * 2.0 / (4.0 / focal), image_px or math.inf) / 8)
+    assert cfg.sdf_width_end / res >= 0.2 / free - 1e-3 / res
+
+
+def test_a_given_sdf_width_is_kept(sphere_dataset):
+    c2w, fx, fy = ring(100, 4.0, 100.0)
+    cfg, derived = resolve_resolutions(TrainConfig(sdf_width_end=0.5), c2w, fx, fy, BOX, 64)
+    assert cfg.sdf_width_end == 0.5 and "sdf_width_end" not in derived
 
 
 def test_a_model_without_resolutions_says_how_to_get_them():
@@ -122,6 +163,8 @@ def test_the_run_records_the_rule_and_its_config_loads_back(sphere_dataset, tmp_
     saved = json.loads((run / "config.json").read_text())
     assert saved["res_density"] == 128 and saved["occ_res"] == 128 and saved["coarse_res_color"] == 32
     assert saved["derived"]["res_density"].startswith("128: box side")
+    # datagen's 32 px sphere asks for a 32^3 grid (its images bound it): the 128^3 floor's surface ends 4x as thick
+    assert saved["sdf_width_end"] == 0.8 and saved["derived"]["sdf_width_end"].startswith(f"{saved['sdf_width_end']}: ")
     from nerf.cli import main
 
     again = tmp_path / "again"
@@ -141,3 +184,17 @@ def test_a_resolution_out_of_range_is_one_error(sphere_dataset, tmp_path, value)
 
     with pytest.raises(UserError, match=f"--res-color: must be 0 .from the data. or 2 to {4 * MAX_RES}, got {value}"):
         train(tiny_config(sphere_dataset, tmp_path / "r", iters=1, res_color=value), progress=False)
+
+
+def test_an_sdf_run_narrows_to_the_width_from_the_data(sphere_dataset, tmp_path):
+    """The rule's width is the one the SDF field ends its schedule at (datagen's 32 px sphere on
+    the 128^3 floor: 0.8 voxel, not the 0.2 of a grid as coarse as its pixels)."""
+    from nerf.train.checkpoint import load_run
+
+    unset = dict(res_density=0, res_color=0, coarse_res_density=0, coarse_res_color=0, occ_res=0)
+    run = tmp_path / "sdf"
+    train(tiny_config(sphere_dataset, run, iters=3, field="sdf", sdf_width_steps=2, **unset), progress=False)
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["res_density"] == MIN_RES and saved["sdf_width_end"] == 0.8
+    fine = load_run(run).model.fine
+    assert fine.schedule[1] == 0.8 and float(fine.width) == pytest.approx(0.8)

@@ -81,7 +81,11 @@ class TrainConfig:
         1e-5, "grid: weight of the density grids' total-variation loss (sdf: the coarse one; 0 = off)"
     )
     sdf_width_start: float = _f(1.0, "sdf: thickness of the surface (1 / NeuS's sharpness) at step 0, in voxels")
-    sdf_width_end: float = _f(0.2, "sdf: thickness of the surface from sdf_width_steps on, in voxels")
+    sdf_width_end: float = _f(
+        0.0,
+        "sdf: thickness of the surface from sdf_width_steps on, in voxels; 0 = from the data: 0.2 voxels of the grid "
+        "the pixels ask for, more where the grid is finer than that (the 128^3 floor at 64 px; nerf.train.resolution)",
+    )
     sdf_width_steps: int = _f(
         0,
         "sdf: steps over which the thickness narrows linearly from start to end; 0 = over the first third of the "

@@ -31,6 +31,14 @@ pixels sees one pixel as ``p = d / f`` world units there: the pixel footprint.
 
 The other grids follow by the ratios the 128 px default always had (:data:`RATIOS`): colour and
 coarse density at half, coarse colour at a quarter, the occupancy grid at the fine grid's.
+
+The SDF field's final surface thickness (``sdf_width_end``, in voxels, 0 = from the data) is
+:data:`SDF_WIDTH_END` voxels of the grid the pixels ask for: ``0.2 * max(1, r / r_free)`` voxels
+of the chosen ``r^3`` grid, where ``r_free = min(r_pix, image px)``, rounded to a multiple of 8,
+is the rule without its floor. Where the floor (or a ``--res-density``) makes the grid finer
+than the pixels, the surface keeps its thickness in world units instead of narrowing to a fifth
+of a voxel no pixel resolves: at 64 px on the 128^3 floor, 0.2 voxel let the validation PSNR
+peak at step 100 and fall by 1-2 dB (docs/benchmarks.md).
 """
 
 from __future__ import annotations
@@ -43,8 +51,10 @@ import numpy as np
 MIN_RES = 128  # the rule's floor (a flag may set any resolution from 2 up)
 MAX_RES = 256
 MIN_RAYS_PER_VOXEL = 7.5
+SDF_WIDTH_END = 0.2  # voxels of the grid the pixels ask for: the final thickness of the SDF's surface
 VOXELS_PER_FOOTPRINT = math.sqrt(2.0)
 GRID_FIELDS = ("res_density", "res_color", "coarse_res_density", "coarse_res_color", "occ_res")
+DATA_FIELDS = GRID_FIELDS + ("sdf_width_end",)  # every setting whose 0 means "from the data"
 
 
 def pixel_footprint(c2w: np.ndarray, fx: np.ndarray, fy: np.ndarray, aabb: np.ndarray) -> float:
@@ -70,30 +80,60 @@ def _round8(x: float) -> int:
     return int(min(MAX_RES, max(MIN_RES, 8 * round(x / 8))))  # the floor wins over the image bound
 
 
+def _rule(c2w: np.ndarray, fx: np.ndarray, fy: np.ndarray, aabb: np.ndarray, image_px: int = 0) -> dict:
+    """The rule's terms: ``side`` and ``foot`` (world units), ``n_views``, and the resolutions
+    ``by_pixels``, ``by_rays`` and ``by_image`` (inf without ``image_px``) before the floor."""
+    box = np.asarray(aabb, np.float64)
+    side = float((box[1] - box[0]).max())
+    foot = pixel_footprint(c2w, fx, fy, box)
+    across = side / max(foot, 1e-12)  # footprints across the box
+    n_views = len(c2w)
+    return dict(
+        side=side,
+        foot=foot,
+        n_views=n_views,
+        by_pixels=VOXELS_PER_FOOTPRINT * across,
+        by_rays=across * math.sqrt(n_views / (4.0 * MIN_RAYS_PER_VOXEL)),
+        by_image=float(image_px) if image_px > 0 else float("inf"),
+    )
+
+
 def grid_resolution(
     c2w: np.ndarray, fx: np.ndarray, fy: np.ndarray, aabb: np.ndarray, image_px: int = 0
 ) -> tuple[int, str]:
     """The fine grid's resolution for these training cameras, and the rule that chose it (one
     line for ``config.json``). Arguments as :func:`pixel_footprint`; ``image_px``: the images'
     larger side in pixels, a bound on the grid when positive."""
-    box = np.asarray(aabb, np.float64)
-    side = float((box[1] - box[0]).max())
-    foot = pixel_footprint(c2w, fx, fy, box)
-    across = side / max(foot, 1e-12)  # footprints across the box
-    by_pixels = VOXELS_PER_FOOTPRINT * across
-    n_views = len(c2w)
-    by_rays = across * math.sqrt(n_views / (4.0 * MIN_RAYS_PER_VOXEL))
-    by_image = float(image_px) if image_px > 0 else float("inf")
+    t = _rule(c2w, fx, fy, aabb, image_px)
+    by_pixels, by_rays, by_image = t["by_pixels"], t["by_rays"], t["by_image"]
     res = _round8(min(by_pixels, by_rays, by_image))
     why = (
-        f"box side {side:.4g} / pixel footprint {foot:.4g} at the box centre (median of {n_views} training cameras)"
-        f" x {VOXELS_PER_FOOTPRINT:.3g} voxels per footprint = {by_pixels:.1f}"
+        f"box side {t['side']:.4g} / pixel footprint {t['foot']:.4g} at the box centre (median of {t['n_views']} "
+        f"training cameras) x {VOXELS_PER_FOOTPRINT:.3g} voxels per footprint = {by_pixels:.1f}"
     )
     if by_rays < min(by_pixels, by_image):
-        why += f", capped at {by_rays:.1f} for {MIN_RAYS_PER_VOXEL:g} rays per surface voxel from {n_views} views"
+        why += f", capped at {by_rays:.1f} for {MIN_RAYS_PER_VOXEL:g} rays per surface voxel from {t['n_views']} views"
     elif by_image < by_pixels:
         why += f", capped at the images' {image_px} px"
     return res, why + f"; rounded to a multiple of 8 in [{MIN_RES}, {MAX_RES}]"
+
+
+def sdf_width_end(
+    res: int, c2w: np.ndarray, fx: np.ndarray, fy: np.ndarray, aabb: np.ndarray, image_px: int = 0
+) -> tuple[float, str]:
+    """The SDF surface's final thickness in voxels of an ``res^3`` grid for these cameras, and
+    its rule: :data:`SDF_WIDTH_END` voxels of the grid the pixels ask for, ``min(r_pix, image
+    px)`` rounded to a multiple of 8 without the floor, never less than :data:`SDF_WIDTH_END`
+    voxels of ``res``."""
+    t = _rule(c2w, fx, fy, aabb, image_px)
+    free = max(8, 8 * round(min(t["by_pixels"], t["by_image"], 8 * MAX_RES) / 8))  # rounded, no floor
+    ratio = max(1.0, res / free)
+    width = round(SDF_WIDTH_END * ratio, 3)
+    why = f"{SDF_WIDTH_END:g} voxels"
+    if ratio > 1.0:
+        why += f" x {res} / {free} (the grid is finer than the pixels ask: {t['by_pixels']:.1f} by the footprint"
+        why += f", {image_px} px images)" if image_px > 0 else ")"
+    return width, why
 
 
 # each grid's resolution as a fraction of the fine density grid's (the 128 px default's ratios)
@@ -101,20 +141,24 @@ RATIOS = {"res_density": 1.0, "res_color": 0.5, "coarse_res_density": 0.5, "coar
 
 
 def unset_resolutions(cfg) -> list[str]:
-    """The grid resolutions of ``cfg`` left to the data (0), in :data:`GRID_FIELDS` order."""
-    return [k for k in GRID_FIELDS if getattr(cfg, k) == 0]
+    """The settings of ``cfg`` left to the data (0), in :data:`DATA_FIELDS` order."""
+    return [k for k in DATA_FIELDS if getattr(cfg, k) == 0]
 
 
 def fixed_resolutions(cfg, res: int):
     """``cfg`` with its unset (0) grid resolutions derived from a fine resolution ``res`` by
-    :data:`RATIOS` (at least 8)."""
-    unset = {k: max(8, int(round(res * RATIOS[k]))) for k in unset_resolutions(cfg)}
+    :data:`RATIOS` (at least 8), and an unset ``sdf_width_end`` at :data:`SDF_WIDTH_END` (no
+    cameras to read)."""
+    unset: dict[str, float] = {k: max(8, int(round(res * RATIOS[k]))) for k in unset_resolutions(cfg) if k in RATIOS}
+    if cfg.sdf_width_end == 0:
+        unset["sdf_width_end"] = SDF_WIDTH_END
     return dataclasses.replace(cfg, **unset) if unset else cfg
 
 
 def resolve_resolutions(cfg, c2w: np.ndarray, fx: np.ndarray, fy: np.ndarray, aabb: np.ndarray, image_px: int = 0):
-    """``(cfg, derived)``: ``cfg`` with its unset grid resolutions chosen for these training
-    cameras (:func:`grid_resolution`), and ``{field: "value: rule"}`` for each one chosen."""
+    """``(cfg, derived)``: ``cfg`` with its unset grid resolutions (and SDF width) chosen for these
+    training cameras (:func:`grid_resolution`, :func:`sdf_width_end`), and ``{field: "value:
+    rule"}`` for each one chosen."""
     unset = unset_resolutions(cfg)
     if not unset:
         return cfg, {}
@@ -122,8 +166,10 @@ def resolve_resolutions(cfg, c2w: np.ndarray, fx: np.ndarray, fy: np.ndarray, aa
         res, why = cfg.res_density, "given"
     else:
         res, why = grid_resolution(c2w, fx, fy, aabb, image_px)
+    width, width_why = sdf_width_end(res, c2w, fx, fy, aabb, image_px)
     out = fixed_resolutions(cfg, res)
-    derived = {
-        k: f"{getattr(out, k)}: " + (why if k == "res_density" else f"res_density {res} x {RATIOS[k]:g}") for k in unset
-    }
+    if cfg.sdf_width_end == 0:
+        out = dataclasses.replace(out, sdf_width_end=width)
+    rules = {"res_density": why, "sdf_width_end": width_why}
+    derived = {k: f"{getattr(out, k)}: " + rules.get(k, f"res_density {res} x {RATIOS.get(k, 0):g}") for k in unset}
     return out, derived

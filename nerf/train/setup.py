@@ -169,9 +169,10 @@ def check_config(cfg: TrainConfig) -> None:
         raise UserError(f"--n-fine-test: must be >= 0 (0 = --n-fine), got {cfg.render.n_fine_test}")
     if not cfg.render.march_step > 0:
         raise UserError(f"--march-step: must be positive, got {cfg.render.march_step}")
-    for name in ("sdf_width_start", "sdf_width_end"):
-        if not getattr(cfg, name) > 0:
-            raise UserError(f"--{name.replace('_', '-')}: must be positive, got {getattr(cfg, name)}")
+    if not cfg.sdf_width_start > 0:
+        raise UserError(f"--sdf-width-start: must be positive, got {cfg.sdf_width_start}")
+    if not cfg.sdf_width_end >= 0:
+        raise UserError(f"--sdf-width-end: must be positive, or 0 (from the data), got {cfg.sdf_width_end}")
     if cfg.field == "sdf" and cfg.render.sampler != "sparse":
         raise UserError(
             "--sampler: the sdf field renders with the sparse sampler only (NeuS's opacity needs interval edges)"
