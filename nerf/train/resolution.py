@@ -76,8 +76,8 @@ def pixel_footprint(c2w: np.ndarray, fx: np.ndarray, fy: np.ndarray, aabb: np.nd
     return float(np.median(dist / np.maximum(focal, 1e-12)))
 
 
-def _round8(x: float) -> int:
-    return int(min(MAX_RES, max(MIN_RES, 8 * round(x / 8))))  # the floor wins over the image bound
+def _round8(x: float, lo: int = MIN_RES, hi: int = MAX_RES) -> int:
+    return int(min(hi, max(lo, 8 * round(x / 8))))  # the floor wins over the image bound
 
 
 def _rule(c2w: np.ndarray, fx: np.ndarray, fy: np.ndarray, aabb: np.ndarray, image_px: int = 0) -> dict:
@@ -126,7 +126,7 @@ def sdf_width_end(
     px)`` rounded to a multiple of 8 without the floor, never less than :data:`SDF_WIDTH_END`
     voxels of ``res``."""
     t = _rule(c2w, fx, fy, aabb, image_px)
-    free = max(8, 8 * round(min(t["by_pixels"], t["by_image"], 8 * MAX_RES) / 8))  # rounded, no floor
+    free = _round8(min(t["by_pixels"], t["by_image"]), lo=8, hi=8 * MAX_RES)  # rounded, no floor
     ratio = max(1.0, res / free)
     width = round(SDF_WIDTH_END * ratio, 3)
     why = f"{SDF_WIDTH_END:g} voxels"
@@ -166,10 +166,12 @@ def resolve_resolutions(cfg, c2w: np.ndarray, fx: np.ndarray, fy: np.ndarray, aa
         res, why = cfg.res_density, "given"
     else:
         res, why = grid_resolution(c2w, fx, fy, aabb, image_px)
-    width, width_why = sdf_width_end(res, c2w, fx, fy, aabb, image_px)
-    out = fixed_resolutions(cfg, res)
+    out, rules = fixed_resolutions(cfg, res), {"res_density": why}
     if cfg.sdf_width_end == 0:
+        width, rules["sdf_width_end"] = sdf_width_end(res, c2w, fx, fy, aabb, image_px)
         out = dataclasses.replace(out, sdf_width_end=width)
-    rules = {"res_density": why, "sdf_width_end": width_why}
-    derived = {k: f"{getattr(out, k)}: " + rules.get(k, f"res_density {res} x {RATIOS.get(k, 0):g}") for k in unset}
+    for k in unset:
+        if k not in rules:
+            rules[k] = f"res_density {res} x {RATIOS[k]:g}"
+    derived = {k: f"{getattr(out, k)}: {rules[k]}" for k in unset}
     return out, derived
