@@ -14,8 +14,10 @@ from nerf.train import train
 from nerf.train.config import TrainConfig
 from nerf.train.resolution import (
     MAX_RES,
+    MIN_COLOR_RES,
     MIN_RES,
     SDF_WIDTH_END,
+    color_resolution,
     fixed_resolutions,
     grid_resolution,
     pixel_footprint,
@@ -141,6 +143,35 @@ def test_the_sdf_surface_keeps_its_world_thickness_on_a_grid_finer_than_the_pixe
     assert cfg.sdf_width_end / res >= 0.2 / free - 1e-3 / res
 
 
+@pytest.mark.parametrize(
+    ("n_views", "expected"),
+    [
+        # f 100 at distance 4: 50 footprints across the box. 100 views put 91.3 rays' worth across
+        # (50 x sqrt(100 / 30)): the colour grids keep half and a quarter of the 128^3 floor
+        (100, (64, 32)),
+        # 30 views: 50.0 -> 48, under the floor's 64: the fine colour grid is capped, the coarse keeps 32
+        (30, (48, 32)),
+        # 8 views: 25.8 -> 24 caps both colour grids
+        (8, (24, 24)),
+        # 2 views: 12.9, at least MIN_COLOR_RES
+        (2, (MIN_COLOR_RES, MIN_COLOR_RES)),
+    ],
+)
+def test_colour_grids_are_no_finer_than_their_rays_pin(n_views, expected):
+    c2w, fx, fy = ring(n_views, 4.0, 100.0)
+    cfg, derived = resolve_resolutions(TrainConfig(), c2w, fx, fy, BOX, 64)
+    assert cfg.res_density == MIN_RES  # the density grid keeps its floor
+    assert (cfg.res_color, cfg.coarse_res_color) == expected
+    for name, value, ratio in (("res_color", expected[0], 64), ("coarse_res_color", expected[1], 32)):
+        assert derived[name].startswith(f"{value}: res_density 128 x ")
+        assert ("capped at" in derived[name]) == (value < ratio)
+        assert color_resolution(name, 128, c2w, fx, fy, BOX, 64) == (value, derived[name].split(": ", 1)[1])
+    # given grids are kept, and a given fine density grid is the one the ratios read
+    kept, said = resolve_resolutions(TrainConfig(res_color=64, res_density=96), c2w, fx, fy, BOX, 64)
+    assert kept.res_color == 64 and "res_color" not in said
+    assert kept.coarse_res_color == min(24, max(MIN_COLOR_RES, 8 * round(50 * math.sqrt(n_views / 30) / 8)))
+
+
 def test_a_given_sdf_width_is_kept(sphere_dataset):
     c2w, fx, fy = ring(100, 4.0, 100.0)
     cfg, derived = resolve_resolutions(TrainConfig(sdf_width_end=0.5), c2w, fx, fy, BOX, 64)
@@ -161,8 +192,10 @@ def test_the_run_records_the_rule_and_its_config_loads_back(sphere_dataset, tmp_
     run = tmp_path / "run"
     train(tiny_config(sphere_dataset, run, iters=2, **unset), overwrite=True, progress=False)
     saved = json.loads((run / "config.json").read_text())
-    assert saved["res_density"] == 128 and saved["occ_res"] == 128 and saved["coarse_res_color"] == 32
+    assert saved["res_density"] == 128 and saved["occ_res"] == 128
     assert saved["derived"]["res_density"].startswith("128: box side")
+    # its few views pin no finer colour than 24^3 (below the floor's 64 and 32)
+    assert saved["res_color"] == saved["coarse_res_color"] == 24 and "capped at" in saved["derived"]["res_color"]
     # datagen's 32 px sphere asks for a 32^3 grid (its images bound it): the 128^3 floor's surface ends 4x as thick
     assert saved["sdf_width_end"] == 0.8 and saved["derived"]["sdf_width_end"].startswith(f"{saved['sdf_width_end']}: ")
     from nerf.cli import main

@@ -72,9 +72,14 @@ class TrainConfig:
         "grid: resolution of the fine density grid; 0 = from the data: sqrt(2) voxels per training pixel's footprint"
         " at the scene, fewer for few views, at most the image's pixels, in [128, 256] (nerf.train.resolution)",
     )
-    res_color: int = _f(0, "grid: resolution of the fine colour-feature grid (0 = res_density / 2)")
+    res_color: int = _f(
+        0, "grid: resolution of the fine colour-feature grid (0 = res_density / 2, at most what the training rays pin)"
+    )
     coarse_res_density: int = _f(0, "grid: resolution of the coarse density grid (0 = res_density / 2)")
-    coarse_res_color: int = _f(0, "grid: resolution of the coarse colour-feature grid (0 = res_density / 4)")
+    coarse_res_color: int = _f(
+        0,
+        "grid: resolution of the coarse colour-feature grid (0 = res_density / 4, at most what the training rays pin)",
+    )
     color_channels: int = _f(12, "grid: feature channels of the colour grid")
     grid_hidden: int = _f(64, "grid: width of the colour MLP")
     tv_weight: float = _f(

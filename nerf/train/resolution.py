@@ -30,7 +30,10 @@ pixels sees one pixel as ``p = d / f`` world units there: the pixel footprint.
   over the dense grids, a cost of ``r^3``).
 
 The other grids follow by the ratios the 128 px default always had (:data:`RATIOS`): colour and
-coarse density at half, coarse colour at a quarter, the occupancy grid at the fine grid's.
+coarse density at half, coarse colour at a quarter, the occupancy grid at the fine grid's. The
+colour grids are also capped at the few-views bound (rounded to 8, at least
+:data:`MIN_COLOR_RES`; :func:`color_resolution`): the floor's argument is one of geometry, and at
+64 px with 30 views a 64^3 colour grid is finer than its rays pin.
 
 The SDF field's final surface thickness (``sdf_width_end``, in voxels, 0 = from the data) is
 :data:`SDF_WIDTH_END` voxels of the grid the pixels ask for: ``0.2 * max(1, r / r_free)`` voxels
@@ -51,6 +54,7 @@ import numpy as np
 MIN_RES = 128  # the rule's floor (a flag may set any resolution from 2 up)
 MAX_RES = 256
 MIN_RAYS_PER_VOXEL = 7.5
+MIN_COLOR_RES = 16  # the colour grids' least resolution under the rays-per-voxel cap
 SDF_WIDTH_END = 0.2  # voxels of the grid the pixels ask for: the final thickness of the SDF's surface
 VOXELS_PER_FOOTPRINT = math.sqrt(2.0)
 GRID_FIELDS = ("res_density", "res_color", "coarse_res_density", "coarse_res_color", "occ_res")
@@ -136,6 +140,26 @@ def sdf_width_end(
     return width, why
 
 
+def color_resolution(
+    name: str, res: int, c2w: np.ndarray, fx: np.ndarray, fy: np.ndarray, aabb: np.ndarray, image_px: int = 0
+) -> tuple[int, str]:
+    """A colour grid's resolution (``name``: ``res_color`` or ``coarse_res_color``) for an
+    ``res^3`` fine grid and these cameras, and its rule: :data:`RATIOS` of ``res``, capped at the
+    rays-per-voxel bound (``by_rays``, rounded to 8, at least :data:`MIN_COLOR_RES`). The density
+    grid keeps its 128 floor under that bound (the views' sub-pixel offsets pin its geometry); a
+    colour grid has no such floor, so with few views it is not finer than its rays can pin."""
+    ratio = max(8, int(round(res * RATIOS[name])))
+    t = _rule(c2w, fx, fy, aabb, image_px)
+    cap = _round8(t["by_rays"], lo=MIN_COLOR_RES, hi=MAX_RES)
+    why = f"res_density {res} x {RATIOS[name]:g}"
+    if cap < ratio:
+        return cap, why + (
+            f" = {ratio}, capped at {t['by_rays']:.1f} for {MIN_RAYS_PER_VOXEL:g} rays per surface voxel"
+            f" from {t['n_views']} views"
+        )
+    return ratio, why
+
+
 # each grid's resolution as a fraction of the fine density grid's (the 128 px default's ratios)
 RATIOS = {"res_density": 1.0, "res_color": 0.5, "coarse_res_density": 0.5, "coarse_res_color": 0.25, "occ_res": 1.0}
 
@@ -167,6 +191,10 @@ def resolve_resolutions(cfg, c2w: np.ndarray, fx: np.ndarray, fy: np.ndarray, aa
     else:
         res, why = grid_resolution(c2w, fx, fy, aabb, image_px)
     out, rules = fixed_resolutions(cfg, res), {"res_density": why}
+    for k in ("res_color", "coarse_res_color"):
+        if getattr(cfg, k) == 0:
+            value, rules[k] = color_resolution(k, res, c2w, fx, fy, aabb, image_px)
+            out = dataclasses.replace(out, **{k: value})
     if cfg.sdf_width_end == 0:
         width, rules["sdf_width_end"] = sdf_width_end(res, c2w, fx, fy, aabb, image_px)
         out = dataclasses.replace(out, sdf_width_end=width)
