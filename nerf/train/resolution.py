@@ -148,7 +148,7 @@ def color_resolution(
     rays-per-voxel bound (``by_rays``, rounded to 8, at least :data:`MIN_COLOR_RES`). The density
     grid keeps its 128 floor under that bound (the views' sub-pixel offsets pin its geometry); a
     colour grid has no such floor, so with few views it is not finer than its rays can pin."""
-    ratio = max(8, int(round(res * RATIOS[name])))
+    ratio = _by_ratio(name, res)
     t = _rule(c2w, fx, fy, aabb, image_px)
     cap = _round8(t["by_rays"], lo=MIN_COLOR_RES, hi=MAX_RES)
     why = f"res_density {res} x {RATIOS[name]:g}"
@@ -164,6 +164,11 @@ def color_resolution(
 RATIOS = {"res_density": 1.0, "res_color": 0.5, "coarse_res_density": 0.5, "coarse_res_color": 0.25, "occ_res": 1.0}
 
 
+def _by_ratio(name: str, res: int) -> int:
+    """Grid ``name``'s resolution by :data:`RATIOS` of a fine resolution ``res`` (at least 8)."""
+    return max(8, int(round(res * RATIOS[name])))
+
+
 def unset_resolutions(cfg) -> list[str]:
     """The settings of ``cfg`` left to the data (0), in :data:`DATA_FIELDS` order."""
     return [k for k in DATA_FIELDS if getattr(cfg, k) == 0]
@@ -173,7 +178,7 @@ def fixed_resolutions(cfg, res: int):
     """``cfg`` with its unset (0) grid resolutions derived from a fine resolution ``res`` by
     :data:`RATIOS` (at least 8), and an unset ``sdf_width_end`` at :data:`SDF_WIDTH_END` (no
     cameras to read)."""
-    unset: dict[str, float] = {k: max(8, int(round(res * RATIOS[k]))) for k in unset_resolutions(cfg) if k in RATIOS}
+    unset: dict[str, float] = {k: _by_ratio(k, res) for k in unset_resolutions(cfg) if k in RATIOS}
     if cfg.sdf_width_end == 0:
         unset["sdf_width_end"] = SDF_WIDTH_END
     return dataclasses.replace(cfg, **unset) if unset else cfg
