@@ -130,15 +130,15 @@ def test_coarse_grid_starts_as_the_fine_fields_density(act):
     fine = _field(res=33, width=1.0, residual=True)
     aabb = fine.aabb
     coarse = GridField(aabb, res_density=17, res_color=4, color_channels=4, hidden=8, density_act=act)
-    start = float(coarse.density(torch.zeros(1, 3)))
+    start = float(coarse.density(torch.zeros(1, 3)).detach())
     said = coarse.start_from_field(fine)
     assert "coarse field" in said
     x = grid_vertices(aabb, 17)
     want = torch.maximum(fine.density(x).detach(), torch.tensor(start))
     torch.testing.assert_close(coarse.density(x).detach(), want, rtol=1e-4, atol=1e-6)
     inside, outside = torch.zeros(1, 3), torch.tensor([[0.95, 0.95, 0.95]])
-    assert float(coarse.density(inside)) > 100 * start  # inside the fine field's sphere: opaque
-    assert float(coarse.density(outside)) == pytest.approx(start, rel=1e-4)  # outside: unchanged
+    assert float(coarse.density(inside).detach()) > 100 * start  # inside the fine field's sphere: opaque
+    assert float(coarse.density(outside).detach()) == pytest.approx(start, rel=1e-4)  # outside: unchanged
 
 
 def test_interval_thickness_of_the_field_is_that_of_its_distance():
