@@ -12,7 +12,8 @@ and what a field needs of the others: its optimiser groups with their learning-r
 :meth:`FieldBase.prior_loss`), its per-step schedule (:meth:`FieldBase.on_step`), its start from
 the training masks (:meth:`FieldBase.start_from_masks`) or from another field's density
 (:meth:`FieldBase.start_from_field`), the opacity of an interval
-(:meth:`FieldBase.interval_density`), its grid resolution and per-cell density bound.
+(:meth:`FieldBase.interval_density`), its grid resolution, per-cell density bound and the cells
+no ray sees through (:meth:`FieldBase.hidden_cells`).
 :class:`FieldBase` gives the defaults of a plain density field.
 """
 
@@ -57,6 +58,8 @@ class Field(Protocol):
     def cell_max_density(self, resolution: int) -> Tensor | None: ...
 
     def zero_level_density(self) -> float | None: ...
+
+    def hidden_cells(self, resolution: int, transmittance: float) -> Tensor | None: ...
 
 
 class FieldBase(nn.Module):
@@ -119,4 +122,10 @@ class FieldBase(nn.Module):
 
     def zero_level_density(self) -> float | None:
         """The density of the field's surface (marching cubes' iso-level), or None if it has none."""
+        return None
+
+    def hidden_cells(self, resolution: int, transmittance: float) -> Tensor | None:
+        """The cells of a ``resolution^3`` grid over the box (bool, indexed ``[ix, iy, iz]``) that
+        every ray from outside the surface reaches with less than ``transmittance`` of its light
+        left, whatever its path; None where the field cannot bound that (a plain density)."""
         return None

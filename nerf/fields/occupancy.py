@@ -5,7 +5,10 @@ The grid keeps a decaying maximum of the density at one jittered point per cell
 steps needs the faster 0.5 so that early fog is forgotten quickly); a
 cell is occupied when its optical thickness over one cell, ``sigma * cell_size``, exceeds
 ``min(threshold, mean over cells)``, grown by one cell (``dilate``); all cells are occupied
-until the first update. Cells are indexed ``[ix, iy, iz]``; cell
+until the first update. ``behind`` marks the occupied cells that a ray from outside reaches with
+less than ``behind_transmittance`` of its light left, whatever its path (a field's
+``hidden_cells``: deep inside an SDF's solid); the sparse renderer ends a coarse ray at the first
+such cell. Cells are indexed ``[ix, iy, iz]``; cell
 ``(i, j, k)`` covers ``aabb_min + (i..i+1, j..j+1, k..k+1) * cell_size``.
 """
 
@@ -24,6 +27,8 @@ class OccupancyGrid(nn.Module):
     density: Tensor  # (r, r, r) decaying max of sigma per cell, NaN until measured
     binary: Tensor  # (r, r, r) bool, occupied (grown by one cell)
     hull: Tensor  # (r, r, r) bool, inside the visual hull of the training masks
+    behind: Tensor  # (r, r, r) bool, reached with less than behind_transmittance left (see mark_behind)
+    behind_transmittance: Tensor  # () the bound the marks hold for (0: no marks)
     n_updates: Tensor  # () long
     _box: Tensor
     _box_key: tuple[int, int] | None = None
@@ -38,7 +43,16 @@ class OccupancyGrid(nn.Module):
         self.register_buffer("density", torch.full((r, r, r), float("nan")))  # nan: not measured
         self.register_buffer("binary", torch.ones((r, r, r), dtype=torch.bool))
         self.register_buffer("hull", torch.ones((r, r, r), dtype=torch.bool))  # see carve()
+        self.register_buffer("behind", torch.zeros((r, r, r), dtype=torch.bool))  # see mark_behind()
+        self.register_buffer("behind_transmittance", torch.zeros(()))
         self.register_buffer("n_updates", torch.zeros((), dtype=torch.long))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # checkpoints saved before the marks existed: no cell is marked
+        for name in ("behind", "behind_transmittance"):
+            if prefix + "density" in state_dict and prefix + name not in state_dict:
+                state_dict[prefix + name] = getattr(self, name).clone().zero_()
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @property
     def cell_size(self) -> Tensor:
@@ -55,6 +69,30 @@ class OccupancyGrid(nn.Module):
         """bool (n,): the point lies in an occupied cell inside the box."""
         idx, inside = self.cell_index(xyz)
         return self.binary[idx[:, 0], idx[:, 1], idx[:, 2]] & inside
+
+    def is_behind(self, xyz: Tensor) -> Tensor:
+        """bool (n,): the point lies in a cell marked ``behind`` inside the box."""
+        idx, inside = self.cell_index(xyz)
+        return self.behind[idx[:, 0], idx[:, 1], idx[:, 2]] & inside
+
+    def behind_marks_hold(self, transmittance: float) -> bool:
+        """Whether cells are marked for a bound that an early stop at ``transmittance`` accepts
+        (``transmittance >= behind_transmittance > 0``): a render that asks for more of the light
+        (a smaller early stop, or none) reads no mark."""
+        bound = float(self.behind_transmittance)  # float32: 1e-3 is stored as 1.0000000475e-3
+        return bound > 0 and transmittance >= bound * (1 - 1e-6) and bool(self.behind.any())
+
+    @torch.no_grad()
+    def mark_behind(self, hidden: Tensor | None, transmittance: float) -> None:
+        """Store the cells ``hidden (r, r, r)`` (bool, indexed ``[ix, iy, iz]``) that a ray from
+        outside reaches with less than ``transmittance`` left (``Field.hidden_cells``), restricted
+        to the occupied ones; None or ``transmittance <= 0`` clears the marks."""
+        if hidden is None or transmittance <= 0:
+            self.behind.zero_()
+            self.behind_transmittance.zero_()
+            return
+        self.behind.copy_(hidden.to(self.behind.device) & self.binary)
+        self.behind_transmittance.fill_(float(transmittance))
 
     def occupied_box(self) -> Tensor:
         """The box (2, 3) around every occupied cell (the whole box while all are occupied).

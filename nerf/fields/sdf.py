@@ -3,6 +3,8 @@ rendered as a NeuS surface."""
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor, nn
 
@@ -146,6 +148,23 @@ class SDFGridField(GridField):
             raw = cell_max(self.residual_grid[0, 0], resolution)
             bound = bound + torch.nn.functional.softplus(raw) * self._per_world()
         return bound
+
+    @torch.no_grad()
+    def hidden_cells(self, resolution: int, transmittance: float) -> Tensor | None:
+        """The cells deeper inside the solid than ``width * log(2 / transmittance)`` voxels at
+        every vertex (the wider of the current width and the schedule's last, so that marks made
+        now still hold while a widening schedule runs until the next update).
+
+        Why no ray sees past them: NeuS's opacity multiplies a ray's transmittance by
+        ``Phi(s_end / w) / Phi(s_start / w)`` where the distance falls and by 1 where it rises
+        (``Phi`` the sigmoid), so from a start outside (``Phi >= 1/2``) the light left at a point
+        of distance ``s`` is at most ``2 Phi(s / w) < 2 exp(s / w)``, below ``transmittance``
+        there; the residual's density only lowers it. Trilinear reads take their largest value at
+        a vertex, so the bound holds over the whole cell."""
+        if transmittance <= 0 or transmittance >= 1:
+            return None
+        depth = max(float(self.width), self.schedule[1]) * math.log(2.0 / transmittance)
+        return cell_max(self.distance_grid[0, 0], resolution) < -depth
 
     @torch.no_grad()
     def set_distance(self, sdf_voxels: Tensor) -> None:

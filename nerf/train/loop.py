@@ -314,7 +314,7 @@ def train_step(loop: _Loop, step: int, fraction: float) -> tuple[RenderResult, t
     if model.occupancy is not None:
         model.occupancy.update_every_n_steps(
             step + 1,
-            lambda: update_occupancy(model, gen, reduce=distributed.max_over_ranks),
+            lambda: update_occupancy(model, gen, distributed.max_over_ranks, loop.options.early_stop),
             n=cfg.occ_every,
             warmup=cfg.occ_warmup,
         )

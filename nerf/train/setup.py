@@ -75,10 +75,13 @@ def density_for_occupancy(model: NeRFModel):
     return fn
 
 
-def update_occupancy(model: NeRFModel, generator: torch.Generator, reduce=None) -> None:
+def update_occupancy(model: NeRFModel, generator: torch.Generator, reduce=None, early_stop: float = 0.0) -> None:
     """Refresh the occupancy grid: from the exact per-cell density bound of grid fields, else by
     sampling one jittered point per cell (the MLP). ``reduce`` combines the ranks' grids (see
-    ``OccupancyGrid.update``)."""
+    ``OccupancyGrid.update``). With ``early_stop > 0`` (the renderer's), the cells that the fine
+    field hides from every ray at that transmittance are marked (``Field.hidden_cells``, the SDF
+    once its surface has settled), so that the coarse pass ends there; the fine field is the same
+    on every rank, so are its marks."""
     occ = model.occupancy
     assert occ is not None
     fine, coarse = model.fine.cell_max_density(occ.resolution), model.coarse.cell_max_density(occ.resolution)
@@ -86,6 +89,8 @@ def update_occupancy(model: NeRFModel, generator: torch.Generator, reduce=None) 
         occ.update_from_max(torch.maximum(fine, coarse), reduce=reduce)
     else:
         occ.update(density_for_occupancy(model), generator=generator, reduce=reduce)
+    hidden = model.fine.hidden_cells(occ.resolution, early_stop) if early_stop > 0 else None
+    occ.mark_behind(hidden, early_stop)
 
 
 def _write_png(path: Path, rgb: torch.Tensor) -> None:
