@@ -146,7 +146,7 @@ def test_grid_cell_max_density_is_the_exact_bound(res_density, res_cells):
                 assert float(bound[ix, iy, iz]) == pytest.approx(float(want), rel=1e-5)
                 u = (torch.rand(500, 3, generator=gen) + torch.tensor([ix, iy, iz])) / res_cells
                 pts = lo + u * (hi - lo)
-                assert float(f.density(pts).max()) <= float(bound[ix, iy, iz]) * (1 + 1e-5)
+                assert float(f.density(pts).detach().max()) <= float(bound[ix, iy, iz]) * (1 + 1e-5)
 
 
 def test_update_from_max_never_drops_a_cell_that_holds_density():

@@ -194,11 +194,11 @@ def test_density_residual_adds_to_the_surface_opacity():
         plain.density(pts_m.reshape(-1, 3)) + (torch.nn.functional.softplus(raw.reshape(-1)) * 12.0),
     )
     # the L1 term: a denser residual costs more; without a residual the prior is the eikonal term
-    low = float(f.prior_loss(0, None))
-    with torch.no_grad():
+    with torch.no_grad():  # the losses' values only
+        low = float(f.prior_loss(0, None))
         f.residual_grid.add_(3.0)
-    assert float(f.prior_loss(0, None)) > low
-    assert float(plain.prior_loss(0, None)) == pytest.approx(0.1 * float(plain.eikonal_loss()), rel=1e-6)
+        assert float(f.prior_loss(0, None)) > low
+        assert float(plain.prior_loss(0, None)) == pytest.approx(0.1 * float(plain.eikonal_loss()), rel=1e-6)
     assert any(p is f.residual_grid for grp in f.param_groups() if grp.name == "grid" for p in grp.params)
 
 
