@@ -12,13 +12,12 @@ import math
 
 import pytest
 import torch
+from _sdf_models import AABB, VOXEL, sdf_sphere_model
 
 from nerf.fields import SDFGridField
 from nerf.fields.occupancy import OccupancyGrid
 from nerf.render.march import PackedSamples, march_rays, rank_in_ray, render_weights_packed
 from nerf.render.volrend import MAX_TAU, sdf_interval_thickness
-
-AABB = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
 
 
 def _noisy_sdf_field(res=32, width=0.5, seed=0) -> SDFGridField:
@@ -207,25 +206,12 @@ def _sphere_model_with_occupancy(radius=0.55, width=0.2):
     """The fine field the distance to a sphere, the coarse field a lagging proposal (a shell of
     softplus(0) per voxel from 3 voxels inside to 1 outside the surface, softplus(-1) deeper: it
     leaves light to run deep into the solid), an occupancy grid of 32^3."""
-    from nerf.fields.hull import grid_vertices
-    from nerf.fields.model import NeRFModel
-    from nerf.train.config import TrainConfig
-    from nerf.train.resolution import fixed_resolutions
 
-    cfg = TrainConfig(
-        field="sdf", res_density=64, res_color=8, coarse_res_density=32, coarse_res_color=8,
-        color_channels=4, grid_hidden=8, occ_res=32, sdf_width_start=width, sdf_width_end=width,
-    )  # fmt: skip
-    model = NeRFModel(fixed_resolutions(cfg, 128), AABB, 0.5, 6.0)
-    voxel = 2.0 / 63
-    r = grid_vertices(AABB, 64).norm(dim=-1).view(64, 64, 64)
-    model.fine.set_distance((r - radius) / voxel)
-    model.fine.width.fill_(width)
-    rc = grid_vertices(AABB, 32).norm(dim=-1).view(1, 1, 32, 32, 32)
-    with torch.no_grad():
-        shell = torch.where(rc > radius - 3 * voxel, 0.0, -1.0)
-        model.coarse.density_grid.copy_(torch.where(rc < radius + voxel, shell, -10.0))
-    return model.eval(), voxel, cfg
+    def lagging(rc):
+        shell = torch.where(rc > radius - 3 * VOXEL, 0.0, -1.0)
+        return torch.where(rc < radius + VOXEL, shell, -10.0)
+
+    return sdf_sphere_model(radius, width, lagging, occ_res=32, sdf_width_start=width, sdf_width_end=width)
 
 
 def test_marks_end_the_coarse_pass_and_leave_the_render_as_it_was():

@@ -7,13 +7,13 @@ import math
 
 import pytest
 import torch
+from _sdf_models import VOXEL, sdf_sphere_model
 
 from nerf.fields import GridField, SDFGridField
 from nerf.fields.hull import grid_vertices, hull_inside, visual_hull_sdf
 from nerf.fields.trilinear import grid_read
 from nerf.render.rays import camera_rays, pixel_centres
 from nerf.render.volrend import MAX_TAU, median_depth, render_weights, sdf_interval_thickness
-from nerf.train.resolution import fixed_resolutions
 
 DTYPES = [torch.float32, torch.float64]
 
@@ -315,23 +315,7 @@ def test_grid_vertices_follow_the_fields_layout():
 def _sphere_model(radius: float, width: float):
     """A model whose fine field is the distance to a sphere at the origin and whose coarse field
     (the proposal) is a density ball one voxel larger; no occupancy grid."""
-    from nerf.fields.model import NeRFModel
-    from nerf.train.config import TrainConfig
-
-    cfg = TrainConfig(
-        field="sdf", res_density=64, res_color=8, coarse_res_density=32, coarse_res_color=8,
-        color_channels=4, grid_hidden=8, occupancy=False,
-    )  # fmt: skip
-    aabb = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
-    model = NeRFModel(fixed_resolutions(cfg, 128), aabb, 0.5, 6.0)
-    voxel = 2.0 / 63
-    r = grid_vertices(aabb, 64).norm(dim=-1).view(64, 64, 64)
-    model.fine.set_distance((r - radius) / voxel)
-    model.fine.width.fill_(width)
-    rc = grid_vertices(aabb, 32).norm(dim=-1).view(1, 1, 32, 32, 32)
-    with torch.no_grad():
-        model.coarse.density_grid.copy_(torch.where(rc < radius + voxel, 5.0, -10.0))
-    return model.eval(), voxel, cfg
+    return sdf_sphere_model(radius, width, lambda rc: torch.where(rc < radius + VOXEL, 5.0, -10.0), occupancy=False)
 
 
 @pytest.mark.parametrize("width", [0.1, 0.3])

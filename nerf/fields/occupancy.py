@@ -65,15 +65,18 @@ class OccupancyGrid(nn.Module):
         idx = (u * self.resolution).long().clamp(0, self.resolution - 1)
         return idx, inside
 
+    def _lookup(self, cells: Tensor, xyz: Tensor) -> Tensor:
+        """bool (n,): the points ``xyz (n, 3)`` lie inside the box in a cell set in ``cells (r, r, r)``."""
+        idx, inside = self.cell_index(xyz)
+        return cells[idx[:, 0], idx[:, 1], idx[:, 2]] & inside
+
     def occupied(self, xyz: Tensor) -> Tensor:
         """bool (n,): the point lies in an occupied cell inside the box."""
-        idx, inside = self.cell_index(xyz)
-        return self.binary[idx[:, 0], idx[:, 1], idx[:, 2]] & inside
+        return self._lookup(self.binary, xyz)
 
     def is_behind(self, xyz: Tensor) -> Tensor:
         """bool (n,): the point lies in a cell marked ``behind`` inside the box."""
-        idx, inside = self.cell_index(xyz)
-        return self.behind[idx[:, 0], idx[:, 1], idx[:, 2]] & inside
+        return self._lookup(self.behind, xyz)
 
     def behind_marks_hold(self, transmittance: float) -> bool:
         """Whether cells are marked for a bound that an early stop at ``transmittance`` accepts

@@ -6,8 +6,8 @@ of ``march_step`` fine-grid voxels, producing a ragged set of samples packed fla
 8, 16, ... samples), and a ray stops once its transmittance falls below ``early_stop``, or at its
 first sample in a cell that the occupancy grid marks as behind the surface
 (``OccupancyGrid.behind``: reached with less than ``early_stop`` left; that sample takes the light
-left, and at most ``1 / n_fine`` of the fine pass's pdf before the blur). The fine pass draws ``n_fine + 1``
-interval edges from the coarse weights (inverse transform sampling; weights at most
+left, and at most ``1 / n_fine`` of the fine pass's pdf before the blur). The fine pass draws
+``n_fine + 1`` interval edges from the coarse weights (inverse transform sampling; weights at most
 ``color_min_weight`` count as 0; blurred as mip-NeRF's, each the mean of its max with either
 neighbour, so that the fine pass also covers the coarse interval in front of the first one that
 turned opaque: the coarser field's surface lags the fine one) and evaluates the fine field on the
@@ -136,7 +136,7 @@ def densities_until_opaque(
         if early_stop > 0:
             alive &= torch.exp(-tau) > early_stop
     if opaque is not None:  # the rays that got to their mark: every earlier sample evaluated
-        evaluated = torch.bincount(ri[torch.cat(parts_idx)], minlength=samples.n_rays) if parts_idx else counts * 0
+        evaluated = torch.bincount(ri[torch.cat(parts_idx)] if parts_idx else ri[:0], minlength=samples.n_rays)
         at = (opaque & (rank == counts[ri]) & (evaluated[ri] == rank)).nonzero().squeeze(1)
         parts_idx.append(at)
         parts_sigma.append(MAX_TAU / deltas[at].clamp_min(1e-30))
@@ -201,23 +201,23 @@ def render_rays_sparse(
     march = coarse_samples(model, origins, dirs, options, train, generator)
     pts_all = points_at(origins[march.ray_indices], dirs[march.ray_indices], march.t_mid)
     occ = active_occupancy(model)
-    marked = occ is not None and options.early_stop > 0 and occ.behind_marks_hold(options.early_stop)
-    opaque = occ.is_behind(pts_all) if marked else None
+    opaque = occ.is_behind(pts_all) if occ is not None and occ.behind_marks_hold(options.early_stop) else None
     idx, sigma_c = densities_until_opaque(model.coarse, pts_all, march, options.early_stop, opaque=opaque)
     coarse = march.select(idx)
     w_c, out_c = composite_packed(model.coarse, pts_all[idx], viewdirs, coarse, sigma_c, background, options)
     # --- fine pass: intervals resampled from the coarse weights that matter, blurred
     w_pdf = torch.where(weight_matters(w_c, options.color_min_weight), w_c.detach(), torch.zeros_like(w_c))
-    if opaque is not None:
-        w_pdf = cap_marked_weights(w_pdf, opaque[idx], coarse.ray_indices, n_rays, options.n_fine)
+    marked_c = opaque[idx] if opaque is not None else None  # the coarse samples that were not evaluated
+    if marked_c is not None:
+        w_pdf = cap_marked_weights(w_pdf, marked_c, coarse.ray_indices, n_rays, options.n_fine)
     w_pdf = blur_weights_packed(w_pdf, coarse.ray_indices)
     has_mass = accumulate_packed(w_pdf, None, coarse.ray_indices, n_rays) > 0
     fr = has_mass.nonzero().squeeze(1)
     edges = sample_edges_packed(coarse, w_pdf, fr, options.n_fine + 1, deterministic=not train, generator=generator)
     out_f = fine_pass(model.fine, origins[fr], dirs[fr], viewdirs[fr], edges, background[fr], options, not train)
-    n_coarse = coarse.counts()  # less the marked samples, which were not evaluated
-    if opaque is not None:
-        n_coarse = n_coarse - torch.bincount(coarse.ray_indices[opaque[idx]], minlength=n_rays)
+    n_coarse = coarse.counts()
+    if marked_c is not None:
+        n_coarse = n_coarse - torch.bincount(coarse.ray_indices[marked_c], minlength=n_rays)
     n_fine = has_mass.long() * model.fine.interval_evals(options.n_fine)
     zero = torch.zeros_like(n_coarse)
     stage_c = RenderResult(out_c["rgb"], out_c["opacity"], out_c["depth"], n_coarse, out_c["n_color"], zero)

@@ -79,9 +79,9 @@ def update_occupancy(model: NeRFModel, generator: torch.Generator, reduce=None, 
     """Refresh the occupancy grid: from the exact per-cell density bound of grid fields, else by
     sampling one jittered point per cell (the MLP). ``reduce`` combines the ranks' grids (see
     ``OccupancyGrid.update``). With ``early_stop > 0`` (the renderer's), the cells that the fine
-    field hides from every ray at that transmittance are marked (``Field.hidden_cells``, the SDF
-    once its surface has settled), so that the coarse pass ends there; the fine field is the same
-    on every rank, so are its marks."""
+    field hides from every ray at that transmittance are marked (``Field.hidden_cells``: the SDF's),
+    so that the coarse pass ends there; the fine field is the same on every rank, so are its
+    marks."""
     occ = model.occupancy
     assert occ is not None
     fine, coarse = model.fine.cell_max_density(occ.resolution), model.coarse.cell_max_density(occ.resolution)
