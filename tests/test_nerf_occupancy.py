@@ -108,6 +108,25 @@ def test_carving_keeps_every_cell_of_the_object_and_removes_empty_space():
     assert not g.binary.reshape(-1)[~hull].any()
 
 
+def test_a_view_that_frames_the_object_carves_what_lies_beside_it():
+    """The visual-hull ghost of ``two_views_and_a_ghost`` (in front of the sphere in A's view,
+    beside B's frustum) is carved when B frames the object, and kept when B's object runs out of
+    its image; the sphere's cells are kept either way."""
+    from test_nerf_sdf import two_views_and_a_ghost
+
+    c2w, K, alpha, ghost = two_views_and_a_ghost()
+    cropped = alpha.clone()
+    cropped[1, 20:40, -1] = 1.0
+    for masks, ghost_kept in ((alpha, False), (cropped, True)):
+        g = OccupancyGrid(torch.tensor([[-2.5] * 3, [2.5] * 3]), resolution=20)
+        g.carve(c2w, K, masks, near=2.5)
+        centres = g.cell_centres().reshape(-1, 3)
+        hull = g.hull.reshape(-1)
+        assert bool(hull[centres.norm(dim=-1) < 0.6 + float(g.cell_size.norm()) / 2].all())
+        cell = int(((centres - ghost).norm(dim=-1)).argmin())
+        assert bool(hull[cell]) == ghost_kept
+
+
 def test_carving_with_opaque_views_carves_nothing():
     c2w, K, size = _camera_ring(n=4)
     g = OccupancyGrid(torch.tensor([[-1.5] * 3, [1.5] * 3]), resolution=16)

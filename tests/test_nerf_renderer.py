@@ -444,7 +444,10 @@ def test_supersampled_edges_equal_a_full_supersampled_render(run):
         assert torch.equal(ss[key][~edge], centre[key][~edge]), key
     for key in ("depth", "depth_median"):
         assert torch.equal(ss[key], centre[key]), key
-    assert (ss["n_evals"][edge] > centre["n_evals"][edge]).all()
+    # the edge pixels count their k x k rays besides the centre ray (those of the big render)
+    sub_evals = big["n_evals"].view(h, k, w, k).sum((1, 3))
+    assert torch.equal(ss["n_evals"][edge], centre["n_evals"][edge] + sub_evals[edge])
+    assert bool((sub_evals[edge] > 0).float().mean() > 0.9)
 
 
 def test_supersampled_edges_match_the_analytic_coverage(loaded_sphere):

@@ -10,7 +10,8 @@ import torch
 from _sdf_models import VOXEL, sdf_sphere_model
 
 from nerf.fields import GridField, SDFGridField
-from nerf.fields.hull import grid_vertices, hull_inside, visual_hull_sdf
+from nerf.fields.hull import frames_object, grid_vertices, hull_inside, visual_hull_sdf
+from nerf.fields.sdf import CURVATURE_WEIGHT, EIKONAL_WEIGHT, eikonal_and_curvature
 from nerf.fields.trilinear import grid_read
 from nerf.render.rays import camera_rays, pixel_centres
 from nerf.render.volrend import MAX_TAU, median_depth, render_weights, sdf_interval_thickness
@@ -107,6 +108,62 @@ def test_new_field_is_a_sphere_of_unit_gradient():
     assert float(f.eikonal_loss().detach()) == pytest.approx(1.0, abs=1e-4)
 
 
+def _naive_eikonal_and_curvature(g, band):
+    """Vertex by vertex, in float64: central differences and the 7-point Laplacian."""
+    a, b, c = g.shape
+    eik, curv, n_band = [], 0.0, 0
+    for i in range(1, a - 1):
+        for j in range(1, b - 1):
+            for k in range(1, c - 1):
+                grad = [(g[i + 1, j, k] - g[i - 1, j, k]) / 2, (g[i, j + 1, k] - g[i, j - 1, k]) / 2]
+                grad.append((g[i, j, k + 1] - g[i, j, k - 1]) / 2)
+                eik.append((math.sqrt(sum(float(x) ** 2 for x in grad)) - 1.0) ** 2)
+                lap = sum(float(g[i + d[0], j + d[1], k + d[2]]) for d in _SIX) - 6 * float(g[i, j, k])
+                if abs(float(g[i, j, k])) < band:
+                    curv += abs(lap)
+                    n_band += 1
+    return sum(eik) / len(eik), curv / max(n_band, 1)
+
+
+_SIX = [(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)]
+
+
+@pytest.mark.parametrize("shape", [(6, 7, 5), (3, 3, 3), (4, 9, 3)])
+def test_eikonal_and_curvature_match_a_naive_twin(shape):
+    g = torch.randn(shape, generator=torch.Generator().manual_seed(3), dtype=torch.float64) * 2.0
+    eik, curv = eikonal_and_curvature(g, band=1.5)
+    want_eik, want_curv = _naive_eikonal_and_curvature(g, 1.5)
+    assert float(eik) == pytest.approx(want_eik, rel=1e-12)
+    assert float(curv) == pytest.approx(want_curv, rel=1e-12)
+
+
+def test_curvature_of_spheres_planes_and_creases():
+    """A sphere's distance has Laplacian 2 / r; a plane's, 0; a crease (the hull's edge where two
+    silhouettes' cones meet) costs far more than the smooth surface through it; nothing in the
+    band, or too small a block, costs 0 and still has a gradient."""
+    lin = torch.arange(40, dtype=torch.float64)
+    z, y, x = torch.meshgrid(lin, lin, lin, indexing="ij")
+    for r in (8.0, 15.0):
+        sphere = ((x - 19.5) ** 2 + (y - 19.5) ** 2 + (z - 19.5) ** 2).sqrt() - r
+        eik, curv = eikonal_and_curvature(sphere)
+        assert float(curv) == pytest.approx(2.0 / r, rel=0.05)
+        assert float(eik) < 1e-3
+    plane = (x + 2 * y - 2 * z) / 3.0 - 1.0
+    assert float(eikonal_and_curvature(plane)[1]) < 1e-9
+    # a 90-degree ridge along z at y = 19.5 (its two planes' distances, the larger), and a plane
+    # through it: the ridge's two vertex rows hold Laplacian 1 / sqrt(2), about 2 / 38 of the band
+    crease = torch.maximum(x + (y - 19.5), x - (y - 19.5)) / math.sqrt(2) - 25.0
+    smooth = x / math.sqrt(2) - 25.0
+    assert float(eikonal_and_curvature(crease)[1]) > 0.03 > 1e-9 > float(eikonal_and_curvature(smooth)[1])
+    far = torch.full((5, 5, 5), 10.0, requires_grad=True)
+    eik, curv = eikonal_and_curvature(far)
+    assert float(curv.detach()) == 0.0
+    (eik + curv).backward()
+    assert far.grad is not None
+    tiny = torch.zeros(2, 5, 5, requires_grad=True)
+    assert [float(t.detach()) for t in eikonal_and_curvature(tiny)] == [0.0, 0.0]
+
+
 @pytest.mark.parametrize("residual", [False, True])
 def test_cell_max_density_bounds_the_density_in_every_cell(residual):
     f = _field(res=20, residual=residual)
@@ -198,7 +255,10 @@ def test_density_residual_adds_to_the_surface_opacity():
         low = float(f.prior_loss(0, None))
         f.residual_grid.add_(3.0)
         assert float(f.prior_loss(0, None)) > low
-        assert float(plain.prior_loss(0, None)) == pytest.approx(0.1 * float(plain.eikonal_loss()), rel=1e-6)
+        eik, curv = eikonal_and_curvature(plain.distance_grid[0, 0])
+        assert float(plain.prior_loss(0, None)) == pytest.approx(
+            EIKONAL_WEIGHT * float(eik) + CURVATURE_WEIGHT * float(curv), rel=1e-6
+        )
     assert any(p is f.residual_grid for grp in f.param_groups() if grp.name == "grid" for p in grp.params)
 
 
@@ -297,6 +357,51 @@ def test_unseen_points_are_outside_the_hull():
     K = torch.tensor([[8.0, 8.0, 8.0, 8.0]]).expand(4, 4)
     pts = torch.tensor([[0.0, 0.0, 0.0], [0.0, 0.0, 50.0]])  # the second projects outside every image
     assert hull_inside(pts, c2w, K, alpha).tolist() == [True, False]
+
+
+def _look_at(eye) -> torch.Tensor:
+    """OpenGL camera-to-world (4, 4) at ``eye`` looking at the origin, z up."""
+    eye = torch.tensor(eye, dtype=torch.float32)
+    fwd = -eye / eye.norm()
+    right = torch.linalg.cross(fwd, torch.tensor([0.0, 0.0, 1.0]))
+    right = right / right.norm()
+    m = torch.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, torch.linalg.cross(right, fwd), -fwd, eye
+    return m
+
+
+def two_views_and_a_ghost(size: int = 64):
+    """A sphere (radius 0.6) seen by camera A from +x and camera B from -y, both framing it, and a
+    point in front of the sphere in A's view that lies beside B's frustum (a visual-hull ghost:
+    every view that sees it sees the object behind it). Returns c2w, K, alpha, the ghost (1, 3)."""
+    c2w = torch.stack([_look_at([4.0, 0.0, 0.0]), _look_at([0.0, -4.0, 0.0])])
+    alpha, K = _sphere_masks(c2w, 0.6, size=size)
+    return c2w, K, alpha, torch.tensor([[2.2, 0.0, 0.0]])
+
+
+def test_frames_object_reads_the_mask_border():
+    a = torch.zeros(8, 8)
+    a[2:6, 2:6] = 1.0
+    assert frames_object(a)
+    a[0, 3] = 0.5  # at most 0.5: the silhouette does not reach the border
+    assert frames_object(a)
+    a[3, -1] = 0.6  # a silhouette that runs out of the image
+    assert not frames_object(a)
+    assert not frames_object(torch.ones(4, 4))  # no mask: every pixel object
+
+
+def test_a_view_that_frames_the_object_rules_out_what_lies_beside_it():
+    c2w, K, alpha, ghost = two_views_and_a_ghost()
+    assert frames_object(alpha[0]) and frames_object(alpha[1])
+    centre = torch.zeros(1, 3)
+    assert hull_inside(torch.cat([centre, ghost]), c2w, K, alpha).tolist() == [True, False]
+    # the ghost is in A's silhouette: seen only by A, as the mask rule alone would keep it
+    assert hull_inside(ghost, c2w[:1], K[:1], alpha[:1]).tolist() == [True]
+    # B's object runs out of its image: what B does not see may be object, the ghost stays
+    cropped = alpha.clone()
+    cropped[1, 20:40, -1] = 1.0
+    assert not frames_object(cropped[1])
+    assert hull_inside(torch.cat([centre, ghost]), c2w, K, cropped).tolist() == [True, True]
 
 
 def test_grid_vertices_follow_the_fields_layout():

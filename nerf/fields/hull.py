@@ -3,6 +3,11 @@
 A grid vertex is inside the hull when every training view that sees it (it projects into the
 image, in front of the camera) has alpha above 0.5 there, read bilinearly between pixel centres
 so that the silhouette is placed to a fraction of a pixel; vertices no view sees are outside.
+A view that frames the whole object (alpha at most 0.5 all along its border: no silhouette
+leaves the image) also rules out every vertex outside its frustum, since each point of the
+object projects into it: without that rule, the regions that only views seeing the object
+behind them reach (just beside another view's frustum) stay solid, and a test view sees them
+as floaters.
 The signed distance is the Euclidean distance transform of the inside and outside sets (in
 voxels, negative inside; its zero level lies half-way between inside and outside vertices). The
 hull contains every object the masks show, and concavities that no silhouette reveals are left
@@ -39,7 +44,8 @@ def hull_inside(xyz: Tensor, c2w: Tensor, intrinsics: Tensor, alpha: Tensor) -> 
 
     Returns
     -------
-    (n,) bool: seen by at least one view, and alpha > 0.5 in every view that sees it.
+    (n,) bool: seen by at least one view, alpha > 0.5 in every view that sees it, and inside
+    the frustum of every view that frames the object (:func:`frames_object`).
     """
     n_views, h, w = alpha.shape
     inside = torch.ones(xyz.shape[0], dtype=torch.bool, device=xyz.device)
@@ -49,9 +55,19 @@ def hull_inside(xyz: Tensor, c2w: Tensor, intrinsics: Tensor, alpha: Tensor) -> 
         ok = (z > 1e-9) & (u >= 0) & (u <= w) & (v >= 0) & (v <= h)
         grid = torch.stack([2 * u / w - 1, 2 * v / h - 1], dim=-1).to(alpha.dtype)
         a = F.grid_sample(alpha[i][None, None], grid[None, None], align_corners=False, padding_mode="border")
-        inside &= ~ok | (a.view(-1) > 0.5)
+        keep = ok & (a.view(-1) > 0.5)  # seen, inside the silhouette
+        if not frames_object(alpha[i]):
+            keep |= ~ok  # the object may reach out of this view: what it does not see stays
+        inside &= keep
         seen |= ok
     return inside & seen
+
+
+def frames_object(alpha: Tensor) -> bool:
+    """Whether a view's mask ``alpha (h, w)`` shows the whole object: at most 0.5 on every border
+    pixel, so no silhouette runs out of the image."""
+    border = torch.cat([alpha[0], alpha[-1], alpha[:, 0], alpha[:, -1]])
+    return bool((border <= 0.5).all())
 
 
 def visual_hull_sdf(c2w: Tensor, intrinsics: Tensor, alpha: Tensor, aabb: Tensor, res: int) -> Tensor | None:

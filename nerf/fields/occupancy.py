@@ -19,6 +19,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor, nn
 
+from nerf.fields.hull import frames_object
 from nerf.render.rays import world_to_pixels
 
 
@@ -192,8 +193,10 @@ class OccupancyGrid(nn.Module):
 
         A cell is empty when, in some view that sees it, every pixel its projection can touch has
         alpha 0: the masks dilated by the cell's largest projected radius (at ``near``) plus one
-        pixel, so no cell that holds surface is ever carved. Carved cells stay empty for the whole
-        run (``update`` keeps them off). Views without transparent pixels carve nothing.
+        pixel, so no cell that holds surface is ever carved. A view that frames the whole object
+        (:func:`nerf.fields.hull.frames_object`) also empties the cells wholly outside its frustum
+        (beside it by more than that radius, or behind the camera). Carved cells stay empty for
+        the whole run (``update`` keeps them off). Views without transparent pixels carve nothing.
 
         Parameters
         ----------
@@ -224,12 +227,16 @@ class OccupancyGrid(nn.Module):
             a = alpha[i]
             if bool((a > 0).all()):
                 continue
+            framed = frames_object(a)
             a = F.max_pool2d(a[None, None].float(), k, stride=1, padding=r_px)[0, 0]
             u, v, z = world_to_pixels(xyz, c2w[i], intrinsics[i].tolist())
             inside = (z > 1e-6) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
             ui = u.clamp(0, w - 1).long()
             vi = v.clamp(0, h - 1).long()
             empty = inside & (a[vi, ui] <= 0)
+            if framed:  # every point of the object projects into this view: the rest is empty
+                beside = (z > 1e-6) & ((u < -r_px) | (u > w + r_px) | (v < -r_px) | (v > h + r_px))
+                empty |= beside | (z < -half_diag)
             hull &= ~empty
         self.hull.copy_(hull.view_as(self.hull))
         self.binary &= self.hull

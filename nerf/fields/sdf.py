@@ -18,6 +18,10 @@ from nerf.fields.trilinear import cell_max, grid_read
 DISTANCE_LR_SCALE = 10.0
 # weight of the eikonal loss (was TrainConfig.eikonal_weight, set by no run)
 EIKONAL_WEIGHT = 0.1
+# weight of the curvature loss (the mean |Laplacian| of the distance, per voxel, within
+# CURVATURE_BAND voxels of the surface; docs/benchmarks.md, "Curvature and framing views")
+CURVATURE_WEIGHT = 0.003
+CURVATURE_BAND = 2.0
 # the density residual (``residual=True``): its raw start (softplus(-8) = 3e-4 per voxel, nothing
 # seen) and the weight of its L1 term (the mean residual density per voxel): the surface explains
 # what it can
@@ -211,11 +215,14 @@ class SDFGridField(GridField):
         ]
 
     def smoothness_loss(self, crop: int, generator) -> None:
-        return None  # the distance is kept smooth by the eikonal term (prior_loss)
+        return None  # the distance is kept smooth by the eikonal and curvature terms (prior_loss)
 
     def prior_loss(self, crop: int, generator) -> Tensor:
-        """``EIKONAL_WEIGHT`` times :meth:`eikonal_loss` on a random ``crop^3`` block."""
-        loss = EIKONAL_WEIGHT * self.eikonal_loss(crop, generator)
+        """On a random ``crop^3`` block of the distance grid, ``EIKONAL_WEIGHT`` times the eikonal
+        term and ``CURVATURE_WEIGHT`` times the curvature term (:func:`eikonal_and_curvature`); with
+        the residual, its L1 term on a random block of it."""
+        eikonal, curvature = eikonal_and_curvature(random_block(self.distance_grid[0, 0], crop, generator))
+        loss = EIKONAL_WEIGHT * eikonal + CURVATURE_WEIGHT * curvature
         if self.residual_grid is not None and self.residual_weight > 0:
             block = random_block(self.residual_grid[0, 0], crop, generator)
             loss = loss + self.residual_weight * torch.nn.functional.softplus(block).mean()
@@ -224,11 +231,30 @@ class SDFGridField(GridField):
     def eikonal_loss(self, crop: int = 0, generator: torch.Generator | None = None) -> Tensor:
         """Mean of ``(|grad s| - 1)^2`` over the grid's interior vertices (central differences, in
         voxels); ``crop > 0``: on a random ``crop^3`` block, as :meth:`GridField.tv_loss`."""
-        g = random_block(self.distance_grid[0, 0], crop, generator)
-        if min(g.shape) < 3:  # no interior vertex
-            return g.sum() * 0.0
-        gz = 0.5 * (g[2:, 1:-1, 1:-1] - g[:-2, 1:-1, 1:-1])
-        gy = 0.5 * (g[1:-1, 2:, 1:-1] - g[1:-1, :-2, 1:-1])
-        gx = 0.5 * (g[1:-1, 1:-1, 2:] - g[1:-1, 1:-1, :-2])
-        norm = torch.sqrt(gx * gx + gy * gy + gz * gz + 1e-12)
-        return ((norm - 1.0) ** 2).mean()
+        return eikonal_and_curvature(random_block(self.distance_grid[0, 0], crop, generator))[0]
+
+
+def eikonal_and_curvature(g: Tensor, band: float = CURVATURE_BAND) -> tuple[Tensor, Tensor]:
+    """The distance grid's two priors on a block ``g (a, b, c)`` of it, in voxels.
+
+    Returns the eikonal term, the mean of ``(|grad s| - 1)^2`` over the block's interior vertices
+    (central differences), and the curvature term, the mean ``|Laplacian s|`` (the 7-point
+    stencil) over the interior vertices within ``band`` voxels of the surface (``|s| < band``).
+    A distance's Laplacian is the sum of its principal curvatures (``2 / r`` on a sphere of
+    radius ``r``), so the L1 term smooths ridges and dents that nothing in the images supports and
+    leaves the few creases they do. Both are 0 (with a gradient) where the block has no interior
+    vertex, or no vertex in the band.
+    """
+    if min(g.shape) < 3:
+        zero = g.sum() * 0.0
+        return zero, zero
+    c = g[1:-1, 1:-1, 1:-1]
+    zp, zm = g[2:, 1:-1, 1:-1], g[:-2, 1:-1, 1:-1]
+    yp, ym = g[1:-1, 2:, 1:-1], g[1:-1, :-2, 1:-1]
+    xp, xm = g[1:-1, 1:-1, 2:], g[1:-1, 1:-1, :-2]
+    gz, gy, gx = 0.5 * (zp - zm), 0.5 * (yp - ym), 0.5 * (xp - xm)
+    eikonal = ((torch.sqrt(gx * gx + gy * gy + gz * gz + 1e-12) - 1.0) ** 2).mean()
+    laplacian = zp + zm + yp + ym + xp + xm - 6.0 * c
+    near = (c.detach().abs() < band).to(g.dtype)
+    curvature = (laplacian.abs() * near).sum() / near.sum().clamp_min(1.0)
+    return eikonal, curvature
