@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from _sdf_models import VOXEL, sdf_sphere_model
@@ -15,6 +16,7 @@ from nerf.fields.sdf import CURVATURE_WEIGHT, EIKONAL_WEIGHT, eikonal_and_curvat
 from nerf.fields.trilinear import grid_read
 from nerf.render.rays import camera_rays, pixel_centres
 from nerf.render.volrend import MAX_TAU, median_depth, render_weights, sdf_interval_thickness
+from nerfkit.cameras import look_at_c2w
 
 DTYPES = [torch.float32, torch.float64]
 
@@ -275,18 +277,14 @@ def test_state_dict_carries_the_width():
 
 def _ring_cameras(n=24, dist=4.0):
     """Cameras on a tilted ring looking at the origin (OpenGL axes)."""
-    c2w = []
-    for i in range(n):
-        a = 2 * math.pi * i / n
-        eye = torch.tensor([dist * math.cos(a), dist * math.sin(a), 0.6 * dist * math.sin(3 * a)])
-        fwd = -eye / eye.norm()
-        right = torch.linalg.cross(fwd, torch.tensor([0.0, 0.0, 1.0]))
-        right = right / right.norm()
-        up = torch.linalg.cross(right, fwd)
-        m = torch.eye(4)
-        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, up, -fwd, eye
-        c2w.append(m)
-    return torch.stack(c2w)
+    a = 2 * math.pi * np.arange(n) / n
+    eyes = dist * np.stack([np.cos(a), np.sin(a), 0.6 * np.sin(3 * a)], axis=-1)
+    return _look_at(eyes)
+
+
+def _look_at(eyes: np.ndarray) -> torch.Tensor:
+    """OpenGL camera-to-world (n, 4, 4) float32 at ``eyes (n, 3)`` looking at the origin, z up."""
+    return torch.from_numpy(look_at_c2w(eyes)).float()
 
 
 def _sphere_masks(c2w, radius, size=64, fov=0.7):
@@ -359,22 +357,11 @@ def test_unseen_points_are_outside_the_hull():
     assert hull_inside(pts, c2w, K, alpha).tolist() == [True, False]
 
 
-def _look_at(eye) -> torch.Tensor:
-    """OpenGL camera-to-world (4, 4) at ``eye`` looking at the origin, z up."""
-    eye = torch.tensor(eye, dtype=torch.float32)
-    fwd = -eye / eye.norm()
-    right = torch.linalg.cross(fwd, torch.tensor([0.0, 0.0, 1.0]))
-    right = right / right.norm()
-    m = torch.eye(4)
-    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, torch.linalg.cross(right, fwd), -fwd, eye
-    return m
-
-
 def two_views_and_a_ghost(size: int = 64):
     """A sphere (radius 0.6) seen by camera A from +x and camera B from -y, both framing it, and a
     point in front of the sphere in A's view that lies beside B's frustum (a visual-hull ghost:
     every view that sees it sees the object behind it). Returns c2w, K, alpha, the ghost (1, 3)."""
-    c2w = torch.stack([_look_at([4.0, 0.0, 0.0]), _look_at([0.0, -4.0, 0.0])])
+    c2w = _look_at(np.array([[4.0, 0.0, 0.0], [0.0, -4.0, 0.0]]))
     alpha, K = _sphere_masks(c2w, 0.6, size=size)
     return c2w, K, alpha, torch.tensor([[2.2, 0.0, 0.0]])
 
