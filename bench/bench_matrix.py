@@ -4,7 +4,7 @@ Usage (see bench/README.md)::
 
     .venv/bin/python bench/bench_matrix.py --dry-run     # the design and its estimate, nothing run
     .venv/bin/python bench/bench_matrix.py --quick       # 2 cells, about 7 min
-    .venv/bin/python bench/bench_matrix.py               # 24 cells x 2 configs, estimated 83 min alone on 2 cores
+    .venv/bin/python bench/bench_matrix.py               # 24 cells x 2 configs, estimated 88 min alone on 2 cores
 
 **Scenes** (:data:`SCENES`, in this order): the shared meshes (``../shared/data/meshes`` beside the
 repository: spot, bob and bunny are y-up, fuze, fandisk and teapot z-up) and every built-in
@@ -33,7 +33,8 @@ those two cells (:data:`QUICK`). ``--scenes`` keeps a scene's cells as they are 
 ``nerf train`` flags). Every cell and configuration trains for the same ``--minutes``
 (:data:`DEFAULT_MINUTES`: 1.0, what lets 24 cells x 2 configurations fit 90 minutes with their
 evaluation), validating every ``--val-every`` steps (default: about 6 points per run in the 64 px
-cells, whose target is on that curve; none in the others).
+cells, whose target is on the training curve; none in the others) and, in the 64 px cells, saving
+a checkpoint as often, whose test PSNR (``eval psnr --step``) is the test curve.
 
 **Estimate** (:func:`estimate`): training minutes x cells x configurations, plus per run
 :data:`RUN_OVERHEAD_S` (three process starts, carving, ``eval geometry``'s extraction and
@@ -46,12 +47,14 @@ results.json (``overhead_s``) to check the constants against.
 inside the mask of the expected and the median depth, % of the GT bbox diagonal) from ``eval
 psnr --run RUN``; F@0.5% and F@1% from ``eval geometry --run RUN --tau-fractions 0.005,0.01``;
 field evaluations per training ray (last 20 logged steps), steps/s and steps from
-RUN/metrics.jsonl, with the validation PSNR's best and last; the field ``--field auto`` chose
-(RUN/config.json).
+RUN/metrics.jsonl, with the validation PSNR's best and last; at 64 px the test curve's best and
+last; the field ``--field auto`` chose (RUN/config.json).
 
 **Targets** (:func:`targets`, issue 22): at >= 96 px F@1% >= 0.95 and depth (expected) <= 0.5%;
 every cell's PSNR at most 0.5 dB below the ``grid`` configuration's in the same cell; at 64 px
-validation PSNR best - last <= 0.3 dB; at most 10 field evaluations per training ray. A value that
+the test curve's best - last <= 0.3 dB (over the 5 test views: the one validation view's curve
+is also reported, but one view's silhouette pixels can fall while every test view rises); at most
+10 field evaluations per training ray. A value that
 misses its target is marked ``✗`` in results.md.
 
 Writes ``--out`` (bench/results/matrix/): results.json (everything, with date, CPU, torch and the
@@ -126,6 +129,9 @@ EVAL_RAYS_PER_S = 7_000.0
 #: estimate: datagen seconds per rendered subpixel (3 x 3 per pixel; 41 views/s at 128 px in
 #: bench/results/scaleout.md), plus 3 s per dataset
 DATAGEN_S_PER_PIXEL = 2e-7
+#: estimate: seconds of one point of a 64 px cell's test curve beside its renders (loading the
+#: checkpoint and the dataset)
+CURVE_POINT_S = 1.0
 #: steps/s assumed to choose --val-every (about 6 validations per 64 px run)
 STEPS_PER_S = 10.0
 #: (name, record key, higher is better, scale for the table)
@@ -206,8 +212,11 @@ def val_every(minutes: float) -> int:
 def estimate(cells: list[Cell], n_configs: int, minutes: float, test_views: int) -> dict:
     """Estimated minutes of a matrix: training, the overhead of the runs, datagen, and the total."""
     train = minutes * len(cells) * n_configs
-    # the test views, and at 64 px about 6 validations of the one validation view
-    evals = sum((test_views + (6 if c.size <= 64 else 0)) * c.size**2 / EVAL_RAYS_PER_S for c in cells)
+    # the test views, and at 64 px about 6 validations of the one validation view and the test
+    # views at about 6 checkpoints, each an ``eval psnr`` process
+    small = [c for c in cells if c.size <= 64]
+    evals = sum((test_views + (6 + 6 * test_views if c.size <= 64 else 0)) * c.size**2 / EVAL_RAYS_PER_S for c in cells)
+    evals += len(small) * 6 * CURVE_POINT_S
     overhead = (n_configs * (len(cells) * RUN_OVERHEAD_S + evals)) / 60.0
     datagen = sum(3.0 + (c.views + 1 + test_views) * c.size**2 * 9 * DATAGEN_S_PER_PIXEL for c in cells) / 60
     return {
@@ -248,17 +257,22 @@ def run_cell(cell: Cell, config: str, flags: str, args) -> dict:
     log = run.parent / f"{run.name}.log"
     log.write_text("")
     py = [sys.executable, "-m"]
-    # the validation curve serves the 64 px target (best - last); larger cells skip its renders
-    ve = args.val_every or (val_every(args.minutes) if cell.size <= 64 else 10**6)
+    # the 64 px target (best - last) is on the training curve: validation and a checkpoint every
+    # ve steps there; larger cells skip their renders
+    curve = cell.size <= 64
+    ve = args.val_every or (val_every(args.minutes) if curve else 10**6)
     t0 = time.perf_counter()
     _sh(
         [*py, "nerf", "train", "--data", data, "--out", run, "--overwrite", "--no-progress"]
         + ["--minutes", args.minutes, "--threads", args.threads, "--seed", args.seed, "--val-every", ve]
-        + ["--background", cell.background, "--ckpt-every", 10**6, "--log-every", min(25, ve), "--val-views", 1]
+        + ["--background", cell.background, "--ckpt-every", ve if curve else 10**6, "--keep-ckpts", 10**4]
+        + ["--log-every", min(25, ve), "--val-views", 1]
         + shlex.split(flags),
         log,
     )
     _sh([*py, "eval", "psnr", "--run", run, "--split", "test", "--save-images", "false"], log)
+    if curve:
+        test_curve(run, log, args.threads)
     # marching cubes (seconds) rather than TSDF fusion of every training view's depth (minutes a run)
     mesh = ["--method", args.mesh_method, "--res", args.mesh_res, "--colors", "false", "--progress", "false"]
     _sh([*py, "eval", "mesh", "--run", run, *mesh], log)
@@ -270,6 +284,39 @@ def run_cell(cell: Cell, config: str, flags: str, args) -> dict:
     return rec
 
 
+def test_curve(run: Path, log: Path, threads: int) -> None:
+    """The test views' PSNR at every earlier checkpoint of ``run`` (what ``eval psnr --step``
+    writes, into RUN/eval_curve/STEP/; in this process, as 6 process starts would cost more than
+    the 64 px renders), each checkpoint removed once scored (58 MB each at 64 px); the newest is
+    eval_test's."""
+    import contextlib
+
+    import torch
+
+    from eval.commands.psnr import PsnrConfig, eval_run
+    from nerf.train.checkpoint import list_checkpoints
+
+    torch.set_num_threads(threads)
+    for ckpt in list_checkpoints(run)[1:]:
+        step = int(ckpt.stem.split("_")[-1])
+        cfg = PsnrConfig(
+            run=str(run), step=step, split="test", save_images=False, out=str(run / "eval_curve" / f"{step:07d}")
+        )
+        with open(log, "a") as fh, contextlib.redirect_stdout(fh), contextlib.redirect_stderr(fh):
+            print(f"$ eval psnr --run {run} --step {step} --split test --out {cfg.out}")
+            eval_run(cfg)
+        ckpt.unlink()
+
+
+def read_test_curve(run: Path) -> list[list]:
+    """``[[step, test PSNR], ...]`` of :func:`test_curve` and eval_test, by step; [] without a curve."""
+    found = sorted((run / "eval_curve").glob("*/metrics.json"))
+    if not found:
+        return []
+    runs = [json.loads(p.read_text()) for p in found + [run / "eval_test" / "metrics.json"]]
+    return sorted([int(m["step"]), float(m["mean"]["psnr"])] for m in runs)
+
+
 def cell_record(cell: Cell, config: str, flags: str, run: Path) -> dict:
     """Every number of one row, read from the run's files (config.json, metrics.jsonl,
     eval_test/metrics.json of ``eval psnr``, geometry.json of ``eval geometry``)."""
@@ -279,6 +326,7 @@ def cell_record(cell: Cell, config: str, flags: str, run: Path) -> dict:
     ev = json.loads((run / "eval_test" / "metrics.json").read_text())["mean"]
     geo = json.loads((run / "geometry.json").read_text())
     last = steps[-1] if steps else {"step": 0, "time": 0.0}
+    tc = read_test_curve(run)
     return {
         **asdict(cell),
         "cell": cell.key,
@@ -292,6 +340,9 @@ def cell_record(cell: Cell, config: str, flags: str, run: Path) -> dict:
         "val_psnr": val,
         "val_best": max(val) if val else None,
         "val_last": val[-1] if val else None,
+        "test_curve": tc,
+        "test_best": max(p for _, p in tc) if tc else None,
+        "test_last": tc[-1][1] if tc else None,
         "psnr": ev.get("psnr"),
         "ssim": ev.get("ssim"),
         "depth_pct": None if ev.get("depth_mae_rel") is None else 100 * ev["depth_mae_rel"],
@@ -315,9 +366,10 @@ def targets(rec: dict, baseline: dict | None) -> dict:
     drop = None
     if baseline is not None and rec.get("psnr") is not None and baseline.get("psnr") is not None:
         drop = baseline["psnr"] - rec["psnr"]
-    best_last = None
-    if rec.get("val_best") is not None and rec.get("val_last") is not None:
-        best_last = rec["val_best"] - rec["val_last"]
+    best_last = None  # on the test views' curve; a record from before it: the validation view's
+    kind = "test" if rec.get("test_best") is not None else "val"
+    if rec.get(f"{kind}_best") is not None and rec.get(f"{kind}_last") is not None:
+        best_last = rec[f"{kind}_best"] - rec[f"{kind}_last"]
     return {
         "F@1%>=0.95": (None if f1 is None else f1 >= 0.95) if big else None,
         "depth<=0.5%": at_most(rec.get("depth_pct"), 0.5) if big else None,
@@ -371,13 +423,19 @@ def table(results: list[dict]) -> str:
     """results.md's main table: one row per cell and configuration, misses marked."""
     head = (
         "| cell | config | field | steps | steps/s | evals/ray | PSNR | vs grid | SSIM | depth % (exp / med) "
-        "| F@0.5% | F@1% | val best / last |"
+        "| F@0.5% | F@1% | test best / last | val best / last |"
     )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in results:
         t = r["targets"]
         psnr_ok = t["PSNR>=grid-0.5"]
-        bl = _fmt(r.get("val_best"), ".2f") + " / " + _mark(r.get("val_last"), ".2f", t["best-last<=0.3"])
+        on_test = r.get("test_best") is not None  # the target's curve (the validation view's before it)
+        tl = _fmt(r.get("test_best"), ".2f") + " / " + _mark(r.get("test_last"), ".2f", t["best-last<=0.3"])
+        bl = (
+            _fmt(r.get("val_best"), ".2f")
+            + " / "
+            + _mark(r.get("val_last"), ".2f", None if on_test else t["best-last<=0.3"])
+        )
         cells = [
             Cell(r["scene"], r["size"], r["views"], r["background"]).label(),
             r["config"],
@@ -391,6 +449,7 @@ def table(results: list[dict]) -> str:
             _mark(r.get("depth_pct"), ".2f", t["depth<=0.5%"]) + " / " + _fmt(r.get("depth_median_pct"), ".2f"),
             _fmt(r.get("F@0.5%"), ".3f"),
             _mark(r.get("F@1%"), ".3f", t["F@1%>=0.95"]),
+            tl if on_test else "-",
             bl,
         ]
         lines.append("| " + " | ".join(cells) + " |")
@@ -451,8 +510,9 @@ def write_results(out: Path, results: list[dict], meta: dict, cells: list[Cell],
         f"{meta['elapsed_min']:.0f} min in all (estimated {est['total_min']:.0f}). {len(cells)} cells x "
         f"{len(summary)} configurations, {results[0]['minutes'] if results else '-'} min of training each. "
         "Depth: MAE inside the mask, % of the GT bbox diagonal (expected / median depth); F at % of the "
-        "diagonal (`eval geometry`); evals/ray: field evaluations per training ray; val best / last: "
-        "validation PSNR. ✗: misses its target (issue 22).\n",
+        "diagonal (`eval geometry`); evals/ray: field evaluations per training ray; test best / last: "
+        "the test views' PSNR at the 64 px cells' checkpoints (`eval psnr --step`), their target; val best / "
+        "last: the one validation view's PSNR. ✗: misses its target (issue 22).\n",
         table(results),
         "\n## Summary per configuration\n",
         *summary_lines(summary),

@@ -385,6 +385,14 @@ def case_eval_supersample_0(tmp):
     return "eval", ["psnr", "--run", tmp / "src_run", "--supersample", "0"], ["--supersample", "must be >= 1"]
 
 
+def case_eval_step_neg(tmp):
+    return "eval", ["psnr", "--run", tmp / "src_run", "--step", "-1"], ["--step", "must be >= 0"]
+
+
+def case_eval_step_in_folder_mode(tmp):
+    return "eval", ["psnr", "--pred", tmp, "--gt", tmp, "--step", "5"], ["--step", "only for --run"]
+
+
 def case_render_supersample_neg(tmp):
     return (
         "nerf",
@@ -522,6 +530,8 @@ CASES = {
     "eval_run_config_bad_json": case_eval_run_config_bad_json,
     "eval_unknown_flag": case_eval_unknown_flag,
     "eval_supersample_0": case_eval_supersample_0,
+    "eval_step_neg": case_eval_step_neg,
+    "eval_step_in_folder_mode": case_eval_step_in_folder_mode,
     "render_supersample_neg": case_render_supersample_neg,
     "make_scene_out_exists": case_make_scene_out_exists,
     "make_scene_out_is_file": case_make_scene_out_is_file,
@@ -558,6 +568,7 @@ STRESS_CASES = {
     "eval_run_not_a_run",
     "eval_mesh_incompatible_config",
     "eval_run_config_bad_json",
+    "eval_step_in_folder_mode",
     "eval_unknown_flag",
     "make_scene_out_is_file",
     "config_unknown_preset",

@@ -101,6 +101,22 @@ def test_targets_mark_a_miss_and_not_a_pass():
     assert all(v in (True, None) for v in by[("spot", "default")].values())
 
 
+def test_the_64px_target_reads_the_test_curve_where_there_is_one():
+    """The validation view falls, the test views do not: the test curve decides (a record from
+    before the test curve: the validation view's)."""
+    rises = _rec("teapot", 64, "default", val_best=35.0, val_last=33.8, test_best=34.0, test_last=34.0)
+    falls = _rec("dent", 64, "default", val_best=35.0, val_last=35.0, test_best=36.0, test_last=35.5)
+    res = bm.with_targets([rises, falls, _rec("teapot", 64, "grid"), _rec("dent", 64, "grid")])
+    by = {(r["scene"], r["config"]): r for r in res}
+    assert by[("teapot", "default")]["targets"]["best-last<=0.3"] is True
+    assert by[("dent", "default")]["targets"]["best-last<=0.3"] is False
+    rows = bm.table(res).splitlines()[2:]
+    tea = next(r for r in rows if r.startswith("| teapot 64px") and "| default |" in r)
+    dent = next(r for r in rows if r.startswith("| dent 64px") and "| default |" in r)
+    assert "34.00 / 34.00 | 35.00 / 33.80 |" in tea  # the validation view's fall is shown, not marked
+    assert "36.00 / 35.50 ✗ | 35.00 / 35.00 |" in dent
+
+
 def test_the_table_marks_the_missed_values_only():
     rows = bm.table(_results()).splitlines()[2:]
     cup = next(r for r in rows if r.startswith("| cup 128px") and "| default |" in r)
@@ -177,6 +193,12 @@ def test_one_tiny_cell_end_to_end(tmp_path):
         for k in ("psnr", "ssim", "depth_pct", "F@0.5%", "F@1%", "evals_per_ray", "steps_per_s", "val_best"):
             assert isinstance(r[k], float), (k, r[k])
         assert r["steps"] > 0 and len(r["val_psnr"]) >= 2 and set(r["targets"]) == set(bm.TARGETS)
+        # the test curve: a point per checkpoint (every 3 steps), the last the final test score; the
+        # scored checkpoints removed, the newest kept
+        steps = [s for s, _ in r["test_curve"]]
+        assert len(steps) >= 2 and steps == sorted(steps) and steps[-1] == r["steps"], steps
+        assert r["test_curve"][-1][1] == pytest.approx(r["psnr"]) and r["test_last"] == pytest.approx(r["psnr"])
+        assert [p.name for p in (Path(r["run"]) / "checkpoints").iterdir()] == [f"ckpt_{r['steps']:07d}.pt"]
     md = (out / "results.md").read_text()
     assert "sphere 64px 20v black" in md and "- **default** (1 cells)" in md and "- **grid** (1 cells)" in md
     assert (out / "matrix.png").stat().st_size > 0

@@ -172,6 +172,13 @@ def _rank_main(rank: int, world: int, port: int, cfg_kw: dict, out_dir: str) -> 
         {"state": seen["model"].state_dict(), "step": res.step, "psnr": res.last_psnr}, Path(out_dir) / f"rank{rank}.pt"
     )
     distributed.cleanup()
+    # Everything this rank owes the test is on disk. Leave without the interpreter's teardown: once
+    # in about 7 suite runs a rank died there with SIGABRT ("terminate called without an active
+    # exception", gloo's threads torn down during finalisation, pytorch/pytorch#179291) after its
+    # work was done, which failed the test for nothing it checks.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
 
 
 @pytest.mark.parametrize("field", ["grid", "sdf"])

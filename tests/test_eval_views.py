@@ -135,3 +135,29 @@ def test_psnr_cli_bad_inputs(args, needle):
 def test_psnr_cli_unreadable_image(folders):
     (folders / "pred" / "b.png").write_bytes(b"not a png")
     assert "b.png" in _one_error_line(_cli("psnr", "--pred", str(folders / "pred"), "--gt", str(folders / "gt")))
+
+
+def test_psnr_step_scores_that_checkpoint(sphere_dataset, tmp_path):
+    """``eval psnr --step N`` renders the run's checkpoint of step N (a training curve on the
+    test views, as bench/bench_matrix.py draws it); without it, the newest; a step with no
+    checkpoint is a one-line ``--step`` error that lists the steps there and writes nothing."""
+    from _badinput_util import assert_user_error, run_cli
+    from _tiny_run import tiny_config
+
+    from eval.cli import main as eval_main
+    from nerf.train import load_run, train
+
+    run = tmp_path / "run"
+    train(tiny_config(sphere_dataset, run, iters=40, ckpt_every=20, keep_ckpts=5), overwrite=True, progress=False)
+    assert load_run(run, step=20).step == 20 and load_run(run).step == 40
+    scores = {}
+    for step in (20, 0):
+        out = tmp_path / f"eval{step}"
+        assert eval_main(["psnr", "--run", str(run), "--step", str(step), "--out", str(out)]) == 0
+        m = json.loads((out / "metrics.json").read_text())
+        assert m["step"] == (step or 40) and m["checkpoint"].endswith(f"ckpt_{step or 40:07d}.pt")
+        scores[step] = m["mean"]["psnr"]
+    assert scores[20] != scores[0]  # two models, two scores (40 steps of a tiny run: still learning)
+    p = run_cli("eval", "psnr", "--run", run, "--step", "30", "--out", tmp_path / "eval30")
+    assert_user_error(p, "--step", "no checkpoint of step 30", "steps there: 20, 40")
+    assert not (tmp_path / "eval30").exists()

@@ -26,6 +26,9 @@ class PsnrConfig:
     """``eval psnr``: image metrics of a run's renders (or of two image folders)."""
 
     run: str = config_field("", "run directory (newest checkpoint is used)")
+    step: int = config_field(
+        0, "score the run's checkpoint of this step (0: the newest); see --ckpt-every in nerf train"
+    )
     data: str = config_field("", "dataset directory; default: the run's dataset")
     split: str = config_field(
         "test", "split to score (of the run's dataset, or of --gt DATASET)", choices=["train", "val", "test"]
@@ -82,7 +85,7 @@ def eval_run(cfg: PsnrConfig) -> dict:
     from nerf.train.checkpoint import load_run_checked
     from nerfkit.image import PSNR_CAP_DB, composite
 
-    run = load_run_checked(cfg.run)
+    run = load_run_checked(cfg.run, step=cfg.step)
     data_dir = Path(cfg.data) if cfg.data else Path(run.data_dir)
     ds = run.dataset(splits=(cfg.split,), load_depth=True, data_dir=data_dir)
     if cfg.split not in ds.splits:
@@ -254,6 +257,8 @@ def eval_psnr(cfg: PsnrConfig) -> dict:
     if folder:
         if not (cfg.pred and cfg.gt):
             raise UserError("folder mode needs both --pred DIR and --gt DIR")
+        if cfg.step:
+            raise UserError("--step: only for --run RUN (a run's checkpoint)")
         if not cfg.pred_depth_scale >= 0:
             raise UserError(f"--pred-depth-scale: must be >= 0 (0: not given), got {cfg.pred_depth_scale}")
         return _eval_folders(cfg)
@@ -265,6 +270,8 @@ def eval_psnr(cfg: PsnrConfig) -> dict:
         raise UserError("--background: only for --pred/--gt; runs use their eval background")
     if cfg.supersample < 1:
         raise UserError(f"--supersample: must be >= 1, got {cfg.supersample}")
+    if cfg.step < 0:
+        raise UserError(f"--step: must be >= 0 (0: the newest checkpoint), got {cfg.step}")
     return eval_run(cfg)
 
 

@@ -241,17 +241,34 @@ def read_run_config(run_dir: str | Path) -> TrainConfig:
     return config_from_dict(values, str(Path(run_dir) / "config.json"))
 
 
-def load_run(run_dir: str | Path, device="cpu") -> Run:
-    """Load a run's config and newest good checkpoint into a model in eval mode.
+def checkpoint_at(run: Path, step: int) -> Path:
+    """The checkpoint file of ``step`` in ``run``; ``FileNotFoundError`` naming the steps there
+    when there is none."""
+    found = list_checkpoints(run)
+    for p in found:
+        if _step_of(p) == step:
+            return p
+    have = ", ".join(str(_step_of(p)) for p in reversed(found)) or "none"
+    raise FileNotFoundError(f"no checkpoint of step {step} in {ckpt_dir(run)} (steps there: {have})")
+
+
+def load_run(run_dir: str | Path, device="cpu", step: int = 0) -> Run:
+    """Load a run's config and newest good checkpoint (``step > 0``: the checkpoint of that
+    step) into a model in eval mode.
 
     Raises ``FileNotFoundError`` / ``ValueError`` naming the file (see :func:`read_run_config`;
-    also: no loadable checkpoint, a checkpoint that does not match config.json).
+    also: no loadable checkpoint, no checkpoint of ``step``, a checkpoint that does not match
+    config.json).
     """
     from nerf.fields.model import NeRFModel
 
     run_dir = Path(run_dir)
     cfg = read_run_config(run_dir)
-    found = load_latest(run_dir, device)
+    if step > 0:
+        at = checkpoint_at(run_dir, step)
+        found: tuple[Path, dict] | None = (at, read_checkpoint(at, device))
+    else:
+        found = load_latest(run_dir, device)
     if found is None:
         raise FileNotFoundError(f"{run_dir}: no loadable checkpoint in {ckpt_dir(run_dir)}")
     path, data = found
@@ -271,9 +288,13 @@ def load_run(run_dir: str | Path, device="cpu") -> Run:
     return Run(run_dir, cfg, model, step, wall, data_dir, path)
 
 
-def load_run_checked(run_dir: str | Path, flag: str = "--run", device="cpu") -> Run:
-    """:func:`load_run` for a command: its errors become the one-line error of ``flag``."""
+def load_run_checked(run_dir: str | Path, flag: str = "--run", device="cpu", step: int = 0) -> Run:
+    """:func:`load_run` for a command: its errors become the one-line error of ``flag`` (of
+    ``--step`` where no checkpoint of ``step`` is there)."""
     from nerfkit.cli import flag_errors
 
+    if step > 0 and list_checkpoints(Path(run_dir)):  # a run with checkpoints, none of them that step
+        with flag_errors("--step"):
+            checkpoint_at(Path(run_dir), step)
     with flag_errors(flag):
-        return load_run(run_dir, device)
+        return load_run(run_dir, device, step)
