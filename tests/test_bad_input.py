@@ -389,6 +389,14 @@ def case_eval_step_neg(tmp):
     return "eval", ["psnr", "--run", tmp / "src_run", "--step", "-1"], ["--step", "must be >= 0"]
 
 
+def case_eval_mesh_step_missing(tmp):
+    return (
+        "eval",
+        ["mesh", "--run", tmp / "src_run", "--step", "3"],
+        ["--step", "no checkpoint of step 3", "steps there"],
+    )
+
+
 def case_eval_step_in_folder_mode(tmp):
     return "eval", ["psnr", "--pred", tmp, "--gt", tmp, "--step", "5"], ["--step", "only for --run"]
 
@@ -532,6 +540,7 @@ CASES = {
     "eval_supersample_0": case_eval_supersample_0,
     "eval_step_neg": case_eval_step_neg,
     "eval_step_in_folder_mode": case_eval_step_in_folder_mode,
+    "eval_mesh_step_missing": case_eval_mesh_step_missing,
     "render_supersample_neg": case_render_supersample_neg,
     "make_scene_out_exists": case_make_scene_out_exists,
     "make_scene_out_is_file": case_make_scene_out_is_file,
@@ -569,6 +578,7 @@ STRESS_CASES = {
     "eval_mesh_incompatible_config",
     "eval_run_config_bad_json",
     "eval_step_in_folder_mode",
+    "eval_mesh_step_missing",
     "eval_unknown_flag",
     "make_scene_out_is_file",
     "config_unknown_preset",

@@ -137,27 +137,58 @@ def test_psnr_cli_unreadable_image(folders):
     assert "b.png" in _one_error_line(_cli("psnr", "--pred", str(folders / "pred"), "--gt", str(folders / "gt")))
 
 
-def test_psnr_step_scores_that_checkpoint(sphere_dataset, tmp_path):
+@pytest.fixture(scope="module")
+def two_checkpoint_run(tmp_path_factory) -> Path:
+    """A 120-step grid-field run of the tiny sphere with its checkpoints of steps 60 and 120."""
+    from _tiny_run import tiny_config, tiny_dataset
+
+    from nerf.train import train
+
+    data = tiny_dataset(tmp_path_factory.getbasetemp())
+    run = tmp_path_factory.mktemp("two_ckpt") / "run"
+    train(tiny_config(data, run, iters=120, ckpt_every=60, keep_ckpts=5), overwrite=True, progress=False)
+    return run
+
+
+def test_psnr_step_scores_that_checkpoint(two_checkpoint_run, tmp_path):
     """``eval psnr --step N`` renders the run's checkpoint of step N (a training curve on the
     test views, as bench/bench_matrix.py draws it); without it, the newest; a step with no
     checkpoint is a one-line ``--step`` error that lists the steps there and writes nothing."""
     from _badinput_util import assert_user_error, run_cli
-    from _tiny_run import tiny_config
 
     from eval.cli import main as eval_main
-    from nerf.train import load_run, train
+    from nerf.train import load_run
 
-    run = tmp_path / "run"
-    train(tiny_config(sphere_dataset, run, iters=40, ckpt_every=20, keep_ckpts=5), overwrite=True, progress=False)
-    assert load_run(run, step=20).step == 20 and load_run(run).step == 40
+    run = two_checkpoint_run
+    assert load_run(run, step=60).step == 60 and load_run(run).step == 120
     scores = {}
-    for step in (20, 0):
+    for step in (60, 0):
         out = tmp_path / f"eval{step}"
         assert eval_main(["psnr", "--run", str(run), "--step", str(step), "--out", str(out)]) == 0
         m = json.loads((out / "metrics.json").read_text())
-        assert m["step"] == (step or 40) and m["checkpoint"].endswith(f"ckpt_{step or 40:07d}.pt")
+        assert m["step"] == (step or 120) and m["checkpoint"].endswith(f"ckpt_{step or 120:07d}.pt")
         scores[step] = m["mean"]["psnr"]
-    assert scores[20] != scores[0]  # two models, two scores (40 steps of a tiny run: still learning)
+    assert scores[60] != scores[0]  # two models, two scores (a tiny run: still learning)
     p = run_cli("eval", "psnr", "--run", run, "--step", "30", "--out", tmp_path / "eval30")
-    assert_user_error(p, "--step", "no checkpoint of step 30", "steps there: 20, 40")
+    assert_user_error(p, "--step", "no checkpoint of step 30", "steps there: 60, 120")
     assert not (tmp_path / "eval30").exists()
+
+
+def test_mesh_step_extracts_from_that_checkpoint(two_checkpoint_run, tmp_path):
+    """``eval mesh --step N`` is the mesh of the checkpoint of step N: the same vertices as an
+    extraction from ``load_run(step=N)``, not those of the newest."""
+    import trimesh
+
+    from eval.cli import main as eval_main
+    from eval.commands.mesh import MeshConfig, mesh_from_run
+    from nerf.train import load_run
+
+    run = two_checkpoint_run
+    flags = ["--method", "mc", "--res", "32", "--colors", "false", "--progress", "false"]
+    opts = MeshConfig(method="mc", res=32, colors=False, progress=False)
+    assert eval_main(["mesh", "--run", str(run), "--step", "60", "--out", str(tmp_path / "m60.ply"), *flags]) == 0
+    got = np.asarray(trimesh.load(tmp_path / "m60.ply", process=False).vertices)
+    at60 = np.asarray(mesh_from_run(load_run(run, step=60), opts).vertices)
+    newest = np.asarray(mesh_from_run(load_run(run), opts).vertices)
+    assert got.shape == at60.shape and np.allclose(got, at60, atol=1e-5)
+    assert got.shape != newest.shape or not np.allclose(got, newest, atol=1e-5)

@@ -19,6 +19,9 @@ class MeshConfig(MeshOptions):
     """``eval mesh``: extract a colored mesh from a trained run."""
 
     run: str = config_field("", "run directory (newest checkpoint is used)")
+    step: int = config_field(
+        0, "extract from the run's checkpoint of this step (0: the newest; nerf train --ckpt-every)"
+    )
     out: str = config_field("", "output mesh (.ply/.obj/.glb); empty: RUN/mesh.ply")
     units: str = config_field(
         "world",
@@ -49,10 +52,12 @@ def eval_mesh(cfg: MeshConfig) -> Path:
         raise UserError(f"--level-transmittance: must be in (0, 1), got {cfg.level_transmittance}")
     if cfg.smooth < 0:
         raise UserError(f"--smooth: must be >= 0, got {cfg.smooth}")
+    if cfg.step < 0:
+        raise UserError(f"--step: must be >= 0 (0: the newest checkpoint), got {cfg.step}")
     from nerf.train.checkpoint import load_run_checked
     from nerfkit.mesh import export_mesh
 
-    run = load_run_checked(cfg.run)
+    run = load_run_checked(cfg.run, step=cfg.step)
     out = Path(cfg.out) if cfg.out else Path(cfg.run) / "mesh.ply"
     with flag_errors(f"--run {cfg.run}"):
         m = mesh_from_run(run, cfg)
