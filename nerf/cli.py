@@ -116,6 +116,8 @@ def _train(argv: list[str]) -> int:
         val = f", val PSNR {res.val_psnr:.2f} dB" if res.val_psnr is not None else ""
         psnr = f"train PSNR {res.last_psnr:.2f} dB{val}"
         print(f"trained {res.step} steps in {res.wall_time:.1f} s ({psnr}) -> {res.run_dir}")
+    if distributed.launched_by_torchrun():
+        distributed.exit_now(0)  # the interpreter's teardown can abort in gloo's threads
     return 0
 
 

@@ -172,13 +172,7 @@ def _rank_main(rank: int, world: int, port: int, cfg_kw: dict, out_dir: str) -> 
         {"state": seen["model"].state_dict(), "step": res.step, "psnr": res.last_psnr}, Path(out_dir) / f"rank{rank}.pt"
     )
     distributed.cleanup()
-    # Everything this rank owes the test is on disk. Leave without the interpreter's teardown: once
-    # in about 7 suite runs a rank died there with SIGABRT ("terminate called without an active
-    # exception", gloo's threads torn down during finalisation, pytorch/pytorch#179291) after its
-    # work was done, which failed the test for nothing it checks.
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(0)
+    distributed.exit_now(0)  # as `nerf train` under torchrun: no teardown, where gloo can abort
 
 
 @pytest.mark.parametrize("field", ["grid", "sdf"])
@@ -323,3 +317,14 @@ def test_rank_seed_and_helpers_without_torchrun():
     assert distributed.backend_for(torch.device("cpu")) == "gloo"
     assert distributed.backend_for(torch.device("cuda", 0)) == "nccl"
     assert distributed.rays_per_rank(4096, 1) == 4096
+
+
+def test_exit_now_flushes_and_exits_with_its_code_past_atexit():
+    """``exit_now``: what was printed (unflushed, to a pipe) arrives, the code is the exit status,
+    and the interpreter's teardown (atexit, where gloo can abort) does not run."""
+    code = (
+        "import atexit; from nerf.train.distributed import exit_now; "
+        "atexit.register(lambda: print('teardown')); print('done', end=''); exit_now(3)"
+    )
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env(), cwd=ROOT, timeout=60)
+    assert p.returncode == 3 and p.stdout == "done", (p.returncode, p.stdout, p.stderr[-2000:])

@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import hashlib
 import os
+import sys
+from typing import NoReturn
 
 import torch
 import torch.distributed as dist
@@ -104,6 +106,22 @@ def cleanup() -> None:
             dist.barrier()
         finally:
             dist.destroy_process_group()
+
+
+def exit_now(code: int = 0) -> NoReturn:
+    """End this rank's process with ``code`` now, without the interpreter's teardown.
+
+    For a rank whose work is done and whose group is left (:func:`cleanup`). In the teardown,
+    gloo's threads are sometimes destroyed while still joinable, and the process then aborts
+    ("terminate called without an active exception", SIGABRT; pytorch/pytorch#179291): a run
+    that had written its last checkpoint failed under torchrun (seen twice in about ten runs of
+    the test suite).
+    Everything this package writes is closed by then (atomic checkpoint and config writes,
+    metrics and logger files closed by ``train``); standard output and error are flushed here.
+    """
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 def world_size() -> int:
