@@ -213,7 +213,7 @@ def estimate(cells: list[Cell], n_configs: int, minutes: float, test_views: int)
     """Estimated minutes of a matrix: training, the overhead of the runs, datagen, and the total."""
     train = minutes * len(cells) * n_configs
     # the test views, and at 64 px about 6 validations of the one validation view and the test
-    # views at about 6 checkpoints, each an ``eval psnr`` process
+    # views at about 6 checkpoints (scored in the bench's process: CURVE_POINT_S each beside them)
     small = [c for c in cells if c.size <= 64]
     evals = sum((test_views + (6 + 6 * test_views if c.size <= 64 else 0)) * c.size**2 / EVAL_RAYS_PER_S for c in cells)
     evals += len(small) * 6 * CURVE_POINT_S
@@ -294,11 +294,11 @@ def test_curve(run: Path, log: Path, threads: int) -> None:
     import torch
 
     from eval.commands.psnr import PsnrConfig, eval_run
-    from nerf.train.checkpoint import list_checkpoints
+    from nerf.train.checkpoint import checkpoint_step, list_checkpoints
 
     torch.set_num_threads(threads)
     for ckpt in list_checkpoints(run)[1:]:
-        step = int(ckpt.stem.split("_")[-1])
+        step = checkpoint_step(ckpt)
         cfg = PsnrConfig(
             run=str(run), step=step, split="test", save_images=False, out=str(run / "eval_curve" / f"{step:07d}")
         )

@@ -26,9 +26,7 @@ class PsnrConfig:
     """``eval psnr``: image metrics of a run's renders (or of two image folders)."""
 
     run: str = config_field("", "run directory (newest checkpoint is used)")
-    step: int = config_field(
-        0, "score the run's checkpoint of this step (0: the newest); see --ckpt-every in nerf train"
-    )
+    step: int = config_field(0, "score the run's checkpoint of this step (0: the newest; nerf train --ckpt-every)")
     data: str = config_field("", "dataset directory; default: the run's dataset")
     split: str = config_field(
         "test", "split to score (of the run's dataset, or of --gt DATASET)", choices=["train", "val", "test"]

@@ -58,7 +58,7 @@ def list_checkpoints(run: Path) -> list[Path]:
     return [p for _, p in sorted(found, reverse=True)]
 
 
-def _step_of(path: Path) -> int:
+def checkpoint_step(path: Path) -> int:
     """The step of a file that :func:`list_checkpoints` returned."""
     m = _NAME.match(path.name)
     assert m is not None, path
@@ -87,7 +87,7 @@ def save_checkpoint(run: Path, step: int, state: dict, keep: int = 3) -> Path:
     # the checkpoint just written is the newest: a higher step is a stray or a leftover of the run
     # that --overwrite replaced (load_latest would pick it); then keep the newest ``keep``
     names = list_checkpoints(run)
-    newer = [q for q in names if _step_of(q) > step]
+    newer = [q for q in names if checkpoint_step(q) > step]
     older = [q for q in names if q not in newer]
     for old in newer + older[max(1, keep) :]:
         old.unlink(missing_ok=True)
@@ -241,15 +241,20 @@ def read_run_config(run_dir: str | Path) -> TrainConfig:
     return config_from_dict(values, str(Path(run_dir) / "config.json"))
 
 
+class NoCheckpointOfStep(FileNotFoundError):
+    """A run has checkpoints, but none of the step asked for (its message names those there)."""
+
+
 def checkpoint_at(run: Path, step: int) -> Path:
-    """The checkpoint file of ``step`` in ``run``; ``FileNotFoundError`` naming the steps there
-    when there is none."""
+    """The checkpoint file of ``step`` in ``run``; :class:`NoCheckpointOfStep` naming the steps
+    there when there is none (``FileNotFoundError`` when the run has no checkpoint at all)."""
     found = list_checkpoints(run)
     for p in found:
-        if _step_of(p) == step:
+        if checkpoint_step(p) == step:
             return p
-    have = ", ".join(str(_step_of(p)) for p in reversed(found)) or "none"
-    raise FileNotFoundError(f"no checkpoint of step {step} in {ckpt_dir(run)} (steps there: {have})")
+    have = ", ".join(str(checkpoint_step(p)) for p in reversed(found)) or "none"
+    error = NoCheckpointOfStep if found else FileNotFoundError
+    raise error(f"no checkpoint of step {step} in {ckpt_dir(run)} (steps there: {have})")
 
 
 def load_run(run_dir: str | Path, device="cpu", step: int = 0) -> Run:
@@ -293,8 +298,8 @@ def load_run_checked(run_dir: str | Path, flag: str = "--run", device="cpu", ste
     ``--step`` where no checkpoint of ``step`` is there)."""
     from nerfkit.cli import flag_errors
 
-    if step > 0 and list_checkpoints(Path(run_dir)):  # a run with checkpoints, none of them that step
-        with flag_errors("--step"):
-            checkpoint_at(Path(run_dir), step)
     with flag_errors(flag):
-        return load_run(run_dir, device, step)
+        try:
+            return load_run(run_dir, device, step)
+        except NoCheckpointOfStep as e:  # the run is there, the step is not
+            raise UserError(f"--step: {e}") from e
