@@ -7,9 +7,11 @@ Usage (see bench/README.md)::
     .venv/bin/python bench/bench_matrix.py               # 24 cells x 2 configs, estimated 88 min alone on 2 cores
 
 **Scenes** (:data:`SCENES`, in this order): the shared meshes (``../shared/data/meshes`` beside the
-repository: spot, bob and bunny are y-up, fuze, fandisk and teapot z-up) and every built-in
-preset (primitives, textured, thin, sphere, and the concave ``cup`` and ``dent``, concavities
-that no silhouette shows).
+repository: spot, bob and bunny are y-up, fuze, fandisk and teapot z-up) and the built-in
+presets (primitives, textured, thin, sphere, and the concave ``cup`` and ``dent``, concavities
+that no silhouette shows). Two more, the ``glossy`` (specular highlights) and ``glass``
+(semi-transparent) presets, come only where ``--scenes`` names them (not in the 90 minutes of
+:data:`DESIGN_SCENES`); their cells follow the same rule as scenes 12 and 13.
 
 **Factors**: image size 64 / 96 / 128 / 200 px (:data:`SIZES`), training views 30 / 60 / 100
 (:data:`VIEWS`), background white / black (:data:`BACKGROUNDS`: ``datagen make-scene
@@ -110,7 +112,13 @@ SCENES = {
     "fandisk": _mesh("fandisk.obj", "z"),
     "teapot": _mesh("teapot.stl", "z"),
     "sphere": ["--preset", "sphere"],
+    # materials a diffuse surface does not explain (issue 22, item 4): not in the default design
+    # (24 cells fill its 90 minutes), run with --scenes glossy,glass; cells as scenes 12 and 13
+    "glossy": ["--preset", "glossy"],
+    "glass": ["--preset", "glass"],
 }
+#: the scenes of the default design (the rest only where --scenes names them)
+DESIGN_SCENES = tuple(SCENES)[:12]
 SIZES = (64, 96, 128, 200)
 VIEWS = (30, 60, 100)
 BACKGROUNDS = ("white", "black")
@@ -176,7 +184,7 @@ def design(scenes: list[str] | None = None, quick: bool = False) -> list[Cell]:
     """The matrix's cells, in order: every scene's two cells (``scenes``: only those, each with its
     cells of the full design), or with ``quick`` the :data:`QUICK` ones among ``scenes``."""
     names = list(SCENES)
-    keep = names if scenes is None else [s for s in names if s in scenes]
+    keep = list(DESIGN_SCENES) if scenes is None else [s for s in names if s in scenes]
     if quick:
         return [scene_cells(names.index(s), s)[j] for s, j in QUICK if s in keep]
     return [c for s in keep for c in scene_cells(names.index(s), s)]

@@ -30,7 +30,7 @@ def scene_geometry(cfg: MakeSceneConfig) -> Geometry:
     from datagen import presets, scene
 
     if cfg.scene is not None:
-        return _scene_file_geometry(cfg.scene, cfg.seed)
+        return _with_material(_scene_file_geometry(cfg.scene, cfg.seed), cfg)
     if cfg.mesh is not None:
         meshes = scene.load_parts(cfg.mesh)
         source = {"mesh": str(cfg.mesh), "preset": None}
@@ -42,7 +42,17 @@ def scene_geometry(cfg: MakeSceneConfig) -> Geometry:
     s2w = scene.normalization(meshes, up=cfg.up)
     obj = {"id": 1, "mesh": source["mesh"], "preset": source["preset"], "place": "fixed"}
     world = scene.transformed(meshes, s2w)
-    return Geometry(world, [1] * len(world), s2w, source, [_object_info(obj, meshes, s2w)])
+    return _with_material(Geometry(world, [1] * len(world), s2w, source, [_object_info(obj, meshes, s2w)]), cfg)
+
+
+def _with_material(geo: Geometry, cfg: MakeSceneConfig) -> Geometry:
+    """``--roughness`` / ``--metallic`` / ``--opacity``, where given, replace those of every mesh's
+    material (``mesh.metadata["material"]``, :func:`datagen.render.mesh_material`)."""
+    given = {k: float(getattr(cfg, k)) for k in ("roughness", "metallic", "opacity") if getattr(cfg, k) is not None}
+    if given:
+        for m in geo.meshes:
+            m.metadata["material"] = {**(m.metadata.get("material") or {}), **given}
+    return geo
 
 
 def _describe(source: dict, meshes: list) -> dict:

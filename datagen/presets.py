@@ -216,6 +216,54 @@ def dent() -> list:
     return [_colored(_revolved(profile), (180, 140, 90))]
 
 
+def _material(mesh, **material):
+    """Give ``mesh`` its own material (:func:`datagen.render.mesh_material`)."""
+    mesh.metadata["material"] = dict(material)
+    return mesh
+
+
+def glossy() -> list:
+    """Shiny objects: specular highlights that move with the view (low roughness; a metallic
+    torus), on the primitives' layout."""
+    import trimesh
+
+    torus = trimesh.creation.torus(major_radius=0.38, minor_radius=0.12, major_sections=64, minor_sections=24)
+    return [
+        _material(
+            _translate(
+                _colored(trimesh.creation.icosphere(subdivisions=4, radius=0.5), (200, 40, 40)), (-0.6, -0.5, 0.5)
+            ),
+            roughness=0.15,
+        ),
+        _material(
+            _translate(_colored(trimesh.creation.box(extents=(0.8, 0.8, 0.8)), (40, 150, 220)), (0.6, -0.5, 0.4)),
+            roughness=0.25,
+        ),
+        _material(_translate(_colored(torus, (230, 180, 60)), (-0.5, 0.6, 0.12)), roughness=0.3, metallic=0.8),
+        _material(
+            _translate(
+                _colored(trimesh.creation.cylinder(radius=0.3, height=0.7, sections=64), (240, 240, 240)),
+                (0.6, 0.6, 0.35),
+            ),
+            roughness=0.1,
+        ),
+    ]
+
+
+def glass() -> list:
+    """Semi-transparent parts (alpha between 0 and 1 over many pixels): an opaque orange cube
+    inside a clear sphere of opacity 0.3, and a tilted thin disc of opacity 0.6 (a cymbal)."""
+    import trimesh
+
+    cube = _colored(trimesh.creation.box(extents=(0.5, 0.5, 0.5)), (230, 120, 30))
+    cube.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 5, (0, 0, 1)))
+    shell = _material(_colored(trimesh.creation.icosphere(subdivisions=4, radius=0.6), (170, 210, 240)), opacity=0.3)
+    disc = _colored(trimesh.creation.cylinder(radius=0.45, height=0.02, sections=64), (220, 190, 80))
+    disc.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 8, (1, 0, 0)))
+    disc = _material(_translate(disc, (0.0, 0.0, -0.75)), opacity=0.6, roughness=0.4, metallic=0.5)
+    return [cube, shell, disc]
+
+
 PRESETS: dict[str, tuple[str, Callable[[], list]]] = {
     "primitives": ("a red sphere, green box, blue cone and yellow cylinder (default)", primitives),
     "textured": ("a sphere and a cube with a procedural checker/UV-ramp texture", textured),
@@ -223,6 +271,8 @@ PRESETS: dict[str, tuple[str, Callable[[], list]]] = {
     "sphere": ("a unit sphere of one colour (analytic tests)", sphere),
     "cup": ("a plain grey cup: a concavity no silhouette shows", cup),
     "dent": ("a sphere with a spherical dent in its top that no silhouette shows", dent),
+    "glossy": ("shiny objects: specular highlights that move with the view", glossy),
+    "glass": ("semi-transparent parts: a cube in a clear sphere (opacity 0.3), a thin disc (0.6)", glass),
 }
 
 

@@ -14,6 +14,14 @@ any number of views. Each view is rendered at ``supersample`` times the size and
   segmentation pass (pyrender's ``RenderFlags.SEG``) whose colours encode the ids exactly.
 
 Lights are fixed in the world (not attached to the camera), so shading is consistent across views.
+
+Materials (:func:`mesh_material`): diffuse (roughness 0.9, not metallic, opaque) unless a mesh
+names its own in ``mesh.metadata["material"]`` (the ``glossy`` and ``glass`` presets, or
+``make-scene --roughness / --metallic / --opacity``). A scene with a semi-transparent mesh is
+rendered twice per view, on black and on white, and each subsample's alpha is read from the
+difference (``C_white - C_black = 1 - alpha``; difference matting): alpha is then the light the
+surfaces take away, not their coverage, and RGB the box-filtered premultiplied colour divided
+by it.
 """
 
 from __future__ import annotations
@@ -28,6 +36,11 @@ from datagen.scene import NEUTRAL_GREY
 from nerfkit.image import background_rgb
 
 LIGHTS = ("default", "flat", "single")
+
+# the material of a mesh that names none (``mesh.metadata["material"]``): diffuse and opaque,
+# so that a surface has one colour from every view (what stereo carving and the colour grids
+# assume)
+DIFFUSE = {"roughness": 0.9, "metallic": 0.0, "opacity": 1.0}
 
 # world-frame light directions (pointing from the light towards the scene) and intensities
 _LIGHT_SETS = {
@@ -64,12 +77,38 @@ def _light_pose(direction) -> np.ndarray:
     return look_at_c2w(-d[None] * 10.0, (0.0, 0.0, 0.0))[0]
 
 
+def mesh_material(mesh) -> dict:
+    """The material ``mesh`` is rendered with: :data:`DIFFUSE`, updated by the keys of
+    ``mesh.metadata["material"]`` (``roughness`` and ``metallic`` in [0, 1], ``opacity`` in
+    (0, 1]; a value out of range or an unknown key is a ``ValueError``)."""
+    own = dict(getattr(mesh, "metadata", {}).get("material") or {})
+    unknown = set(own) - set(DIFFUSE)
+    if unknown:
+        raise ValueError(f"material: unknown key(s) {sorted(unknown)}, expected {sorted(DIFFUSE)}")
+    mat = {**DIFFUSE, **{k: float(v) for k, v in own.items()}}
+    for name in ("roughness", "metallic"):
+        if not 0.0 <= mat[name] <= 1.0:
+            raise ValueError(f"material: {name} must be in [0, 1], got {mat[name]}")
+    if not 0.0 < mat["opacity"] <= 1.0:
+        raise ValueError(f"material: opacity must be in (0, 1], got {mat['opacity']}")
+    return mat
+
+
+def is_transparent(mesh) -> bool:
+    """Whether ``mesh`` is rendered semi-transparent (:func:`mesh_material` opacity below 1)."""
+    return mesh_material(mesh)["opacity"] < 1.0
+
+
 def _primitive(mesh, for_normals: bool, smooth: bool = True):
     """A pyrender Primitive with a material that shows the mesh's texture or colours as intended.
 
     Textured meshes use their texture; vertex-coloured meshes their (linearised) vertex colours;
-    meshes of one colour a base colour; meshes without colour a neutral grey. With
-    ``for_normals`` the colours are the world-frame vertex normals as (n + 1) / 2.
+    meshes of one colour a base colour; meshes without colour a neutral grey; each with the
+    roughness, metallic and opacity of :func:`mesh_material`. A semi-transparent mesh is blended
+    (``BLEND``) and single-sided, so that only the faces towards the camera blend over what lies
+    behind them (pyrender draws a mesh's faces in file order with depth writes on: both sides
+    would blend in an order that depends on the file). With ``for_normals`` the colours are the
+    world-frame vertex normals as (n + 1) / 2, opaque.
     """
     import pyrender
 
@@ -80,11 +119,13 @@ def _primitive(mesh, for_normals: bool, smooth: bool = True):
     normals = np.asarray(m.vertex_normals, np.float32)
     indices = np.asarray(m.faces, np.uint32)
     kw = {"positions": positions, "normals": normals, "indices": indices}
+    own = mesh_material(mesh)
+    opacity = 1.0 if for_normals else own["opacity"]
     mat = {
-        "metallicFactor": 0.0,
-        "roughnessFactor": 0.9,
-        "alphaMode": "OPAQUE",
-        "doubleSided": True,
+        "metallicFactor": own["metallic"],
+        "roughnessFactor": own["roughness"],
+        "alphaMode": "OPAQUE" if opacity >= 1.0 else "BLEND",
+        "doubleSided": opacity >= 1.0,
     }
     if for_normals:
         kw["color_0"] = np.concatenate([(normals + 1) / 2, np.ones((len(normals), 1))], 1)
@@ -104,6 +145,7 @@ def _primitive(mesh, for_normals: bool, smooth: bool = True):
         if np.issubdtype(factor.dtype, np.integer):
             factor = factor / 255.0
         factor = [float(f) for f in factor]  # floats: pyrender divides integer colours by 255
+        factor[3] *= opacity
         material = pyrender.MetallicRoughnessMaterial(
             baseColorFactor=factor,
             baseColorTexture=pyrender.Texture(source=img, source_channels="RGBA"),
@@ -112,10 +154,10 @@ def _primitive(mesh, for_normals: bool, smooth: bool = True):
         return pyrender.Primitive(**kw, material=material)
     colors = _linear_colours(vis, len(positions))
     if np.allclose(colors, colors[:1]):
-        material = pyrender.MetallicRoughnessMaterial(baseColorFactor=[*colors[0].tolist(), 1.0], **mat)
+        material = pyrender.MetallicRoughnessMaterial(baseColorFactor=[*colors[0].tolist(), opacity], **mat)
     else:
         kw["color_0"] = np.concatenate([colors, np.ones((len(colors), 1))], 1).astype(np.float32)
-        material = pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, 1.0], **mat)
+        material = pyrender.MetallicRoughnessMaterial(baseColorFactor=[1.0, 1.0, 1.0, opacity], **mat)
     return pyrender.Primitive(**kw, material=material)
 
 
@@ -273,6 +315,7 @@ class MeshRenderer:
         try:
             pyrender = _gl.import_pyrender()
             self._scene = build_scene(meshes, lights, ambient, smooth=smooth)
+            self._transparent = any(is_transparent(m) for m in meshes)
             self._normal_scene = build_scene(meshes, lights, 0.0, True, smooth) if "normal" in outputs else None
             self._camera = pyrender.IntrinsicsCamera(k.fx * s, k.fy * s, k.cx * s, k.cy * s, znear=znear, zfar=zfar)
             self._cam_node = self._scene.add(self._camera, pose=np.eye(4))
@@ -319,14 +362,17 @@ class MeshRenderer:
         s = self.supersample
         c2w = np.asarray(c2w, dtype=np.float64)
         self._scene.set_pose(self._cam_node, c2w)
-        color, depth = self._gl.render(self._scene, flags=pyrender.RenderFlags.NONE)
-        hit = depth > 0
-        count = box_filter(hit.astype(np.float32), s)
-        covered = count > 0
-        denom = np.maximum(count, 1.0)
-        alpha = count / (s * s)
-        rgb = box_filter(color[..., :3].astype(np.float32) * hit[..., None], s) / (255.0 * denom[..., None])
-        rgb = np.where(covered[..., None], rgb, self.background)
+        if self._transparent:
+            rgb, alpha, depth = self._render_matted()
+        else:
+            color, depth = self._gl.render(self._scene, flags=pyrender.RenderFlags.NONE)
+            hit = depth > 0
+            count = box_filter(hit.astype(np.float32), s)
+            covered = count > 0
+            denom = np.maximum(count, 1.0)
+            alpha = count / (s * s)
+            rgb = box_filter(color[..., :3].astype(np.float32) * hit[..., None], s) / (255.0 * denom[..., None])
+            rgb = np.where(covered[..., None], rgb, self.background)
         out = {"rgba": np.concatenate([rgb, alpha[..., None]], -1).astype(np.float32)}
         if "depth" in self.outputs:
             out["depth"] = centre_sample(depth, s).astype(np.float32)
@@ -344,6 +390,29 @@ class MeshRenderer:
             norm = np.linalg.norm(n, axis=-1, keepdims=True)
             out["normal"] = np.where(norm > 1e-6, n / np.maximum(norm, 1e-6), 0.0).astype(np.float32)
         return out
+
+    def _render_matted(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """RGB (straight), alpha and the subsamples' depth of a scene with semi-transparent
+        meshes, by difference matting: rendered on black (``C_0 = alpha F``, the premultiplied
+        colour) and on white (``C_1 = alpha F + 1 - alpha``), each subsample's alpha is
+        ``1 - mean(C_1 - C_0)`` over the channels; both are box-filtered, and RGB is their
+        quotient (the background where alpha is 0)."""
+        import pyrender
+
+        s = self.supersample
+        passes = []
+        for bg in (0.0, 1.0):
+            self._scene.bg_color = np.array([bg, bg, bg, 0.0])
+            color, depth = self._gl.render(self._scene, flags=pyrender.RenderFlags.NONE)
+            passes.append(color[..., :3].astype(np.float32) / 255.0)
+        self._scene.bg_color = np.zeros(4)
+        c0, c1 = passes
+        a_sub = np.clip(1.0 - (c1 - c0).mean(-1), 0.0, 1.0)
+        alpha = box_filter(a_sub, s) / (s * s)
+        premult = box_filter(np.minimum(c0, a_sub[..., None]), s) / (s * s)
+        rgb = np.clip(premult / np.maximum(alpha, 1e-6)[..., None], 0.0, 1.0)
+        rgb = np.where((alpha > 0)[..., None], rgb, self.background)
+        return rgb, alpha, depth
 
     def _facing(self, n: np.ndarray, c2w: np.ndarray) -> np.ndarray:
         """Flip normals of back faces (seen through double-sided rendering) towards the camera."""

@@ -96,6 +96,15 @@ class MakeSceneConfig:
         "flat (unlit colours and textures)",
     )
     ambient: float = config_field(0.35, "ambient light intensity (default and single lights)")
+    roughness: float | None = config_field(
+        None, "PBR roughness of every mesh, 0-1 (low: sharp specular highlights); leave out for the mesh's (0.9)"
+    )
+    metallic: float | None = config_field(None, "PBR metalness of every mesh, 0-1; leave out for the mesh's (0)")
+    opacity: float | None = config_field(
+        None,
+        "opacity of every mesh, in (0, 1]: below 1 the meshes are blended over what lies behind them and "
+        "alpha is measured by difference matting (2 renders a view); leave out for the mesh's (1)",
+    )
     path: str = config_field("none", "also render a smooth camera path to transforms_path.json: none|orbit|spiral")
     path_views: int = config_field(60, "number of views on --path")
     overwrite: bool = config_field(False, "replace an existing --out (only once the new dataset is complete)")
@@ -148,6 +157,12 @@ def validate(cfg: MakeSceneConfig) -> None:
         non_negative(name, getattr(cfg, name))
     for name in ("pose_noise_deg", "pose_noise_frac"):
         non_negative(name, getattr(cfg, name))
+    for name in ("roughness", "metallic"):
+        value = getattr(cfg, name)
+        if value is not None and not 0.0 <= value <= 1.0:
+            raise SettingError(name, f"must be in [0, 1], got {value}")
+    if cfg.opacity is not None and not 0.0 < cfg.opacity <= 1.0:
+        raise SettingError("opacity", f"must be in (0, 1], got {cfg.opacity}")
     _validate_camera(cfg)
     check_choice("background", cfg.background, BACKGROUND_CHOICES)
     check_choice("sampling", cfg.sampling, SAMPLING_CHOICES)

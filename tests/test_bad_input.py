@@ -277,6 +277,22 @@ def case_make_scene_views_neg(tmp):
     )
 
 
+def case_make_scene_opacity_0(tmp):
+    return (
+        "datagen",
+        ["make-scene", "--preset", "sphere", "--opacity", "0", "--out", tmp / "out"],
+        ["--opacity", "(0, 1]", "0"],
+    )
+
+
+def case_make_scene_roughness_over_1(tmp):
+    return (
+        "datagen",
+        ["make-scene", "--preset", "sphere", "--roughness", "1.5", "--out", tmp / "out"],
+        ["--roughness", "[0, 1]", "1.5"],
+    )
+
+
 def case_make_scene_val_views_neg(tmp):
     return (
         "datagen",
@@ -511,6 +527,8 @@ CASES = {
     "make_scene_size_0": case_make_scene_size_0,
     "make_scene_views_neg": case_make_scene_views_neg,
     "make_scene_val_views_neg": case_make_scene_val_views_neg,
+    "make_scene_opacity_0": case_make_scene_opacity_0,
+    "make_scene_roughness_over_1": case_make_scene_roughness_over_1,
     "mesh_empty": _mesh_case("empty.obj", b"", ["empty"]),
     "mesh_nan_vertex": _mesh_case(
         "nan.obj", "v 0 0 0\nv 1 0 0\nv nan 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\n", ["vertices", "NaN"]

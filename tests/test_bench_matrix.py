@@ -18,7 +18,7 @@ import bench_matrix as bm  # noqa: E402
 
 def test_every_size_and_view_count_appears_each_size_with_several_view_counts_and_both_backgrounds():
     cells = bm.design()
-    assert len(cells) == 2 * len(bm.SCENES)
+    assert len(cells) == 2 * len(bm.DESIGN_SCENES) == 24
     assert {c.size for c in cells} == set(bm.SIZES)
     assert {c.views for c in cells} == set(bm.VIEWS)
     for size in bm.SIZES:
@@ -29,7 +29,7 @@ def test_every_size_and_view_count_appears_each_size_with_several_view_counts_an
 
 
 def test_each_scene_has_two_sizes_and_two_view_counts():
-    cells = bm.design()
+    cells = bm.design(list(bm.SCENES))
     for scene in bm.SCENES:
         mine = [c for c in cells if c.scene == scene]
         assert len(mine) == 2
@@ -40,6 +40,9 @@ def test_the_design_is_deterministic_and_a_scene_filter_keeps_its_cells():
     assert bm.design() == bm.design()
     full = bm.design()
     assert bm.design(["teapot", "cup"]) == [c for c in full if c.scene in ("cup", "teapot")]
+    # the material scenes are run only where named, with the cells the rule gives scenes 12 and 13
+    assert not {"glossy", "glass"} & {c.scene for c in full}
+    assert bm.design(["glass", "glossy"]) == [*bm.scene_cells(12, "glossy"), *bm.scene_cells(13, "glass")]
 
 
 def test_quick_is_a_subset_with_a_concave_scene_at_128_px_and_a_64_px_cell_within_its_estimate():

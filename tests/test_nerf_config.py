@@ -27,6 +27,7 @@ from nerf.train.config import (
     lr_at,
     preset_config,
     resolve_field,
+    semi_transparent_share,
 )
 from nerf.train.resolution import fixed_resolutions
 from nerfkit.errors import UserError
@@ -124,7 +125,7 @@ def test_every_preset_builds(name):
     assert config_from_dict(config_to_dict(cfg), "config.json") == cfg
     # the model builds and gives finite, non-negative densities and colours in [0, 1]
     torch.manual_seed(0)
-    cfg = resolve_field(cfg, has_alpha=True)  # "auto": what a dataset with alpha makes of it
+    cfg, _ = resolve_field(cfg, has_alpha=True)  # "auto": what a dataset with alpha makes of it
     if cfg.field in ("grid", "sdf"):  # keep the dense grids small; the preset's other settings are used
         cfg = dataclasses.replace(cfg, res_density=16, res_color=8, coarse_res_density=8, coarse_res_color=8)
     model = NeRFModel(fixed_resolutions(cfg, 128), AABB, 0.5, 4.0)
@@ -364,3 +365,41 @@ def test_a_removed_flag_is_an_error_naming_why():
     from nerf.cli import main
 
     assert main(["train", "--data", "x", "--out", "y", "--grow-steps", "100,250"]) == 2
+
+
+def _disc_alpha(size=64, radius=20.0, inside=1.0, ss=4):
+    """A disc of alpha ``inside`` with an antialiased edge (``ss`` x ``ss`` coverage per pixel)."""
+    v, u = torch.meshgrid(torch.arange(size * ss), torch.arange(size * ss), indexing="ij")
+    hit = (((u + 0.5) / ss - size / 2) ** 2 + ((v + 0.5) / ss - size / 2) ** 2 < radius**2).float()
+    return hit.view(size, ss, size, ss).mean((1, 3)) * inside
+
+
+def test_semi_transparent_share_ignores_edges_and_wires_and_counts_glass():
+    opaque = _disc_alpha()
+    assert semi_transparent_share(opaque[None]) == 0.0  # its edge is fractional, one pixel wide
+    wire = opaque.clone()
+    wire[:, 5] = 0.4  # a sub-pixel rod: one column of fractional alpha
+    assert semi_transparent_share(wire[None]) == 0.0
+    glass = _disc_alpha(inside=0.3)
+    # the whole disc but the ring of pixels at its edge (~2 pi r of ~pi r^2)
+    assert 0.8 < semi_transparent_share(glass[None]) < 1.0
+    assert semi_transparent_share(torch.stack([opaque, glass])) == pytest.approx(
+        0.5 * semi_transparent_share(glass[None]), rel=0.01
+    )
+    assert semi_transparent_share(torch.zeros(2, 8, 8)) == 0.0  # nothing in the images
+
+
+def test_auto_takes_the_grid_field_for_semi_transparent_images_and_says_why():
+    cfg = TrainConfig()
+    sdf, rule = resolve_field(cfg, has_alpha=True, transparent_share=0.01)
+    assert sdf.field == "sdf" and rule.startswith("sdf: ") and "1.0%" in rule
+    grid, rule = resolve_field(cfg, has_alpha=True, transparent_share=0.3)
+    assert grid.field == "grid" and rule.startswith("grid: 30.0%") and "semi-transparent" in rule
+    no_alpha, rule = resolve_field(cfg, has_alpha=False)
+    assert no_alpha.field == "grid" and "no alpha" in rule
+    # a field given is kept, with no rule; a resumed run keeps its own
+    assert resolve_field(dataclasses.replace(cfg, field="sdf"), True, transparent_share=0.9) == (
+        dataclasses.replace(cfg, field="sdf"),
+        None,
+    )
+    assert resolve_field(cfg, True, saved="sdf", transparent_share=0.9)[0].field == "sdf"

@@ -256,6 +256,22 @@ def test_extreme_inputs_finite_with_gradients(dtype):
     assert torch.isfinite(sigma.grad).all() and torch.isfinite(deltas.grad).all()
 
 
+def test_an_infinite_density_is_opaque_over_a_subnormal_interval_in_float32_as_in_float64():
+    """Found by the stress slice's hypothesis search: sigma = inf over a float32-subnormal interval
+    (4.5e-44) stopped only 1.5e-5 of the light in float32 (inf read as the largest float32) and
+    all of it in float64, with an infinite gradient in the interval's length."""
+    weights = {}
+    for dtype in DTYPES:
+        sigma = torch.tensor([[math.inf, math.inf, 0.0]], dtype=dtype, requires_grad=True)
+        deltas = torch.tensor([[4.51586066e-44, 1e-10, 1.0]], dtype=torch.float32).to(dtype).requires_grad_(True)
+        w, trans, alpha = render_weights(sigma, deltas)
+        (w.sum() + trans.sum() + alpha.sum() + (w * torch.tensor([1.0, -1.0, 0.5], dtype=dtype)).sum()).backward()
+        assert torch.isfinite(sigma.grad).all() and torch.isfinite(deltas.grad).all()
+        weights[dtype] = w.detach().double()
+    torch.testing.assert_close(weights[torch.float32], weights[torch.float64], atol=1e-6, rtol=0)
+    assert float(weights[torch.float32][0, 0]) == 1.0
+
+
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_thin_layer_after_thick_layer_sum_of_weights(dtype):
     """A tiny optical thickness before an opaque one: weights sum to <= 1, T non-increasing.

@@ -18,14 +18,18 @@ MAX_TAU = 1e4  # exp(-1e4) == 0 in float32 and float64: an opaque interval
 
 
 def optical_thickness(sigma: Tensor, deltas: Tensor) -> Tensor:
-    """``sigma * delta`` clamped to ``[0, MAX_TAU]``; 0 where ``delta == 0`` (even if sigma is inf).
+    """``sigma * delta`` clamped to ``[0, MAX_TAU]``; 0 where ``delta == 0`` (even if sigma is inf),
+    ``MAX_TAU`` where sigma is inf and ``delta > 0`` (an infinite density stops all the light over
+    any length: read as the largest finite density, a subnormal float32 delta would let it through
+    where float64 does not), with no gradient there.
 
     sigma, deltas : (..., n) -> (..., n)
     """
     deltas = deltas.clamp_min(0)
-    sigma = sigma.clamp(0, torch.finfo(sigma.dtype).max)  # inf -> max finite
+    inf = torch.isposinf(sigma)
+    sigma = torch.where(inf, torch.zeros_like(sigma), sigma).clamp_min(0)  # finite: no inf * 0 in backward
     tau = torch.where(deltas > 0, sigma * deltas, torch.zeros_like(sigma))
-    return tau.clamp(0, MAX_TAU)
+    return torch.where(inf & (deltas > 0), torch.full_like(tau, MAX_TAU), tau).clamp(0, MAX_TAU)
 
 
 def render_transmittance(sigma: Tensor, deltas: Tensor) -> Tensor:

@@ -56,7 +56,8 @@ class TrainConfig:
     )
     field: str = _f(
         "auto",
-        "field type: auto (sdf where the training images have alpha, grid where they do not), sdf (grid field whose"
+        "field type: auto (sdf where the training images have alpha and few semi-transparent regions, grid where"
+        " not), sdf (grid field whose"
         " fine density grid is a signed distance, rendered as NeuS's unbiased surface and started from the visual"
         " hull of the masks), grid (dense voxel density grids + small MLP) or mlp (harmonic embedding MLP)",
         choices=("auto", "sdf", "grid", "mlp"),
@@ -325,17 +326,62 @@ def decay_at(cfg: TrainConfig, step: int, factor: float, n_images: int = 1, frac
     return factor ** (u / cfg.lr_decay_steps)
 
 
-def resolve_field(cfg: TrainConfig, has_alpha: bool, saved: str | None = None) -> TrainConfig:
-    """``field="auto"`` made concrete for a dataset: ``sdf`` where its training images have alpha
-    (the SDF field starts from the masks' visual hull; from a sphere it cannot split into several
-    objects) and the sampler is the sparse one, ``grid`` otherwise; a resumed run keeps the
-    field it was trained with (``saved``, from its config.json). Other fields are returned as
-    they are."""
+# field="auto" takes the density grid field where more than this share of the object's pixels
+# lies inside semi-transparent regions (:func:`semi_transparent_share`): an SDF is an opaque
+# surface (docs/benchmarks.md, "Materials")
+SEMI_TRANSPARENT_SHARE = 0.05
+# alpha strictly between these is fractional (a pixel's coverage or a surface's transparency)
+FRACTIONAL_ALPHA = (0.05, 0.95)
+
+
+def semi_transparent_share(alpha) -> float:
+    """The share of the object's pixels (alpha above 0.05) that lie inside semi-transparent
+    regions: fractional alpha (0.05 to 0.95) at the pixel and at its 8 neighbours.
+
+    Opaque objects have fractional alpha only where a pixel covers an edge or a sub-pixel wire,
+    a band one or two pixels wide that the 3 x 3 erosion removes (0 to 0.001 on every scene of
+    bench/bench_matrix.py's design, 64 to 200 px, the sub-pixel rods of ``thin`` included); glass
+    keeps whole areas (0.61 to 0.64 on the ``glass`` preset).
+
+    alpha : (n, h, w) array or tensor in [0, 1] (read one image at a time)
+    """
+    import numpy as np
+    import torch
+    from torch.nn import functional as F
+
+    lo, hi = FRACTIONAL_ALPHA
+    n_object = n_inside = 0
+    for a in alpha:
+        a = torch.as_tensor(np.asarray(a, np.float32))
+        frac = ((a > lo) & (a < hi)).float()[None, None]
+        inside = -F.max_pool2d(-frac, 3, stride=1, padding=1)  # erosion: 1 where all 9 are fractional
+        n_object += int((a > lo).sum())
+        n_inside += int(inside.sum())
+    return n_inside / n_object if n_object else 0.0
+
+
+def resolve_field(
+    cfg: TrainConfig, has_alpha: bool, saved: str | None = None, transparent_share: float = 0.0
+) -> tuple[TrainConfig, str | None]:
+    """``field="auto"`` made concrete for a dataset, and the rule that chose it (None where the
+    field was given or kept): ``sdf`` where its training images have alpha (the SDF field starts
+    from the masks' visual hull; from a sphere it cannot split into several objects), the sampler
+    is the sparse one and at most :data:`SEMI_TRANSPARENT_SHARE` of the object's pixels are
+    semi-transparent (``transparent_share``, :func:`semi_transparent_share`), ``grid`` otherwise;
+    a resumed run keeps the field it was trained with (``saved``, from its config.json). Other
+    fields are returned as they are."""
     if cfg.field != "auto":
-        return cfg
+        return cfg, None
     if saved in ("sdf", "grid", "mlp"):
-        return dataclasses.replace(cfg, field=saved)
-    return dataclasses.replace(cfg, field="sdf" if has_alpha and cfg.render.sampler == "sparse" else "grid")
+        return dataclasses.replace(cfg, field=saved), None
+    if not has_alpha:
+        return dataclasses.replace(cfg, field="grid"), "grid: the images have no alpha (no masks for the SDF's hull)"
+    if cfg.render.sampler != "sparse":
+        return dataclasses.replace(cfg, field="grid"), "grid: the SDF field renders through the sparse sampler only"
+    share = f"{100 * transparent_share:.1f}% of the object's pixels are semi-transparent"
+    if transparent_share > SEMI_TRANSPARENT_SHARE:
+        return dataclasses.replace(cfg, field="grid"), f"grid: {share} (over {100 * SEMI_TRANSPARENT_SHARE:g}%)"
+    return dataclasses.replace(cfg, field="sdf"), f"sdf: the images have alpha, {share}"
 
 
 def step_limit(cfg: TrainConfig) -> float:

@@ -25,7 +25,7 @@ from nerf.train.checkpoint import (
     load_latest,
     save_checkpoint,
 )
-from nerf.train.config import TrainConfig, budget_fraction, lr_at, resolve_field, step_limit
+from nerf.train.config import TrainConfig, budget_fraction, lr_at, resolve_field, semi_transparent_share, step_limit
 from nerf.train.logger import NullLogger, open_logger
 from nerf.train.losses import training_loss
 from nerf.train.progress import Progress
@@ -161,8 +161,11 @@ def _prepare(cfg: TrainConfig, resume: str, overwrite: bool, progress: bool) -> 
     np.random.seed(cfg.seed)
     # a capture without alpha (every pixel opaque) says nothing about where the object ends
     has_alpha = bool(frames.images[..., 3].min() < 1.0)
-    cfg = resolve_field(cfg, has_alpha, saved_field(run) if resume != "no" else None)
+    share = semi_transparent_share(frames.images[..., 3]) if has_alpha and cfg.field == "auto" else 0.0
+    cfg, field_rule = resolve_field(cfg, has_alpha, saved_field(run) if resume != "no" else None, share)
     cfg, derived = _settings_from_data(cfg, frames, ds.aabb, run)
+    if field_rule is not None:
+        derived["field"] = field_rule
     model = NeRFModel(cfg, ds.aabb, ds.near, ds.far).to(device)
     loop = _Loop(
         cfg,
@@ -187,9 +190,12 @@ def _prepare(cfg: TrainConfig, resume: str, overwrite: bool, progress: bool) -> 
     distributed.barrier()  # every rank has checked and read the run before rank 0 writes it
     if loop.main:
         _write_run_start(loop, overwrite and resume == "no", derived)
-        if progress and derived and not loop.resumed:
-            name, rule = next(iter(derived.items()))
+        grids = {k: v for k, v in derived.items() if k != "field"}
+        if progress and grids and not loop.resumed:
+            name, rule = next(iter(grids.items()))
             print(f"grids from the data: {name} {rule}", file=sys.stderr)
+        if progress and field_rule is not None:
+            print(f"--field auto: {field_rule}", file=sys.stderr)
     _carve_space(loop, progress and loop.main)
     _start_fields_from_masks(loop, progress and loop.main)
     return loop
