@@ -12,6 +12,8 @@ Schema (a JSON object; relative paths are relative to the file; unknown keys are
       "rotation_deg": [rx, ry, rz]  extrinsic XYZ: about the scene's x, then y, then z axis
       "translation": [x, y, z]   default [0, 0, 0]; not with "place": "random"
       "place": "fixed" | "random"   default "fixed"
+      "roughness", "metallic": 0-1  the object's material (default: its own, else 0.9 and 0)
+      "opacity": (0, 1]          below 1 the object is semi-transparent (docs/datasets.md)
 
 Frames: each object is first normalised on its own (:func:`datagen.scene.normalization`: up
 axis to +z, centred on its bounding box, largest side spanning [-1, 1]), then scaled, rotated
@@ -29,6 +31,7 @@ is a placement rule only: no plane is rendered or written to the ground-truth me
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from dataclasses import dataclass
@@ -39,7 +42,8 @@ import numpy as np
 from datagen.scene import UP_AXES
 from nerfkit.errors import UserError
 
-OBJECT_KEYS = ("mesh", "preset", "up", "scale", "rotation_deg", "translation", "place")
+MATERIAL_KEYS = ("roughness", "metallic", "opacity")
+OBJECT_KEYS = ("mesh", "preset", "up", "scale", "rotation_deg", "translation", "place", *MATERIAL_KEYS)
 TOP_KEYS = ("objects", "ground", "extent")
 PLACE_CHOICES = ("fixed", "random")
 UP_CHOICES = UP_AXES
@@ -63,6 +67,7 @@ class ObjectSpec:
     rotation_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
     translation: tuple[float, float, float] = (0.0, 0.0, 0.0)
     place: str = "fixed"
+    material: dict = dataclasses.field(default_factory=dict)  # roughness / metallic / opacity given in the file
 
     @property
     def field(self) -> str:
@@ -169,7 +174,20 @@ def _parse_object(item, i: int, path: Path) -> ObjectSpec:
         if spec.place == "random":
             raise SceneFileError(f'{path}: {where}.translation: not with "place": "random" (it is drawn)')
         spec.translation = _vector(item["translation"], path, f"{where}.translation")
+    spec.material = _material(item, path, where)
     return spec
+
+
+def _material(item: dict, path: Path, where: str) -> dict:
+    """The object's ``roughness`` / ``metallic`` (in [0, 1]) and ``opacity`` (in (0, 1]) given."""
+    material = {}
+    for key in (k for k in MATERIAL_KEYS if k in item):
+        value = _number(item[key], path, f"{where}.{key}")
+        if not (0.0 < value <= 1.0 if key == "opacity" else 0.0 <= value <= 1.0):
+            span = "(0, 1]" if key == "opacity" else "[0, 1]"
+            raise SceneFileError(f"{path}: {where}.{key}: must be in {span}, got {value!r}")
+        material[key] = value
+    return material
 
 
 def rotation_xyz(angles_deg) -> np.ndarray:
@@ -191,11 +209,16 @@ def load_object(spec: ObjectSpec, path: Path) -> list:
     from datagen import presets, scene
 
     if spec.preset is not None:
-        return presets.build_preset(spec.preset)
-    try:
-        return scene.load_parts(spec.mesh)
-    except UserError as e:
-        raise SceneFileError(f"{path}: {spec.field}.mesh: cannot load mesh ({e})") from None
+        meshes = presets.build_preset(spec.preset)
+    else:
+        try:
+            meshes = scene.load_parts(spec.mesh)
+        except UserError as e:
+            raise SceneFileError(f"{path}: {spec.field}.mesh: cannot load mesh ({e})") from None
+    if spec.material:  # over the preset's own material, key by key
+        for m in meshes:
+            m.metadata["material"] = {**(m.metadata.get("material") or {}), **spec.material}
+    return meshes
 
 
 def _local(spec: ObjectSpec, meshes: list) -> tuple[np.ndarray, float, float]:

@@ -176,3 +176,25 @@ def test_auto_trains_the_glass_preset_with_the_density_grid_and_writes_the_rule(
     saved = json.loads((run / "config.json").read_text())
     assert saved["field"] == field
     assert saved["derived"]["field"].startswith(f"{field}: ") and "semi-transparent" in saved["derived"]["field"]
+
+
+def test_a_scene_file_gives_each_object_its_material(tmp_path):
+    """An object's ``opacity`` (and roughness, metallic) in a scene file reach its meshes only: a
+    sphere of opacity 0.4 beside an opaque one."""
+    import json
+
+    from datagen.scene_file import load_object, read_scene_file
+
+    scene_file = tmp_path / "scene.json"
+    objects = [
+        {"preset": "sphere", "translation": [-1.5, 0, 0], "opacity": 0.4, "roughness": 0.2},
+        {"preset": "sphere", "translation": [1.5, 0, 0]},
+    ]
+    scene_file.write_text(json.dumps({"objects": objects}))
+    spec = read_scene_file(scene_file)
+    glass, plain = (load_object(o, scene_file) for o in spec.objects)
+    assert mesh_material(glass[0]) == {"roughness": 0.2, "metallic": 0.0, "opacity": 0.4}
+    assert mesh_material(plain[0]) == DIFFUSE
+    cfg = MakeSceneConfig(out=str(tmp_path / "d"), scene=str(scene_file), views=2, val_views=1, test_views=1, size=48)
+    a = load_dataset(make_scene(cfg, progress=False), ("train",), load_depth=False).splits["train"].images[..., 3]
+    assert np.isclose(a, 0.4, atol=2.0 / 255).sum() > 50 and (a == 1.0).sum() > 50
