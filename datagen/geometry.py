@@ -48,10 +48,9 @@ def scene_geometry(cfg: MakeSceneConfig) -> Geometry:
 def _with_material(geo: Geometry, cfg: MakeSceneConfig) -> Geometry:
     """``--roughness`` / ``--metallic`` / ``--opacity``, where given, replace those of every mesh's
     material (``mesh.metadata["material"]``, :func:`datagen.render.mesh_material`)."""
-    given = {k: float(getattr(cfg, k)) for k in ("roughness", "metallic", "opacity") if getattr(cfg, k) is not None}
-    if given:
-        for m in geo.meshes:
-            m.metadata["material"] = {**(m.metadata.get("material") or {}), **given}
+    from datagen.render import DIFFUSE, set_material
+
+    set_material(geo.meshes, {k: float(getattr(cfg, k)) for k in DIFFUSE if getattr(cfg, k) is not None})
     return geo
 
 

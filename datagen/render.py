@@ -77,20 +77,35 @@ def _light_pose(direction) -> np.ndarray:
     return look_at_c2w(-d[None] * 10.0, (0.0, 0.0, 0.0))[0]
 
 
+def material_problem(key: str, value: float) -> str | None:
+    """What is wrong with ``value`` as the material's ``key`` (``roughness`` and ``metallic`` in
+    [0, 1], ``opacity`` in (0, 1]), or None: the one range check of the flags, the scene file
+    and :func:`mesh_material`."""
+    if key == "opacity":
+        return None if 0.0 < value <= 1.0 else f"must be in (0, 1], got {value}"
+    return None if 0.0 <= value <= 1.0 else f"must be in [0, 1], got {value}"
+
+
+def set_material(meshes: list, given: dict) -> None:
+    """Set the keys of ``given`` over each mesh's own material (``mesh.metadata["material"]``);
+    nothing where ``given`` is empty."""
+    for m in meshes if given else ():
+        m.metadata["material"] = {**(m.metadata.get("material") or {}), **given}
+
+
 def mesh_material(mesh) -> dict:
     """The material ``mesh`` is rendered with: :data:`DIFFUSE`, updated by the keys of
-    ``mesh.metadata["material"]`` (``roughness`` and ``metallic`` in [0, 1], ``opacity`` in
-    (0, 1]; a value out of range or an unknown key is a ``ValueError``)."""
+    ``mesh.metadata["material"]`` (a value out of range, :func:`material_problem`, or an
+    unknown key is a ``ValueError``)."""
     own = dict(getattr(mesh, "metadata", {}).get("material") or {})
     unknown = set(own) - set(DIFFUSE)
     if unknown:
         raise ValueError(f"material: unknown key(s) {sorted(unknown)}, expected {sorted(DIFFUSE)}")
     mat = {**DIFFUSE, **{k: float(v) for k, v in own.items()}}
-    for name in ("roughness", "metallic"):
-        if not 0.0 <= mat[name] <= 1.0:
-            raise ValueError(f"material: {name} must be in [0, 1], got {mat[name]}")
-    if not 0.0 < mat["opacity"] <= 1.0:
-        raise ValueError(f"material: opacity must be in (0, 1], got {mat['opacity']}")
+    for name, value in mat.items():
+        problem = material_problem(name, value)
+        if problem:
+            raise ValueError(f"material: {name} {problem}")
     return mat
 
 

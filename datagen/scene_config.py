@@ -137,6 +137,7 @@ def parse_outputs(text: str) -> tuple[str, ...]:
 def validate(cfg: MakeSceneConfig) -> None:
     """Raise a :class:`SettingError` naming the config field for any invalid setting."""
     from datagen.presets import PRESETS
+    from datagen.render import DIFFUSE, material_problem
 
     def positive(name, value):
         if isinstance(value, bool) or not value > 0:
@@ -157,12 +158,11 @@ def validate(cfg: MakeSceneConfig) -> None:
         non_negative(name, getattr(cfg, name))
     for name in ("pose_noise_deg", "pose_noise_frac"):
         non_negative(name, getattr(cfg, name))
-    for name in ("roughness", "metallic"):
+    for name in DIFFUSE:  # roughness, metallic, opacity
         value = getattr(cfg, name)
-        if value is not None and not 0.0 <= value <= 1.0:
-            raise SettingError(name, f"must be in [0, 1], got {value}")
-    if cfg.opacity is not None and not 0.0 < cfg.opacity <= 1.0:
-        raise SettingError("opacity", f"must be in (0, 1], got {cfg.opacity}")
+        problem = None if value is None else material_problem(name, value)
+        if problem:
+            raise SettingError(name, problem)
     _validate_camera(cfg)
     check_choice("background", cfg.background, BACKGROUND_CHOICES)
     check_choice("sampling", cfg.sampling, SAMPLING_CHOICES)

@@ -180,12 +180,14 @@ def _parse_object(item, i: int, path: Path) -> ObjectSpec:
 
 def _material(item: dict, path: Path, where: str) -> dict:
     """The object's ``roughness`` / ``metallic`` (in [0, 1]) and ``opacity`` (in (0, 1]) given."""
+    from datagen.render import material_problem
+
     material = {}
     for key in (k for k in MATERIAL_KEYS if k in item):
         value = _number(item[key], path, f"{where}.{key}")
-        if not (0.0 < value <= 1.0 if key == "opacity" else 0.0 <= value <= 1.0):
-            span = "(0, 1]" if key == "opacity" else "[0, 1]"
-            raise SceneFileError(f"{path}: {where}.{key}: must be in {span}, got {value!r}")
+        problem = material_problem(key, value)
+        if problem:
+            raise SceneFileError(f"{path}: {where}.{key}: {problem}")
         material[key] = value
     return material
 
@@ -207,6 +209,7 @@ def rotation_xyz(angles_deg) -> np.ndarray:
 def load_object(spec: ObjectSpec, path: Path) -> list:
     """The source-frame meshes of one object; a bad mesh file is a :class:`SceneFileError`."""
     from datagen import presets, scene
+    from datagen.render import set_material
 
     if spec.preset is not None:
         meshes = presets.build_preset(spec.preset)
@@ -215,9 +218,7 @@ def load_object(spec: ObjectSpec, path: Path) -> list:
             meshes = scene.load_parts(spec.mesh)
         except UserError as e:
             raise SceneFileError(f"{path}: {spec.field}.mesh: cannot load mesh ({e})") from None
-    if spec.material:  # over the preset's own material, key by key
-        for m in meshes:
-            m.metadata["material"] = {**(m.metadata.get("material") or {}), **spec.material}
+    set_material(meshes, spec.material)  # over the preset's own material, key by key
     return meshes
 
 

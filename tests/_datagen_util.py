@@ -87,3 +87,12 @@ def cast_pixel_centres(
         best[closer] = zbuf[closer]
         label[closer] = k + 1
     return label.reshape(height, width), best.reshape(height, width)
+
+
+def small_scene(out, **kw):
+    """A ``MakeSceneConfig`` small enough for a test: 4 / 1 / 1 views of 48 px, 2x2 subsamples,
+    written to ``out``; ``kw`` overrides any field."""
+    from datagen.make_scene import MakeSceneConfig
+
+    base = {"out": str(out), "views": 4, "val_views": 1, "test_views": 1, "size": 48, "supersample": 2}
+    return MakeSceneConfig(**{**base, **kw})

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _datagen_util import MESH_DIR, project, rasterise_silhouette
+from _datagen_util import MESH_DIR, project, rasterise_silhouette, small_scene
 
 from datagen import scene
 from datagen.dataset import load_dataset
@@ -19,19 +19,6 @@ from nerfkit.cameras import focal_from_fov, look_at_c2w
 
 TEXTURED = ["spot/spot.obj", "bob/bob_tri.obj", "fuze.ply"]
 PLAIN = ["bunny.ply", "fandisk.obj", "teapot.stl"]
-
-
-def _small(out: Path, **kw) -> MakeSceneConfig:
-    base = {
-        "out": str(out),
-        "views": 4,
-        "val_views": 1,
-        "test_views": 1,
-        "size": 48,
-        "supersample": 2,
-    }
-    base.update(kw)
-    return MakeSceneConfig(**base)
 
 
 # ----------------------------------------------------------------------------- analytic sphere
@@ -235,9 +222,9 @@ def _files(root: Path) -> dict[str, bytes]:
 
 
 def test_same_seed_identical_files_different_seed_different_cameras(tmp_path):
-    a = make_scene(_small(tmp_path / "a", preset="textured", seed=3), progress=False)
-    b = make_scene(_small(tmp_path / "b", preset="textured", seed=3), progress=False)
-    c = make_scene(_small(tmp_path / "c", preset="textured", seed=4), progress=False)
+    a = make_scene(small_scene(tmp_path / "a", preset="textured", seed=3), progress=False)
+    b = make_scene(small_scene(tmp_path / "b", preset="textured", seed=3), progress=False)
+    c = make_scene(small_scene(tmp_path / "c", preset="textured", seed=4), progress=False)
     fa, fb, fc = _files(a), _files(b), _files(c)
     assert fa.keys() == fb.keys() and len(fa) > 10
     for name in fa:
@@ -255,7 +242,7 @@ def test_same_seed_identical_files_different_seed_different_cameras(tmp_path):
 def test_every_real_mesh_renders(tmp_path, name):
     """Unlit (flat, ambient 1) renders: textured meshes show their texture; plain ones one colour."""
     out = make_scene(
-        _small(
+        small_scene(
             tmp_path / "s",
             mesh=str(MESH_DIR / name),
             views=2,
@@ -282,7 +269,7 @@ def test_every_real_mesh_renders(tmp_path, name):
 
 def test_real_mesh_lit_render_is_shaded(tmp_path):
     out = make_scene(
-        _small(tmp_path / "s", mesh=str(MESH_DIR / "teapot.stl"), views=1, val_views=0, test_views=0),
+        small_scene(tmp_path / "s", mesh=str(MESH_DIR / "teapot.stl"), views=1, val_views=0, test_views=0),
         progress=False,
     )
     img = load_dataset(out, splits=("train",)).splits["train"].images[0]
@@ -320,7 +307,7 @@ def test_vertex_colored_ply_shows_vertex_colors(tmp_path):
     m.visual.vertex_colors = np.concatenate([rgb, np.full((len(rgb), 1), 255, np.uint8)], 1)
     m.export(tmp_path / "colored.ply")
     out = make_scene(
-        _small(
+        small_scene(
             tmp_path / "s",
             mesh=str(tmp_path / "colored.ply"),
             views=3,

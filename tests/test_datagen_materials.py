@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _datagen_util import project
+from _datagen_util import project, small_scene
 
 from datagen import scene
 from datagen.dataset import load_dataset
@@ -127,16 +127,7 @@ def test_a_glossy_surface_changes_colour_with_the_view_and_a_diffuse_one_does_no
 
 
 def test_the_material_flags_reach_every_mesh_and_are_checked(tmp_path):
-    cfg = MakeSceneConfig(
-        out=str(tmp_path / "s"),
-        preset="sphere",
-        views=2,
-        val_views=1,
-        test_views=1,
-        size=32,
-        supersample=2,
-        opacity=0.5,
-    )
+    cfg = small_scene(tmp_path / "s", preset="sphere", views=2, size=32, opacity=0.5)
     ds = load_dataset(make_scene(cfg, progress=False), ("train",), load_depth=False)
     a = ds.splits["train"].images[..., 3]
     assert np.allclose(a[a > 0.99 * a.max()], 0.5, atol=2.0 / 255) and a.max() < 0.51
@@ -149,7 +140,7 @@ def test_the_glossy_and_glass_presets_show_what_they_are_for(tmp_path):
     """glossy: every part is shiny; glass: a large share of the object's pixels is semi-transparent
     and the cube inside is opaque."""
     assert all(mesh_material(m)["roughness"] <= 0.3 for m in build_preset("glossy"))
-    cfg = MakeSceneConfig(out=str(tmp_path / "g"), preset="glass", views=3, val_views=1, test_views=1, size=48)
+    cfg = small_scene(tmp_path / "g", preset="glass", views=3, supersample=3)
     ds = load_dataset(make_scene(cfg, progress=False), ("train",), load_depth=False)
     a = ds.splits["train"].images[..., 3]
     fractional = (a > 0.05) & (a < 0.95)
@@ -166,9 +157,7 @@ def test_auto_trains_the_glass_preset_with_the_density_grid_and_writes_the_rule(
     from nerf.train import train
     from nerf.train.config import TrainConfig
 
-    cfg = MakeSceneConfig(
-        out=str(tmp_path / "d"), preset=preset, views=4, val_views=1, test_views=1, size=32, supersample=2
-    )
+    cfg = small_scene(tmp_path / "d", preset=preset, size=32)
     data = make_scene(cfg, progress=False)
     run = tmp_path / "run"
     small = dict(res_density=16, res_color=8, coarse_res_density=8, coarse_res_color=8, occ_res=16, rays=256)
@@ -195,6 +184,6 @@ def test_a_scene_file_gives_each_object_its_material(tmp_path):
     glass, plain = (load_object(o, scene_file) for o in spec.objects)
     assert mesh_material(glass[0]) == {"roughness": 0.2, "metallic": 0.0, "opacity": 0.4}
     assert mesh_material(plain[0]) == DIFFUSE
-    cfg = MakeSceneConfig(out=str(tmp_path / "d"), scene=str(scene_file), views=2, val_views=1, test_views=1, size=48)
+    cfg = small_scene(tmp_path / "d", scene=str(scene_file), views=2, supersample=3)
     a = load_dataset(make_scene(cfg, progress=False), ("train",), load_depth=False).splits["train"].images[..., 3]
     assert np.isclose(a, 0.4, atol=2.0 / 255).sum() > 50 and (a == 1.0).sum() > 50
