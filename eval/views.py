@@ -36,7 +36,7 @@ import numpy as np
 
 from eval import metrics
 from nerfkit.errors import UserError
-from nerfkit.image import background_rgb, composite, psnr_from_mse
+from nerfkit.image import background_rgb, composite, enlarge_for_viewing, psnr_from_mse
 
 ERROR_VMAX = 0.25
 """Per-pixel RGB error (L2 / sqrt 3) shown at the top of the error heat-map scale."""
@@ -97,7 +97,8 @@ def mean_metrics(views: list[dict]) -> dict:
 def comparison_png(
     path: Path, gt_rgb, pred_rgb, depth=None, opacity=None, depth_range: tuple[float, float] | None = None
 ) -> None:
-    """Write ``GT | render | error heat map | colorised depth`` (each (h, w, 3)) as one PNG."""
+    """Write ``GT | render | error heat map | colorised depth`` (each (h, w, 3)) as one PNG,
+    enlarged without interpolation to at least 256 px tall (``nerfkit.image.enlarge_for_viewing``)."""
     import imageio.v3 as iio
     from matplotlib import colormaps
 
@@ -114,7 +115,7 @@ def comparison_png(
             dimg = dimg * a + (1 - a)
         panels.append(dimg)
     img = np.concatenate([np.clip(p, 0, 1) for p in panels], 1)
-    iio.imwrite(path, np.round(img * 255).astype(np.uint8))
+    iio.imwrite(path, enlarge_for_viewing(np.round(img * 255).astype(np.uint8)))
 
 
 # ----------------------------------------------------------------------------- folder mode

@@ -27,6 +27,21 @@ def background_rgb(name: str) -> tuple[float, float, float]:
     return colour
 
 
+VIEWING_HEIGHT = 256
+"""Pictures for people (``eval psnr``'s per-view comparisons) are enlarged to at least this many
+pixels tall: a 64 px render is a thumbnail on any screen."""
+
+
+def enlarge_for_viewing(img: np.ndarray, min_height: int = VIEWING_HEIGHT, max_factor: int = 8) -> np.ndarray:
+    """``img (h, w, ...)`` repeated ``k`` times along both axes (nearest neighbour: every pixel
+    becomes a ``k x k`` block, nothing is interpolated), ``k`` the smallest integer that makes it
+    at least ``min_height`` tall, at most ``max_factor``; 1 (the array itself) from ``min_height``
+    up."""
+    h = img.shape[0]
+    k = min(max_factor, -(-min_height // max(h, 1))) if h < min_height else 1
+    return img if k <= 1 else np.repeat(np.repeat(img, k, axis=0), k, axis=1)
+
+
 def to_rgba(a: np.ndarray) -> np.ndarray:
     """(h, w, c) or (h, w) samples in [0, 1] as (h, w, 4) RGBA: grey is replicated to RGB, a
     missing alpha is 1 (c = 1 grey, 2 grey + alpha, 3 RGB, 4 RGBA; more channels are cut)."""

@@ -192,3 +192,36 @@ def test_mesh_step_extracts_from_that_checkpoint(two_checkpoint_run, tmp_path):
     newest = np.asarray(mesh_from_run(load_run(run), opts).vertices)
     assert got.shape == at60.shape and np.allclose(got, at60, atol=1e-5)
     assert got.shape != newest.shape or not np.allclose(got, newest, atol=1e-5)
+
+
+@pytest.mark.parametrize(("h", "k"), [(32, 8), (64, 4), (96, 3), (100, 3), (200, 2), (256, 1), (400, 1), (8, 8)])
+def test_enlarge_for_viewing_repeats_pixels_to_the_viewing_height(h, k):
+    from nerfkit.image import enlarge_for_viewing
+
+    img = np.random.default_rng(h).integers(0, 256, (h, 3 * h // 2, 3), dtype=np.uint8)
+    big = enlarge_for_viewing(img)
+    assert big.shape == (k * h, k * (3 * h // 2), 3) and big.dtype == img.dtype
+    assert big.shape[0] >= 256 or k == 8  # at least 256 px tall, unless the factor is capped
+    # nearest neighbour: each pixel is a k x k block of itself, nothing new appears
+    np.testing.assert_array_equal(big[::k, ::k], img)
+    for dy in range(k):
+        for dx in range(k):
+            np.testing.assert_array_equal(big[dy::k, dx::k], img)
+
+
+def test_comparison_png_is_the_four_panels_enlarged(tmp_path):
+    import imageio.v3 as iio
+
+    from eval.views import comparison_png
+
+    rng = np.random.default_rng(0)
+    gt = rng.random((64, 48, 3))
+    pred = np.clip(gt + 0.1, 0, 1)
+    depth = np.linspace(1, 2, 64 * 48).reshape(64, 48)
+    comparison_png(tmp_path / "v.png", gt, pred, depth, np.ones((64, 48)))
+    img = iio.imread(tmp_path / "v.png")
+    assert img.shape == (256, 4 * 48 * 4, 3)  # 64 px -> 4x: GT | render | error | depth
+    small = img[::4, ::4].astype(np.float64) / 255
+    np.testing.assert_allclose(small[:, :48], gt, atol=0.5 / 255 + 1e-9)
+    np.testing.assert_allclose(small[:, 48:96], pred, atol=0.5 / 255 + 1e-9)
+    assert not np.array_equal(small[:, 96:144], small[:, 144:])  # error and depth panels differ
