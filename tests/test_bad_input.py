@@ -261,44 +261,15 @@ def _flag_case(flag, value, problem="must be positive"):
     return build
 
 
-def case_make_scene_size_0(tmp):
-    return (
-        "datagen",
-        ["make-scene", "--preset", "sphere", "--size", "0", "--out", tmp / "out"],
-        ["--size", "positive", "0"],
-    )
+def _make_scene_flag_case(flag, value, *problem):
+    """A ``datagen make-scene`` case: the sphere preset with ``flag value``; the error names the
+    flag, ``problem`` and the value (as :func:`_flag_case` for ``nerf train``)."""
 
+    def build(tmp):
+        argv = ["make-scene", "--preset", "sphere", flag, value, "--out", tmp / "out"]
+        return "datagen", argv, [flag, *problem, value]
 
-def case_make_scene_views_neg(tmp):
-    return (
-        "datagen",
-        ["make-scene", "--preset", "sphere", "--views", "-1", "--out", tmp / "out"],
-        ["--views", "positive", "-1"],
-    )
-
-
-def case_make_scene_opacity_0(tmp):
-    return (
-        "datagen",
-        ["make-scene", "--preset", "sphere", "--opacity", "0", "--out", tmp / "out"],
-        ["--opacity", "(0, 1]", "0"],
-    )
-
-
-def case_make_scene_roughness_over_1(tmp):
-    return (
-        "datagen",
-        ["make-scene", "--preset", "sphere", "--roughness", "1.5", "--out", tmp / "out"],
-        ["--roughness", "[0, 1]", "1.5"],
-    )
-
-
-def case_make_scene_val_views_neg(tmp):
-    return (
-        "datagen",
-        ["make-scene", "--preset", "sphere", "--val-views", "-2", "--out", tmp / "out"],
-        ["--val-views", "-2"],
-    )
+    return build
 
 
 def _mesh_case(name, content: bytes | str, needles):
@@ -524,11 +495,11 @@ CASES = {
     "sdf_width_end_neg": _flag_case("--sdf-width-end", -0.1),
     "sdf_width_start_neg": _flag_case("--sdf-width-start", -1.0),
     "sdf_dense_sampler": case_sdf_dense_sampler,
-    "make_scene_size_0": case_make_scene_size_0,
-    "make_scene_views_neg": case_make_scene_views_neg,
-    "make_scene_val_views_neg": case_make_scene_val_views_neg,
-    "make_scene_opacity_0": case_make_scene_opacity_0,
-    "make_scene_roughness_over_1": case_make_scene_roughness_over_1,
+    "make_scene_size_0": _make_scene_flag_case("--size", "0", "positive"),
+    "make_scene_views_neg": _make_scene_flag_case("--views", "-1", "positive"),
+    "make_scene_val_views_neg": _make_scene_flag_case("--val-views", "-2"),
+    "make_scene_opacity_0": _make_scene_flag_case("--opacity", "0", "(0, 1]"),
+    "make_scene_roughness_over_1": _make_scene_flag_case("--roughness", "1.5", "[0, 1]"),
     "mesh_empty": _mesh_case("empty.obj", b"", ["empty"]),
     "mesh_nan_vertex": _mesh_case(
         "nan.obj", "v 0 0 0\nv 1 0 0\nv nan 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\n", ["vertices", "NaN"]
