@@ -39,10 +39,11 @@ from pathlib import Path
 
 import numpy as np
 
+from datagen.render import DIFFUSE
 from datagen.scene import UP_AXES
 from nerfkit.errors import UserError
 
-MATERIAL_KEYS = ("roughness", "metallic", "opacity")
+MATERIAL_KEYS = tuple(DIFFUSE)  # roughness, metallic, opacity: the keys of a mesh's material
 OBJECT_KEYS = ("mesh", "preset", "up", "scale", "rotation_deg", "translation", "place", *MATERIAL_KEYS)
 TOP_KEYS = ("objects", "ground", "extent")
 PLACE_CHOICES = ("fixed", "random")
