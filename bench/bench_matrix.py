@@ -31,12 +31,13 @@ times. The order of :data:`SCENES` puts the issue's cases on cells: cup at 128 p
 those two cells (:data:`QUICK`). ``--scenes`` keeps a scene's cells as they are in the full design.
 
 **Configurations**: ``default`` (``nerf train`` with no flags: ``--field auto``) and ``grid``
-(``--field grid``, the baseline), plus any ``--configs 'name=FLAGS;name2=FLAGS'`` (extra
-``nerf train`` flags). Every cell and configuration trains for the same ``--minutes``
-(:data:`DEFAULT_MINUTES`: 1.0, what lets 24 cells x 2 configurations fit 90 minutes with their
-evaluation), validating every ``--val-every`` steps (default: about 6 points per run in the 64 px
-cells, whose target is on the training curve; none in the others) and, in the 64 px cells, saving
-a checkpoint as often, whose test PSNR (``eval psnr --step``) is the test curve.
+(``--field grid``, the baseline), plus any ``--configs 'name=FLAGS;name2=FLAGS'`` (extra ``nerf
+train`` flags, in which ``{data}`` is the cell's dataset: ``'oracle=--init-mesh {data}/mesh.ply'``
+starts from the true shape, the ceiling of a start). Every cell and configuration trains for the
+same ``--minutes`` (:data:`DEFAULT_MINUTES`: 1.0, what lets 24 cells x 2 configurations fit 90
+minutes with their evaluation), validating every ``--val-every`` steps (default: about 6 points per
+run in the 64 px cells, whose target is on the training curve; none in the others) and, in the 64 px
+cells, saving a checkpoint as often, whose test PSNR (``eval psnr --step``) is the test curve.
 
 **Estimate** (:func:`estimate`): training minutes x cells x configurations, plus per run
 :data:`RUN_OVERHEAD_S` (three process starts, carving, ``eval geometry``'s extraction and
@@ -212,6 +213,12 @@ def parse_configs(spec: str) -> dict[str, str]:
     return configs
 
 
+def cell_flags(flags: str, data: Path) -> str:
+    """A configuration's flags for one cell: ``{data}`` is its dataset folder (e.g. the oracle
+    ``--init-mesh {data}/mesh.ply``, which starts the SDF from the ground truth)."""
+    return flags.replace("{data}", str(data))
+
+
 def val_every(minutes: float) -> int:
     """Validation interval for about 6 points in ``minutes`` at :data:`STEPS_PER_S`."""
     return max(5, int(minutes * 60 * STEPS_PER_S / 6))
@@ -275,7 +282,7 @@ def run_cell(cell: Cell, config: str, flags: str, args) -> dict:
         + ["--minutes", args.minutes, "--threads", args.threads, "--seed", args.seed, "--val-every", ve]
         + ["--background", cell.background, "--ckpt-every", ve if curve else 10**6, "--keep-ckpts", 10**4]
         + ["--log-every", min(25, ve), "--val-views", 1]
-        + shlex.split(flags),
+        + shlex.split(cell_flags(flags, data)),
         log,
     )
     _sh([*py, "eval", "psnr", "--run", run, "--split", "test", "--save-images", "false"], log)

@@ -261,6 +261,26 @@ def _flag_case(flag, value, problem="must be positive"):
     return build
 
 
+def _cube_obj(lo: float, hi: float) -> str:
+    """A closed cube from ``lo`` to ``hi`` on every axis, as OBJ text."""
+    v = [(x, y, z) for x in (lo, hi) for y in (lo, hi) for z in (lo, hi)]
+    quads = [(1, 2, 4, 3), (5, 7, 8, 6), (1, 5, 6, 2), (3, 4, 8, 7), (1, 3, 7, 5), (2, 6, 8, 4)]
+    faces = [f"f {a} {b} {c}\nf {a} {c} {d}" for a, b, c, d in quads]
+    return "".join(f"v {x} {y} {z}\n" for x, y, z in v) + "\n".join(faces) + "\n"
+
+
+def _init_mesh_case(name, content: str | bytes | None, needles, *extra):
+    """``nerf train --init-mesh TMP/name`` (no such file where ``content`` is None)."""
+
+    def build(tmp):
+        p = tmp / name
+        if content is not None:
+            p.write_bytes(content.encode() if isinstance(content, str) else content)
+        return "nerf", _train(tmp, None, "--init-mesh", p, *extra), ["--init-mesh", name, *needles]
+
+    return build
+
+
 def _make_scene_flag_case(flag, value, *problem):
     """A ``datagen make-scene`` case: the sphere preset with ``flag value``; the error names the
     flag, ``problem`` and the value (as :func:`_flag_case` for ``nerf train``)."""
@@ -495,6 +515,10 @@ CASES = {
     "sdf_width_end_neg": _flag_case("--sdf-width-end", -0.1),
     "sdf_width_start_neg": _flag_case("--sdf-width-start", -1.0),
     "sdf_dense_sampler": case_sdf_dense_sampler,
+    "init_mesh_missing": _init_mesh_case("none.ply", None, ["not found"]),
+    "init_mesh_garbage": _init_mesh_case("junk.ply", b"\x00\x01garbage" * 20, ["cannot load"]),
+    "init_mesh_outside_the_box": _init_mesh_case("far.obj", _cube_obj(50.0, 51.0), ["no vertex", "world frame"]),
+    "init_mesh_grid_field": _init_mesh_case("cube.obj", _cube_obj(-0.3, 0.3), ["sdf field", "grid"], "--field", "grid"),
     "make_scene_size_0": _make_scene_flag_case("--size", "0", "positive"),
     "make_scene_views_neg": _make_scene_flag_case("--views", "-1", "positive"),
     "make_scene_val_views_neg": _make_scene_flag_case("--val-views", "-2"),

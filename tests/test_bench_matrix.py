@@ -71,6 +71,14 @@ def test_configs_are_the_default_and_the_grid_plus_those_given():
         bm.parse_configs("no-equals-sign")
 
 
+def test_a_configs_data_placeholder_is_each_cells_dataset_and_other_flags_pass_unchanged(tmp_path):
+    a, b = tmp_path / "cup-128-100-white", tmp_path / "dent-96-30-black"
+    oracle = bm.parse_configs("oracle=--init-mesh {data}/mesh.ply")["oracle"]
+    assert bm.cell_flags(oracle, a) == f"--init-mesh {a}/mesh.ply"
+    assert bm.cell_flags(oracle, b) == f"--init-mesh {b}/mesh.ply"
+    assert bm.cell_flags("--field grid --rays 4096", a) == "--field grid --rays 4096"
+
+
 def _rec(scene, size, config, **kw) -> dict:
     base = dict(scene=scene, size=size, views=60, background="white", config=config, flags="", field="sdf")
     base |= dict(steps=100, steps_per_s=10.0, minutes=1.0, val_best=30.0, val_last=30.0)

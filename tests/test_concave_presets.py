@@ -58,3 +58,28 @@ def test_no_silhouette_shows_the_concavity(name, probe_source, tmp_path):
         torch.from_numpy(f.images[..., 3]).float(),
     )
     assert bool(inside[0])
+
+
+def test_init_mesh_keeps_the_dent_that_the_hull_fills(tmp_path):
+    """``nerf train --init-mesh`` with the dent's own mesh (issue 22's oracle start): after a short
+    training the distance is positive (outside) in the dent, where the run started from the
+    masks' visual hull has it negative (the hull fills the dent); config.json keeps the flag."""
+    from _badinput_util import train_run
+
+    from nerf.train.checkpoint import load_run
+
+    data = tmp_path / "dent"
+    args = ["--preset", "dent", "--size", "48", "--views", "40", "--val-views", "1", "--test-views", "1"]
+    p = run_cli("datagen", "make-scene", *args, "--supersample", "1", "--quiet", "--out", data)
+    assert p.returncode == 0, p.stderr
+    to_world = np.asarray(json.loads((data / "scene.json").read_text())["normalization"]["source_to_world"])
+    probe = torch.tensor(to_world[:3, :3] @ np.array([0.0, 0.0, 0.47]) + to_world[:3, 3], dtype=torch.float32)
+    sdf = {}
+    for start, extra in (("hull", []), ("mesh", ["--init-mesh", str(data / "mesh.ply")])):
+        run = tmp_path / start
+        train_run(data, run, "--iters", "20", "--res-density", "64", "--field", "sdf", *extra)
+        with torch.no_grad():
+            sdf[start] = float(load_run(run).model.fine.sdf(probe[None]))
+        if start == "mesh":
+            assert json.loads((run / "config.json").read_text())["init_mesh"] == str(data / "mesh.ply")
+    assert sdf["hull"] < -0.5 and sdf["mesh"] > 0.5, sdf  # voxels

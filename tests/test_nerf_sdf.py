@@ -11,7 +11,7 @@ import torch
 from _sdf_models import VOXEL, sdf_sphere_model
 
 from nerf.fields import GridField, SDFGridField
-from nerf.fields.hull import frames_object, grid_vertices, hull_inside, visual_hull_sdf
+from nerf.fields.hull import frames_object, grid_vertices, hull_inside, mesh_inside, visual_hull_sdf
 from nerf.fields.sdf import CURVATURE_WEIGHT, EIKONAL_WEIGHT, eikonal_and_curvature
 from nerf.fields.trilinear import grid_read
 from nerf.render.rays import camera_rays, pixel_centres
@@ -399,6 +399,45 @@ def test_grid_vertices_follow_the_fields_layout():
     xyz = grid_vertices(aabb, 5)
     raw = grid_read(f.density_grid, (xyz - aabb.mean(0)) / (0.5 * (aabb[1] - aabb[0])))
     torch.testing.assert_close(raw.squeeze(-1), torch.arange(125.0))
+
+
+def test_mesh_inside_of_a_closed_sphere_is_the_analytic_ball():
+    """Off-centre box and a sphere beside the origin: every grid vertex clear of the surface (by
+    more than the icosphere's chord error) is inside exactly when it is nearer the centre than
+    the radius."""
+    import trimesh
+
+    centre, radius, res = torch.tensor([0.2, -0.3, 0.5]), 0.6, 24
+    mesh = trimesh.creation.icosphere(subdivisions=3, radius=radius)
+    mesh.apply_translation(centre.numpy())
+    aabb = torch.tensor([[-1.0, -1.5, 0.0], [1.0, 1.0, 1.5]])
+    inside = mesh_inside(mesh.vertices, mesh.faces, aabb, res)
+    rc = (grid_vertices(aabb, res) - centre).norm(dim=-1).view(res, res, res)
+    clear = (rc - radius).abs() > 0.02
+    assert inside.shape == (res, res, res) and inside.dtype == torch.bool
+    assert torch.equal(inside[clear], (rc < radius)[clear])
+    assert int(clear.sum()) > 0.95 * res**3 and bool(inside.any())
+
+
+def test_start_from_inside_puts_the_zero_level_on_the_mesh():
+    """The distance started from a sphere's inside vertices is zero on the sphere to half a voxel
+    (the vertex sets' staircase) and about one voxel per voxel across it; a set without a boundary is a
+    ValueError naming what it came from."""
+    import trimesh
+
+    f, radius = _field(res=40), 0.55
+    mesh = trimesh.creation.icosphere(subdivisions=3, radius=radius)
+    said = f.start_from_inside(mesh_inside(mesh.vertices, mesh.faces, f.aabb, 40), "ball.ply")
+    assert "ball.ply" in said
+    voxel = float(f.aabb[1, 0] - f.aabb[0, 0]) / 39
+    dirs = torch.nn.functional.normalize(torch.randn(64, 3, generator=torch.Generator().manual_seed(0)), dim=-1)
+    on = f.sdf(dirs * radius).detach()
+    assert float(on.abs().max()) < 0.75  # voxels
+    deeper = f.sdf(dirs * (radius - 4 * voxel)).detach()
+    torch.testing.assert_close(on - deeper, torch.full_like(on, 4.0), atol=1.0, rtol=0)  # the staircase at each end
+    for empty in (torch.zeros(40, 40, 40, dtype=torch.bool), torch.ones(40, 40, 40, dtype=torch.bool)):
+        with pytest.raises(ValueError, match="far.ply"):
+            f.start_from_inside(empty, "far.ply")
 
 
 # ------------------------------------------------------------------------------ in the renderer

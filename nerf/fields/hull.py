@@ -11,7 +11,7 @@ as floaters.
 The signed distance is the Euclidean distance transform of the inside and outside sets (in
 voxels, negative inside; its zero level lies half-way between inside and outside vertices). The
 hull contains every object the masks show, and concavities that no silhouette reveals are left
-for training to carve.
+for training to carve. :func:`mesh_inside` gives the start from a mesh instead (``--init-mesh``).
 """
 
 from __future__ import annotations
@@ -96,3 +96,24 @@ def signed_distance(inside: Tensor) -> Tensor | None:
         return None
     dist = np.where(ins, 0.5 - distance_transform_edt(ins), distance_transform_edt(~ins) - 0.5)
     return torch.from_numpy(dist.astype(np.float32))
+
+
+def mesh_inside(vertices: np.ndarray, faces: np.ndarray, aabb: Tensor, res: int, n_rays: int = 3) -> Tensor:
+    """Which vertices of the ``res^3`` grid over ``aabb (2, 3)`` lie inside a triangle mesh.
+
+    ``vertices (n, 3)``, ``faces (m, 3)`` in the world frame, a closed surface. Open3D's
+    ``RaycastingScene.compute_occupancy``: the parity of a ray's crossings, the majority of
+    ``n_rays`` rays per point (a ray through an edge or a vertex can count it twice). Through a
+    hole in the mesh the parity is wrong: some points behind it flip.
+    Returns (res, res, res) bool indexed ``[z, y, x]``, as :func:`hull_inside` viewed.
+    """
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor.from_numpy(np.ascontiguousarray(vertices, dtype=np.float32)),
+        o3d.core.Tensor.from_numpy(np.ascontiguousarray(faces, dtype=np.uint32)),
+    )
+    pts = grid_vertices(torch.as_tensor(aabb, dtype=torch.float32), res).cpu().numpy()
+    occ = scene.compute_occupancy(o3d.core.Tensor.from_numpy(np.ascontiguousarray(pts)), nsamples=n_rays).numpy()
+    return torch.from_numpy(occ > 0.5).view(res, res, res)

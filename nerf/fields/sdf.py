@@ -202,6 +202,19 @@ class SDFGridField(GridField):
             )
         return said
 
+    def start_from_inside(self, inside: Tensor, what: str) -> str:
+        """Start from the signed distance of the grid vertices ``inside (r, r, r)`` (bool,
+        ``[z, y, x]``, :func:`nerf.fields.hull.mesh_inside`) of ``what``; ValueError where the set
+        has no boundary on the grid (nothing or everything inside)."""
+        from nerf.fields.hull import signed_distance
+
+        sdf = signed_distance(inside)
+        if sdf is None:
+            share = "every" if bool(inside.all()) else "no"
+            raise ValueError(f"{what} has {share} vertex of the {self.res_density}^3 grid inside it")
+        self.set_distance(sdf)
+        return f"sdf field: starts from the inside of {what} ({100 * float(inside.float().mean()):.1f}% of the box)"
+
     def on_step(self, step: int, fraction: float) -> None:
         self.width.fill_(width_at(step, *self.schedule, fraction=fraction))
 

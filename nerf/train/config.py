@@ -103,6 +103,12 @@ class TrainConfig:
         "concavities no silhouette shows where their shading or texture tells the depth (off: a plain cup's flat "
         "bottom is carved only part of the way, which lowers its F-score; docs/benchmarks.md)",
     )
+    init_mesh: str = _f(
+        "",
+        "sdf: start the distance grid from the inside of this mesh (OBJ/PLY/GLB/STL in the cameras' world frame) "
+        "instead of the masks' visual hull: refine another method's mesh, or see how far training gets from the true "
+        "shape (the matrix's oracle rows); --field auto then takes sdf",
+    )
     sdf_residual: bool = _f(
         True,
         "sdf: a density grid (at res_color) added to the surface's opacity, for what a surface does not explain "
@@ -368,12 +374,14 @@ def resolve_field(
     from the masks' visual hull; from a sphere it cannot split into several objects), the sampler
     is the sparse one and at most :data:`SEMI_TRANSPARENT_SHARE` of the object's pixels are
     semi-transparent (``transparent_share``, :func:`semi_transparent_share`), ``grid`` otherwise;
-    a resumed run keeps the field it was trained with (``saved``, from its config.json). Other
-    fields are returned as they are."""
+    ``sdf`` whatever the images where ``init_mesh`` gives its start; a resumed run keeps the
+    field it was trained with (``saved``, from its config.json). Other fields are returned as they are."""
     if cfg.field != "auto":
         return cfg, None
     if saved in ("sdf", "grid", "mlp"):
         return dataclasses.replace(cfg, field=saved), None
+    if cfg.init_mesh and cfg.render.sampler == "sparse":
+        return dataclasses.replace(cfg, field="sdf"), "sdf: --init-mesh starts it from that mesh"
     if not has_alpha:
         return dataclasses.replace(cfg, field="grid"), "grid: the images have no alpha (no masks for the SDF's hull)"
     if cfg.render.sampler != "sparse":

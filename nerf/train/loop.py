@@ -163,6 +163,10 @@ def _prepare(cfg: TrainConfig, resume: str, overwrite: bool, progress: bool) -> 
     has_alpha = bool(frames.images[..., 3].min() < 1.0)
     share = semi_transparent_share(frames.images[..., 3]) if has_alpha and cfg.field == "auto" else 0.0
     cfg, field_rule = resolve_field(cfg, has_alpha, saved_field(run) if resume != "no" else None, share)
+    if cfg.init_mesh and cfg.field != "sdf":
+        raise UserError(
+            f"--init-mesh: {cfg.init_mesh} starts an sdf field, and this run trains the {cfg.field} field (--field sdf)"
+        )
     cfg, derived = _settings_from_data(cfg, frames, ds.aabb, run)
     if field_rule is not None:
         derived["field"] = field_rule
@@ -186,6 +190,7 @@ def _prepare(cfg: TrainConfig, resume: str, overwrite: bool, progress: bool) -> 
     )
     if resume != "no":
         _restore(loop, resume)
+    started = _start_from_mesh(loop) if cfg.init_mesh and not loop.resumed else None  # before any write
     distributed.broadcast_module(model)  # every rank starts from rank 0's parameters
     distributed.barrier()  # every rank has checked and read the run before rank 0 writes it
     if loop.main:
@@ -197,8 +202,36 @@ def _prepare(cfg: TrainConfig, resume: str, overwrite: bool, progress: bool) -> 
         if progress and field_rule is not None:
             print(f"--field auto: {field_rule}", file=sys.stderr)
     _carve_space(loop, progress and loop.main)
-    _start_fields_from_masks(loop, progress and loop.main)
+    _start_fields_from_masks(loop, progress and loop.main, started)
     return loop
+
+
+def _start_from_mesh(loop: _Loop) -> str:
+    """A new run with ``--init-mesh``: the SDF field starts from that mesh's inside
+    (``nerf.fields.hull.mesh_inside``); UserError naming the flag and the file where it cannot."""
+    from nerf.fields.hull import mesh_inside
+    from nerf.fields.sdf import SDFGridField
+    from nerfkit.mesh import load_mesh
+
+    path = loop.cfg.init_mesh
+    try:
+        mesh = load_mesh(path)
+    except UserError as e:
+        raise UserError(f"--init-mesh: {e}") from None
+    mesh.merge_vertices()  # seams of an OBJ's UVs or normals are not holes
+    if not mesh.is_watertight and loop.main:
+        print(
+            f"--init-mesh: {path} is not closed: its inside is read by ray parity, wrong behind a hole", file=sys.stderr
+        )
+    fine = loop.model.fine
+    assert isinstance(fine, SDFGridField), "--init-mesh with another field is refused before the model is made"
+    inside = mesh_inside(mesh.vertices, mesh.faces, loop.model.aabb.cpu(), fine.res_density)
+    try:
+        return fine.start_from_inside(inside.to(loop.device), path)
+    except ValueError as e:
+        box = [[round(float(v), 3) for v in corner] for corner in loop.model.aabb.cpu()]
+        hint = f"the scene box is {box}: is the mesh in the cameras' world frame?"
+        raise UserError(f"--init-mesh: {e} ({hint})") from None
 
 
 def _write_run_start(loop: _Loop, replace: bool, derived: dict) -> None:
@@ -238,22 +271,23 @@ def _carve_space(loop: _Loop, verbose: bool) -> None:
             print(f"space carving from the training masks: {100 * kept:.1f}% of the box kept", file=sys.stderr)
 
 
-def _start_fields_from_masks(loop: _Loop, verbose: bool) -> None:
+def _start_fields_from_masks(loop: _Loop, verbose: bool, fine_started: str | None = None) -> None:
     """A new run on images with alpha: each field starts from the masks as it says
-    (``Field.start_from_masks``: the SDF's visual hull)."""
-    src = loop.src
+    (``Field.start_from_masks``: the SDF's visual hull), but a fine field that has started
+    already (``fine_started``: what it said, ``--init-mesh``)."""
+    src, model, said = loop.src, loop.model, [fine_started]
     if loop.has_alpha and not loop.resumed:
         alpha = src.rgba[:, 3].view(src.n, src.h, src.w)
         rgb = src.rgba[:, :3].view(src.n, src.h, src.w, 3)
-        model = loop.model
-        said = [model.fine.start_from_masks(src.c2w, src.K, alpha, rgb)]
+        if fine_started is None:
+            said[0] = model.fine.start_from_masks(src.c2w, src.K, alpha, rgb)
         if said[0] is not None and loop.cfg.coarse_from_fine:  # the proposal starts on that surface
             said.append(model.coarse.start_from_field(model.fine))
         else:
             said.append(model.coarse.start_from_masks(src.c2w, src.K, alpha, rgb))
-        for line in said:
-            if verbose and line:
-                print(line, file=sys.stderr)
+    for line in said:
+        if verbose and line:
+            print(line, file=sys.stderr)
     if verbose and not loop.has_alpha and (loop.cfg.opacity_weight > 0 or loop.cfg.random_background):
         print("the training images have no transparent pixels: opacity loss and random background off", file=sys.stderr)
 
