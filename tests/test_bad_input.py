@@ -262,11 +262,10 @@ def _flag_case(flag, value, problem="must be positive"):
 
 
 def _cube_obj(lo: float, hi: float) -> str:
-    """A closed cube from ``lo`` to ``hi`` on every axis, as OBJ text."""
-    v = [(x, y, z) for x in (lo, hi) for y in (lo, hi) for z in (lo, hi)]
-    quads = [(1, 2, 4, 3), (5, 7, 8, 6), (1, 5, 6, 2), (3, 4, 8, 7), (1, 3, 7, 5), (2, 6, 8, 4)]
-    faces = [f"f {a} {b} {c}\nf {a} {c} {d}" for a, b, c, d in quads]
-    return "".join(f"v {x} {y} {z}\n" for x, y, z in v) + "\n".join(faces) + "\n"
+    """A closed cube from ``lo`` to ``hi`` on every axis, as OBJ text (trimesh's box)."""
+    import trimesh
+
+    return trimesh.creation.box(bounds=[[lo] * 3, [hi] * 3]).export(file_type="obj")
 
 
 def _init_mesh_case(name, content: str | bytes | None, needles, *extra):

@@ -223,13 +223,12 @@ def _start_from_mesh(loop: _Loop) -> str:
         print(
             f"--init-mesh: {path} is not closed: its inside is read by ray parity, wrong behind a hole", file=sys.stderr
         )
-    fine = loop.model.fine
+    fine, aabb = loop.model.fine, loop.model.aabb.cpu()
     assert isinstance(fine, SDFGridField), "--init-mesh with another field is refused before the model is made"
-    inside = mesh_inside(mesh.vertices, mesh.faces, loop.model.aabb.cpu(), fine.res_density)
-    try:
-        return fine.start_from_inside(inside.to(loop.device), path)
+    try:  # on the CPU: the signed distance is scipy's, set_distance moves it to the grid's device
+        return fine.start_from_inside(mesh_inside(mesh.vertices, mesh.faces, aabb, fine.res_density), path)
     except ValueError as e:
-        box = [[round(float(v), 3) for v in corner] for corner in loop.model.aabb.cpu()]
+        box = [[round(float(v), 3) for v in corner] for corner in aabb]
         hint = f"the scene box is {box}: is the mesh in the cameras' world frame?"
         raise UserError(f"--init-mesh: {e} ({hint})") from None
 
