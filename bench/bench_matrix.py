@@ -117,6 +117,9 @@ SCENES = {
     # (24 cells fill its 90 minutes), run with --scenes glossy,glass; cells as scenes 12 and 13
     "glossy": ["--preset", "glossy"],
     "glass": ["--preset", "glass"],
+    # a second concavity no silhouette shows, with flat inside walls (issue 22, item 1): run with
+    # --scenes open-box; cells as scene 14 (128 px / 100 views black, 64 px / 30 views white)
+    "open-box": ["--preset", "open-box"],
 }
 #: the scenes of the default design (the rest only where --scenes names them)
 DESIGN_SCENES = tuple(SCENES)[:12]

@@ -199,6 +199,25 @@ def cup() -> list:
     return [_colored(_revolved(profile), (200, 200, 200))]
 
 
+def open_box() -> list:
+    """A plain box open at the top (1 x 1 x 0.9, walls 0.06, bottom 0.08): its square pit is a
+    concavity that no silhouette shows, as the cup's, with planes for its inside walls."""
+    import trimesh
+
+    half, wall, bottom, height = 0.5, 0.06, 0.08, 0.9
+    inner = half - wall
+    square = np.array([(-1, -1), (1, -1), (1, 1), (-1, 1)], float)  # counter-clockwise seen from +z
+    rings = [(half, 0.0), (half, height), (inner, height), (inner, bottom)]  # outside up, rim in, pit down
+    vertices = np.concatenate([np.column_stack([r * square, np.full(4, z)]) for r, z in rings])
+    faces = [[0, 2, 1], [0, 3, 2], [12, 13, 14], [12, 14, 15]]  # the bottom (facing -z), the pit's floor (+z)
+    for k in range(3):  # each band of quads between ring k and ring k + 1, facing out of the solid
+        for i in range(4):
+            a, b = 4 * k + i, 4 * k + (i + 1) % 4
+            faces += [[a, b, b + 4], [a, b + 4, a + 4]]
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    return [_colored(mesh, (170, 190, 210))]
+
+
 def dent() -> list:
     """A sphere of radius 0.6 with a spherical dent in its top (the ball of radius 0.35 about
     (0, 0, 0.75) taken away: 0.13 deep below its rim of radius 0.28 at z = 0.53), one colour.
@@ -270,6 +289,7 @@ PRESETS: dict[str, tuple[str, Callable[[], list]]] = {
     "thin": ("thin structures and concavities: bowl, torus, thin rods, chair-like frame", thin),
     "sphere": ("a unit sphere of one colour (analytic tests)", sphere),
     "cup": ("a plain grey cup: a concavity no silhouette shows", cup),
+    "open-box": ("a plain box open at the top: a concavity no silhouette shows, with flat inside walls", open_box),
     "dent": ("a sphere with a spherical dent in its top that no silhouette shows", dent),
     "glossy": ("shiny objects: specular highlights that move with the view", glossy),
     "glass": ("semi-transparent parts: a cube in a clear sphere (opacity 0.3), a thin disc (0.6)", glass),

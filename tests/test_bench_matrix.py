@@ -41,7 +41,7 @@ def test_the_design_is_deterministic_and_a_scene_filter_keeps_its_cells():
     full = bm.design()
     assert bm.design(["teapot", "cup"]) == [c for c in full if c.scene in ("cup", "teapot")]
     # the material scenes are run only where named, with the cells the rule gives scenes 12 and 13
-    assert not {"glossy", "glass"} & {c.scene for c in full}
+    assert not {"glossy", "glass", "open-box"} & {c.scene for c in full}
     assert bm.design(["glass", "glossy"]) == [*bm.scene_cells(12, "glossy"), *bm.scene_cells(13, "glass")]
 
 

@@ -1,4 +1,4 @@
-"""The concave presets (``cup``, ``dent``): closed solids whose concavity no silhouette shows, so
+"""The concave presets (``cup``, ``open-box``, ``dent``): closed solids whose concavity no silhouette shows, so
 the visual hull of their own masks fills it (what issue 22's carving must undo)."""
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from datagen.presets import build_preset
 from nerf.fields.hull import hull_inside
 
 
-@pytest.mark.parametrize("name", ["cup", "dent"])
+@pytest.mark.parametrize("name", ["cup", "open-box", "dent"])
 def test_the_concave_presets_are_closed_solids(name):
     (mesh,) = build_preset(name)
     assert mesh.is_watertight and mesh.is_volume and mesh.volume > 0
@@ -28,6 +28,7 @@ def test_the_concave_presets_are_closed_solids(name):
     ("name", "probe_source"),
     [
         ("cup", (0.0, 0.0, 0.5)),  # in the cup, half-way up (the inside is 0.08 to 0.9 high, radius 0.44)
+        ("open-box", (0.3, -0.3, 0.5)),  # in the box's pit, off its axis (0.08 to 0.9 high, |x|, |y| < 0.44)
         ("dent", (0.0, 0.0, 0.47)),  # in the dent, between its bottom (0.4) and its rim (0.53)
     ],
 )
