@@ -16,6 +16,16 @@ from datagen.presets import build_preset
 from nerf.fields.hull import hull_inside
 
 
+def _preset_views(name: str, out, supersample: str):
+    """``datagen make-scene --preset name`` at 48 px with 40 training views into ``out``; returns
+    the map of points (3,) in the preset's own frame to the dataset's world frame."""
+    args = ["--preset", name, "--size", "48", "--views", "40", "--val-views", "1", "--test-views", "1"]
+    p = run_cli("datagen", "make-scene", *args, "--supersample", supersample, "--quiet", "--out", out)
+    assert p.returncode == 0, p.stderr
+    to_world = np.asarray(json.loads((out / "scene.json").read_text())["normalization"]["source_to_world"])
+    return lambda x: to_world[:3, :3] @ np.asarray(x) + to_world[:3, 3]
+
+
 @pytest.mark.parametrize("name", ["cup", "open-box", "dent"])
 def test_the_concave_presets_are_closed_solids(name):
     (mesh,) = build_preset(name)
@@ -36,13 +46,8 @@ def test_no_silhouette_shows_the_concavity(name, probe_source, tmp_path):
     """A point in the concavity is outside the solid but inside the visual hull of 40 views
     spread over the whole sphere of directions."""
     out = tmp_path / name
-    args = ["--preset", name, "--size", "48", "--views", "40", "--val-views", "1", "--test-views", "1"]
-    p = run_cli("datagen", "make-scene", *args, "--supersample", "2", "--quiet", "--out", out)
-    assert p.returncode == 0, p.stderr
-    ds = load_dataset(out, splits=("train",))
-    f = ds.splits["train"]
-    to_world = np.asarray(json.loads((out / "scene.json").read_text())["normalization"]["source_to_world"])
-    probe = to_world[:3, :3] @ np.asarray(probe_source) + to_world[:3, 3]
+    probe = _preset_views(name, out, "2")(probe_source)
+    f = load_dataset(out, splits=("train",)).splits["train"]
     import open3d as o3d
 
     gt = trimesh.load(out / "mesh.ply", force="mesh")
@@ -70,11 +75,7 @@ def test_init_mesh_keeps_the_dent_that_the_hull_fills(tmp_path):
     from nerf.train.checkpoint import load_run
 
     data = tmp_path / "dent"
-    args = ["--preset", "dent", "--size", "48", "--views", "40", "--val-views", "1", "--test-views", "1"]
-    p = run_cli("datagen", "make-scene", *args, "--supersample", "1", "--quiet", "--out", data)
-    assert p.returncode == 0, p.stderr
-    to_world = np.asarray(json.loads((data / "scene.json").read_text())["normalization"]["source_to_world"])
-    probe = torch.tensor(to_world[:3, :3] @ np.array([0.0, 0.0, 0.47]) + to_world[:3, 3], dtype=torch.float32)
+    probe = torch.tensor(_preset_views("dent", data, "1")((0.0, 0.0, 0.47)), dtype=torch.float32)
     sdf = {}
     for start, extra in (("hull", []), ("mesh", ["--init-mesh", str(data / "mesh.ply")])):
         run = tmp_path / start
