@@ -155,7 +155,11 @@ def _mc_from_run(run, fld, occ, device, o: MeshOptions, log):
     model = run.model
     aabb = check_aabb(model.aabb)
     level = o.level
-    grid, axes = density_grid(fld.density, aabb, o.res, o.chunk, occ, o.progress, device)
+
+    def density(xyz):
+        return fld.mesh_density(xyz, o.residual_level)
+
+    grid, axes = density_grid(density, aabb, o.res, o.chunk, occ, o.progress, device)
     if o.smooth > 0:
         step = np.array([a[1] - a[0] for a in axes])  # extraction voxel per axis
         r = fld.grid_resolution

@@ -11,6 +11,13 @@ from dataclasses import dataclass
 
 from nerfkit.config import config_field
 
+# the residual's density per voxel above which the mesh of an SDF field takes it in: a ray across
+# two voxels of it (its grid has half the distance grid's resolution, so a wire thinner than a voxel
+# spreads over about two) loses 1 - exp(-0.52) = 40% of its light; 0.06 of a voxel away from the
+# surfaces, the residual of a `thin` run is below 0.001 per voxel at 99.9% of the points. 0.09 and
+# 0.5 scored lower on `thin` (docs/benchmarks.md, "Thin parts in the mesh")
+RESIDUAL_MESH_LEVEL = 0.26
+
 
 @dataclass
 class MeshOptions:
@@ -39,6 +46,11 @@ class MeshOptions:
     )
     level_transmittance: float = config_field(
         0.95, "mc: calibrate the level where the training rays' transmittance first falls below this"
+    )
+    residual_level: float = config_field(
+        RESIDUAL_MESH_LEVEL,
+        "mc, an SDF field with a density residual: the mesh also takes in where the residual alone "
+        "exceeds this density per voxel (rods thinner than a voxel); 0 = the SDF's zero level only",
     )
     fill: bool = config_field(
         True, "mc: outer surface only (flood-fill the empty space from outside; no shells inside solids)"

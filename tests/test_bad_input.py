@@ -395,6 +395,10 @@ def case_eval_step_neg(tmp):
     return "eval", ["psnr", "--run", tmp / "src_run", "--step", "-1"], ["--step", "must be >= 0"]
 
 
+def case_eval_mesh_residual_level_neg(tmp):
+    return "eval", ["mesh", "--run", tmp / "src_run", "--residual-level", "-0.1"], ["--residual-level", "must be >= 0"]
+
+
 def case_eval_mesh_step_missing(tmp):
     return (
         "eval",
@@ -551,6 +555,7 @@ CASES = {
     "eval_unknown_flag": case_eval_unknown_flag,
     "eval_supersample_0": case_eval_supersample_0,
     "eval_step_neg": case_eval_step_neg,
+    "eval_mesh_residual_level_neg": case_eval_mesh_residual_level_neg,
     "eval_step_in_folder_mode": case_eval_step_in_folder_mode,
     "eval_mesh_step_missing": case_eval_mesh_step_missing,
     "render_supersample_neg": case_render_supersample_neg,

@@ -10,7 +10,9 @@ import pytest
 import torch
 from _sdf_models import VOXEL, sdf_sphere_model
 
+from eval.mesh_options import RESIDUAL_MESH_LEVEL
 from nerf.fields import GridField, SDFGridField
+from nerf.fields.encoding import normalize_to_box
 from nerf.fields.hull import frames_object, grid_vertices, hull_inside, mesh_inside, visual_hull_sdf
 from nerf.fields.sdf import CURVATURE_WEIGHT, EIKONAL_WEIGHT, eikonal_and_curvature
 from nerf.fields.trilinear import grid_read
@@ -262,6 +264,77 @@ def test_density_residual_adds_to_the_surface_opacity():
             EIKONAL_WEIGHT * float(eik) + CURVATURE_WEIGHT * float(curv), rel=1e-6
         )
     assert any(p is f.residual_grid for grp in f.param_groups() if grp.name == "grid" for p in grp.params)
+
+
+def _sphere_and_rod(res=48, residual=True):
+    """An SDF field (``res^3``, residual grid ``res / 2``) holding a sphere of radius 0.4 and, in
+    its residual, a rod along x at y = z = 0.7 (0.5 per voxel within 0.1 of its axis, x in
+    [-0.5, 0.5]) that the distance does not show; elsewhere the residual's start (3e-4)."""
+    aabb = torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]])
+    f = SDFGridField(
+        aabb, width=0.5, res_density=res, res_color=res // 2, color_channels=4, hidden=8, residual=residual
+    )
+    r = grid_vertices(aabb, res).norm(dim=-1).view(res, res, res)
+    f.set_distance((r - 0.4) * (res - 1) / 2.0)
+    if residual:
+        rr = res // 2
+        p = grid_vertices(aabb, rr).view(rr, rr, rr, 3)
+        rod = ((p[..., 1] - 0.7) ** 2 + (p[..., 2] - 0.7) ** 2).sqrt() < 0.1
+        rod &= p[..., 0].abs() <= 0.5
+        with torch.no_grad():
+            f.residual_grid[0, 0][rod] = math.log(math.expm1(0.5))  # softplus: 0.5 per voxel
+    return f.eval()
+
+
+def test_mesh_density_is_the_union_of_the_surface_and_the_residual():
+    """``mesh_density``: the larger of ``density`` and the residual scaled so that the level meets
+    the zero level (a naive twin); ``density`` at level 0 or without a residual; the same solid
+    where the residual is below the level; the rod, which ``density`` leaves out, above it."""
+    f, plain = _sphere_and_rod(), _sphere_and_rod(residual=False)
+    g = torch.Generator().manual_seed(3)
+    pts = torch.rand(4000, 3, generator=g) * 2 - 1
+    pts[:50] = torch.tensor([0.0, 0.7, 0.7]) + 0.01 * torch.randn(50, 3, generator=g)  # on the rod
+    level, z, per_world = RESIDUAL_MESH_LEVEL, f.zero_level_density(), float(f._per_world())
+    with torch.no_grad():
+        dens, res = f.density(pts), f._residual_density(normalize_to_box(pts, f.aabb))
+        naive = torch.maximum(dens, res * z / (level * per_world))
+        torch.testing.assert_close(f.mesh_density(pts, level), naive)
+        torch.testing.assert_close(f.mesh_density(pts, 0.0), dens)
+        torch.testing.assert_close(plain.mesh_density(pts, level), plain.density(pts))
+        on_rod = f.mesh_density(pts[:50], level)
+        assert float(on_rod.min()) > z > float(f.density(pts[:50]).max())  # only the union holds it
+        # where the residual is below the level, what is solid (above the zero level) is not changed
+        quiet = res < level * per_world
+        assert int(quiet.sum()) > 3000 and int((dens[quiet] > z).sum()) > 100
+        union = f.mesh_density(pts[quiet], level)
+        assert bool((union >= dens[quiet]).all()) and bool(((union > z) == (dens[quiet] > z)).all())
+
+
+def test_marching_cubes_of_the_sdf_takes_in_the_residuals_rod():
+    """``eval mesh --method mc`` of an SDF field: the rod held by the residual alone is in the mesh
+    at the default ``--residual-level`` and not at 0; the sphere is the same in both."""
+    from types import SimpleNamespace
+
+    from eval.mesh import run_mesh
+    from eval.mesh_options import MeshOptions
+
+    f = _sphere_and_rod()
+    run = SimpleNamespace(model=SimpleNamespace(fine=f, aabb=f.aabb, occupancy=None))
+    opts = dict(method="mc", res=64, colors=False, progress=False, faces=0)
+    with_rod = run_mesh(run, MeshOptions(**opts))
+    without = run_mesh(run, MeshOptions(**opts, residual_level=0.0))
+    for m in (with_rod, without):
+        on_sphere = m.vertices[np.linalg.norm(m.vertices, axis=1) < 0.6]
+        assert abs(float(np.linalg.norm(on_sphere, axis=1).mean()) - 0.4) < 0.02
+    rod = with_rod.vertices[_off_rod_axis(with_rod.vertices) < 0.3]
+    assert len(rod) > 50 and rod[:, 0].min() < -0.4 and rod[:, 0].max() > 0.4  # the whole rod
+    assert float(_off_rod_axis(rod).max()) < 0.2  # a tube about its axis, not a blob
+    assert not (_off_rod_axis(without.vertices) < 0.3).any()
+
+
+def _off_rod_axis(v: np.ndarray) -> np.ndarray:
+    """Distance (n,) of points ``v (n, 3)`` from the axis of :func:`_sphere_and_rod`'s rod."""
+    return np.hypot(v[:, 1] - 0.7, v[:, 2] - 0.7)
 
 
 def test_state_dict_carries_the_width():

@@ -52,6 +52,8 @@ def eval_mesh(cfg: MeshConfig) -> Path:
         raise UserError(f"--level-transmittance: must be in (0, 1), got {cfg.level_transmittance}")
     if cfg.smooth < 0:
         raise UserError(f"--smooth: must be >= 0, got {cfg.smooth}")
+    if not cfg.residual_level >= 0:  # NaN too
+        raise UserError(f"--residual-level: must be >= 0 (0: the SDF's zero level only), got {cfg.residual_level}")
     if cfg.step < 0:
         raise UserError(f"--step: must be >= 0 (0: the newest checkpoint), got {cfg.step}")
     from nerf.train.checkpoint import load_run_checked

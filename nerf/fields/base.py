@@ -12,8 +12,9 @@ and what a field needs of the others: its optimiser groups with their learning-r
 :meth:`FieldBase.prior_loss`), its per-step schedule (:meth:`FieldBase.on_step`), its start from
 the training masks (:meth:`FieldBase.start_from_masks`) or from another field's density
 (:meth:`FieldBase.start_from_field`), the opacity of an interval
-(:meth:`FieldBase.interval_density`), its grid resolution, per-cell density bound and the cells
-no ray sees through (:meth:`FieldBase.hidden_cells`).
+(:meth:`FieldBase.interval_density`), its grid resolution, per-cell density bound, the cells
+no ray sees through (:meth:`FieldBase.hidden_cells`) and the density its mesh is extracted from
+(:meth:`FieldBase.mesh_density`).
 :class:`FieldBase` gives the defaults of a plain density field.
 """
 
@@ -58,6 +59,8 @@ class Field(Protocol):
     def cell_max_density(self, resolution: int) -> Tensor | None: ...
 
     def zero_level_density(self) -> float | None: ...
+
+    def mesh_density(self, xyz_world: Tensor, residual_level: float) -> Tensor: ...  # (n, 3) -> (n,)
 
     def hidden_cells(self, resolution: int, transmittance: float) -> Tensor | None: ...
 
@@ -123,6 +126,12 @@ class FieldBase(nn.Module):
     def zero_level_density(self) -> float | None:
         """The density of the field's surface (marching cubes' iso-level), or None if it has none."""
         return None
+
+    def mesh_density(self, xyz_world: Tensor, residual_level: float) -> Tensor:
+        """The density that marching cubes extracts (``eval mesh --method mc``), ``(n, 3) ->
+        (n,)``: :meth:`density`; the SDF field adds what its density residual holds above
+        ``residual_level`` (:meth:`nerf.fields.sdf.SDFGridField.mesh_density`)."""
+        return self.density(xyz_world)
 
     def hidden_cells(self, resolution: int, transmittance: float) -> Tensor | None:
         """The cells of a ``resolution^3`` grid over the box (bool, indexed ``[ix, iy, iz]``) that

@@ -123,6 +123,26 @@ class SDFGridField(GridField):
         """:meth:`density` on the zero level (marching cubes' iso-level for this field)."""
         return float(0.5 / self.width * self._per_world())
 
+    def mesh_density(self, xyz_world: Tensor, residual_level: float) -> Tensor:
+        """The density (n,) that marching cubes extracts at :meth:`zero_level_density`, at world
+        points ``xyz_world (n, 3)``: the union of the SDF's solid and the density residual's.
+
+        :meth:`density`, and where the residual alone exceeds ``residual_level`` per voxel of the
+        distance grid, the residual scaled so that this level meets the zero level's density.
+        The residual holds what the surface does not show (rods thinner than a voxel, semi-
+        transparent parts): without it they are in the views but not in the mesh. ``residual_level
+        <= 0`` or no residual: :meth:`density`.
+        """
+        x = normalize_to_box(xyz_world, self.aabb)
+        sigma = self._frontal_density(grid_read(self.distance_grid, x).squeeze(-1)) * self._per_world()
+        res = self._residual_density(x)
+        if res is None:
+            return sigma
+        total = sigma + res
+        if residual_level <= 0:
+            return total
+        return torch.maximum(total, res * (self.zero_level_density() / (residual_level * self._per_world())))
+
     def interval_thickness(self, pts_edges: Tensor) -> Tensor:
         """Optical thickness (m, k) of the intervals between the points ``pts_edges (m, k + 1, 3)``
         along each ray (:func:`nerf.render.volrend.sdf_interval_thickness`)."""
