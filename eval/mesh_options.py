@@ -13,9 +13,9 @@ from nerfkit.config import config_field
 
 # the residual's density per voxel above which the mesh of an SDF field takes it in: a ray across
 # two voxels of it (its grid has half the distance grid's resolution, so a wire thinner than a voxel
-# spreads over about two) loses 1 - exp(-0.52) = 40% of its light; 0.06 of a voxel away from the
-# surfaces, the residual of a `thin` run is below 0.001 per voxel at 99.9% of the points. 0.09 and
-# 0.5 scored lower on `thin` (docs/benchmarks.md, "Thin parts in the mesh")
+# spreads over about two) loses 1 - exp(-0.52) = 40% of its light; over 3 voxels away from the
+# true surfaces, the residual of a one-minute `thin` run is below 0.001 per voxel at 99.9% of the
+# points. 0.09 and 0.5 scored lower on `thin` (docs/benchmarks.md, "Thin parts in the mesh")
 RESIDUAL_MESH_LEVEL = 0.26
 
 

@@ -133,13 +133,9 @@ class SDFGridField(GridField):
         transparent parts): without it they are in the views but not in the mesh. ``residual_level
         <= 0`` or no residual: :meth:`density`.
         """
-        x = normalize_to_box(xyz_world, self.aabb)
-        sigma = self._frontal_density(grid_read(self.distance_grid, x).squeeze(-1)) * self._per_world()
-        res = self._residual_density(x)
-        if res is None:
-            return sigma
-        total = sigma + res
-        if residual_level <= 0:
+        total = self.density(xyz_world)
+        res = self._residual_density(normalize_to_box(xyz_world, self.aabb))
+        if res is None or residual_level <= 0:
             return total
         return torch.maximum(total, res * (self.zero_level_density() / (residual_level * self._per_world())))
 
