@@ -26,6 +26,7 @@ from pathlib import Path
 
 BENCH = Path(__file__).resolve().parent
 ROOT = BENCH.parent
+sys.path.insert(0, str(ROOT))
 
 
 def _sh(cmd: list) -> None:
@@ -56,12 +57,15 @@ def score(run: Path, method: str, level: float | None, gt: Path, out: Path, res:
 
 def run_record(run: Path, levels: list[float], tsdf: bool, scratch: Path, res: int = 192) -> dict:
     """Every extraction of one run; ``scratch`` holds its meshes."""
-    cfg = json.loads((run / "config.json").read_text())
-    data = Path(cfg["data"])
-    data = data if data.is_absolute() else ROOT / data
-    gt = data / json.loads((data / "transforms_train.json").read_text())["mesh_path"]
-    steps = [int(p.stem.split("_")[-1]) for p in (run / "checkpoints").glob("ckpt_*.pt")]  # the newest is extracted
-    rec = {"run": str(run), "name": run.name, "field": cfg.get("field"), "steps": max(steps, default=0)}
+    from datagen.dataset.reader import load_dataset
+    from nerf.train.checkpoint import checkpoint_step, list_checkpoints, read_run_config, run_data_dir
+
+    cfg = read_run_config(run)
+    gt = load_dataset(run_data_dir(run, cfg), splits=("train",), load_depth=False).mesh_path
+    if gt is None:
+        raise FileNotFoundError(f"{run}: its dataset has no ground-truth mesh (mesh_path)")
+    newest = list_checkpoints(run)  # eval mesh extracts the newest
+    rec = {"run": str(run), "name": run.name, "field": cfg.field, "steps": checkpoint_step(newest[0]) if newest else 0}
     scratch.mkdir(parents=True, exist_ok=True)
     for level in levels:
         rec[f"mc {level:g}"] = score(run, "mc", level, gt, scratch / f"mc-{level:g}.ply", res)

@@ -286,11 +286,17 @@ def load_run(run_dir: str | Path, device="cpu", step: int = 0) -> Run:
         msg = str(e).splitlines()[0]
         raise ValueError(f"{path}: model: does not match config.json ({msg})") from None
     model.eval()
-    data_dir = Path(cfg.data)
-    if not data_dir.is_absolute():
-        data_dir = (run_dir / data_dir) if (run_dir / data_dir).exists() else data_dir
     step, wall = int(data["step"]), float(data.get("wall_time", 0.0))
-    return Run(run_dir, cfg, model, step, wall, data_dir, path)
+    return Run(run_dir, cfg, model, step, wall, run_data_dir(run_dir, cfg), path)
+
+
+def run_data_dir(run_dir: str | Path, cfg: TrainConfig) -> Path:
+    """The dataset folder a run trained on: ``cfg.data``, a relative one taken from the run
+    directory where it exists there, else from the working directory."""
+    data_dir = Path(cfg.data)
+    if not data_dir.is_absolute() and (Path(run_dir) / data_dir).exists():
+        return Path(run_dir) / data_dir
+    return data_dir
 
 
 def load_run_checked(run_dir: str | Path, flag: str = "--run", device="cpu", step: int = 0) -> Run:
