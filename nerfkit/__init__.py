@@ -13,6 +13,7 @@ their module). Modules:
 - :mod:`nerfkit.mesh`     mesh file load and export
 - :mod:`nerfkit.cameras`  look-at camera poses
 - :mod:`nerfkit.meta`     JSON-safe values and package versions for result files
+- :mod:`nerfkit.memory`   freed memory kept for reuse (glibc's malloc), set by every command
 """
 
 from nerfkit.atomic import remove_orphans, replace_dir, write_bytes_atomic, write_text_atomic
@@ -21,6 +22,7 @@ from nerfkit.cli import OneLineParser, run_main
 from nerfkit.config import add_config_args, config_field, config_from_args, config_from_dict, load_config_file
 from nerfkit.errors import DatasetError, MeshError, UserError
 from nerfkit.image import BACKGROUND_RGB, PSNR_CAP_DB, background_rgb, composite, psnr_from_mse, to_rgba
+from nerfkit.memory import reuse_freed_memory
 from nerfkit.mesh import export_mesh, load_mesh
 from nerfkit.meta import jsonable, versions
 from nerfkit.png16 import PngError, read_png16
@@ -51,6 +53,7 @@ __all__ = [
     "read_png16",
     "remove_orphans",
     "replace_dir",
+    "reuse_freed_memory",
     "run_main",
     "to_rgba",
     "versions",

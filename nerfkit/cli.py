@@ -61,7 +61,11 @@ def file_errors() -> Iterator[None]:
 
 
 def run_main(fn: Callable[[list[str]], int | None], argv: list[str] | None = None) -> int:
-    """Run a CLI entry point: a :class:`UserError` becomes one line on stderr and exit status 2."""
+    """Run a CLI entry point: a :class:`UserError` becomes one line on stderr and exit status 2.
+    Freed memory is kept for reuse from here on (:func:`nerfkit.memory.reuse_freed_memory`)."""
+    from nerfkit.memory import reuse_freed_memory
+
+    reuse_freed_memory()
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
     if debug:
