@@ -288,6 +288,9 @@ def main(argv=None) -> None:
     ap.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--out", default=str(BENCH / "results" / "geometry"))
     args = ap.parse_args(argv)
+    from nerfkit.memory import reuse_freed_memory
+
+    reuse_freed_memory()  # as every command does (nerfkit.cli.run_main): the jobs train in-process
     t_all = time.perf_counter()
     scenes = [s for s in args.scenes.split(",") if s]
     abl = [a for a in args.ablations.split(",") if a]

@@ -277,6 +277,9 @@ def run_job(job: dict) -> dict:
 
 
 def worker(path: str) -> None:
+    from nerfkit.memory import reuse_freed_memory
+
+    reuse_freed_memory()  # as every command does (nerfkit.cli.run_main): the jobs train in-process
     job = json.loads(Path(path).read_text())
     res = job_kornia(job) if job["config"] == "kornia" else job_nerf(job)
     Path(path).with_suffix(".result.json").write_text(json.dumps(res, indent=1))

@@ -566,6 +566,9 @@ def mesh_metrics(run, ds, resolutions: list[int]) -> dict:
 
 
 def worker(path: str) -> None:
+    from nerfkit.memory import reuse_freed_memory
+
+    reuse_freed_memory()  # as every command does (nerfkit.cli.run_main): the jobs train in-process
     job = json.loads(Path(path).read_text())
     fn = {"train": job_train, "dense": job_dense}[job["kind"]]
     res = fn(job)

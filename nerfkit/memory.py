@@ -7,11 +7,14 @@ and unmaps it on free, and returns the top of the heap to the system above ``M_T
 (128 kB by default). A training step at 256^3 allocates about 450 MB of such buffers (the distance
 and colour grids' gradients, the slices of the regularisers' random blocks): 116 thousand page
 faults a step, 40% of the CPU time in the kernel. Served from the heap and kept there, the same
-memory is reused with few faults: 2.25x the training steps/s at 400 px (256^3), 1.13x at 128 px,
-the same losses (bench/bench_malloc.py). The cost is peak memory where the grids are large (400
-px: 2.8 GB against 2.2 GB): torch's 64-byte aligned allocations do not always fit the chunk a
-free left, so the heap grows before it is reused. PyTorch's CPU performance guide recommends
-jemalloc or tcmalloc for the same reason; this needs no other library.
+memory is reused with few faults: 2.25x the training steps/s at 400 px (256^3), the same losses
+(bench/bench_malloc.py). At 128 px (128^3) the buffers are smaller than 32 MB and glibc's
+dynamic threshold already keeps most of them on the heap: no measurable change (0.98x over 600
+steps, within the runs' spread; bench/results/malloc-128-600steps). The cost is peak memory
+where the grids are large (400 px: 2.8 GB against 2.2 GB): torch's 64-byte aligned allocations
+do not always fit the chunk a free left, so the heap grows before it is reused. PyTorch's CPU
+performance guide recommends jemalloc or tcmalloc for the same reason; this needs no other
+library.
 """
 
 from __future__ import annotations

@@ -438,6 +438,9 @@ def train(
     (field evaluations per training ray, every pass counted), color_per_ray, lr, occupied),
     ``checkpoints/``, ``val/`` (PNG: ground truth | render), and with ``--logger tensorboard``
     ``tensorboard/`` (the same scalars and images as event files, :mod:`nerf.train.logger`).
+
+    The commands keep freed memory for reuse, a process setting that this function leaves alone;
+    a Python caller gets the same speed by calling :func:`nerfkit.reuse_freed_memory` first.
     """
     loop = _prepare(cfg, resume_mode(resume), overwrite, progress)
     budget = cfg.minutes * 60.0 if cfg.minutes > 0 else float("inf")
