@@ -25,6 +25,7 @@ import sys
 import time
 from pathlib import Path
 
+from bench_geometry import read_metrics
 from scene_cache import ROOT, make_dataset
 
 BENCH = Path(__file__).resolve().parent
@@ -34,6 +35,8 @@ SETTINGS = ("system", "reuse")
 def train_once(data: Path, run: Path, iters: int, setting: str, threads: int) -> dict:
     """One ``nerf train --iters`` in a child process; its training steps/s, kernel seconds, minor
     page faults and peak RSS, and its last loss."""
+    from nerf.train.checkpoint import read_run_config
+
     env = dict(os.environ)
     env.pop("NERFKIT_MALLOC", None)
     if setting == "system":
@@ -49,7 +52,7 @@ def train_once(data: Path, run: Path, iters: int, setting: str, threads: int) ->
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise subprocess.CalledProcessError(proc.returncode, cmd)
-    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    rows = read_metrics(run)
     last = rows[-1]
     warm = rows[min(4, len(rows) - 1)]  # steps/s after the first steps (the first occupancy updates)
     steps = last["step"] - warm["step"]
@@ -61,7 +64,7 @@ def train_once(data: Path, run: Path, iters: int, setting: str, threads: int) ->
         "peak_rss_mb": usage.ru_maxrss / 1024.0,
         "wall_s": wall,
         "loss": last["loss"],
-        "res_density": json.loads((run / "config.json").read_text())["res_density"],
+        "res_density": read_run_config(run).res_density,
     }
 
 
