@@ -119,8 +119,9 @@ def _timed_train(run: Path, data: Path, n: int, steps: int, rays: int) -> dict:
         launch = ["-m", "torch.distributed.run", "--nproc_per_node", 2, "--master_addr", "127.0.0.1"]
         sh(PY, *launch, "--master_port", free_port(), "-m", "nerf", "train", "--out", run, *common, "--threads", 1)
     launch_s = time.perf_counter() - t0
-    rows = [json.loads(ln) for ln in (run / "metrics.jsonl").read_text().splitlines()]
-    last = [r for r in rows if "loss" in r][-1]
+    from bench_geometry import read_metrics
+
+    last = [r for r in read_metrics(run) if "loss" in r][-1]
     sh(PY, "-m", "eval", "psnr", "--run", run, "--split", "test", "--save-images", "false")
     psnr = json.loads((run / "eval_test" / "metrics.json").read_text())["mean"]["psnr"]
     return {"train_s": last["time"], "steps_s": last["step"] / last["time"], "test_psnr": psnr, "command_s": launch_s}
@@ -148,8 +149,10 @@ def _matched_draw(tmp: Path, data: Path, quick: bool) -> dict:
         for key in outs[1]["state"]
         if outs[1]["state"][key].is_floating_point()
     )
-    l1 = [json.loads(x)["loss"] for x in (tmp / "mrun1" / "metrics.jsonl").read_text().splitlines()]
-    l2 = [json.loads(x)["loss"] for x in (tmp / "mrun2" / "metrics.jsonl").read_text().splitlines()]
+    from bench_geometry import read_metrics
+
+    l1 = [r["loss"] for r in read_metrics(tmp / "mrun1")]
+    l2 = [r["loss"] for r in read_metrics(tmp / "mrun2")]
     rel = max(abs(a - b) / abs(a) for a, b in zip(l1, l2))
     return {
         "steps": k,

@@ -115,6 +115,42 @@ def _cpu_seconds() -> float:
     return ru.ru_utime + ru.ru_stime
 
 
+class LoopCpu:
+    """CPU seconds of a training loop between its step callbacks, and its CPU utilisation.
+
+    Counting starts at the first callback, and so does the wall clock it is divided by: the CPU
+    that ``train()`` spends before its first step (the dataset, the visual hull) is outside the
+    training clock, and counting it put the column above the number of cores. Each callback
+    calls :meth:`step` first and :meth:`resume` after its evaluation, which is not counted.
+    ``cpu_seconds`` is the process's CPU clock (injected by the tests).
+    """
+
+    def __init__(self, cpu_seconds=_cpu_seconds):
+        self._now = cpu_seconds
+        self.cpu = 0.0
+        self._mark = None
+        self._wall0 = None
+
+    def step(self, wall: float) -> None:
+        """At a step callback, ``wall`` the training clock (seconds)."""
+        now = self._now()
+        if self._wall0 is None:
+            self._wall0 = wall
+        elif self._mark is not None:
+            self.cpu += now - self._mark
+        self._mark = now
+
+    def resume(self) -> None:
+        """After the callback's evaluation: its CPU is not counted."""
+        self._mark = self._now()
+
+    def utilisation(self, wall: float) -> float:
+        """CPU seconds per wall second from the first callback to ``wall``; nan before a second one."""
+        if self._wall0 is None or wall <= self._wall0:
+            return float("nan")
+        return self.cpu / (wall - self._wall0)
+
+
 class _Evaluator:
     """Test PSNR on fixed views (all pixels), rendered by ``render(c2w, K, w, h) -> rgb``."""
 
@@ -166,15 +202,14 @@ def job_nerf(job: dict) -> dict:
     bg = background_color(cfg.background, torch.device("cpu"))
     ev = _Evaluator(test, range(min(job["eval_views"], test.n)), bg)
     times = [t for t in EVAL_TIMES if t <= job["budget"]]
-    series, state = [], {"i": 0, "cpu": 0.0, "mark": None}
+    series, state, clock = [], {"i": 0}, LoopCpu()
 
     def render(model, i):
         c2w = torch.from_numpy(test.c2w[i])
         return render_image(model, c2w, test.intrinsics(i), test.width, test.height, cfg.render, bg).rgb
 
     def callback(step, wall, model):
-        now = _cpu_seconds()
-        state["cpu"] += now - state["mark"]
+        clock.step(wall)
         while state["i"] < len(times) and wall >= times[state["i"]]:
             model.eval()
             p = ev.psnr(lambda i: render(model, i))
@@ -186,20 +221,21 @@ def job_nerf(job: dict) -> dict:
                 flush=True,
             )
             state["i"] += 1
-        state["mark"] = _cpu_seconds()
+        clock.resume()
 
-    state["mark"] = _cpu_seconds()
     res = train(cfg, progress=False, overwrite=True, callback=callback)
     from nerf.train.checkpoint import load_run
 
     model = load_run(out).model
     final = _Evaluator(test, range(test.n), bg).psnr(lambda i: render(model, i))
-    return _summary(job, res, cfg.rays, out, state["cpu"], series, final)
+    return _summary(job, res, cfg.rays, out, clock.utilisation(res.wall_time), series, final)
 
 
-def _summary(job: dict, res, rays: int, run: Path, cpu: float, series: list, final: float) -> dict:
+def _summary(job: dict, res, rays: int, run: Path, cpu_util: float, series: list, final: float) -> dict:
     """One table row: rates, evaluations per ray over the second half of the run, CPU use."""
-    metrics = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    from bench_geometry import read_metrics
+
+    metrics = read_metrics(run)
     spr = [m for m in metrics if "samples_per_ray" in m]
     tail = spr[len(spr) // 2 :] or spr
     return {
@@ -210,7 +246,7 @@ def _summary(job: dict, res, rays: int, run: Path, cpu: float, series: list, fin
         "rays_per_s": res.step * rays / res.wall_time,
         "samples_per_ray": sum(m["samples_per_ray"] for m in tail) / max(1, len(tail)),
         "color_per_ray": sum(m.get("color_per_ray", 0.0) for m in tail) / max(1, len(tail)),
-        "cpu_util": cpu / res.wall_time,
+        "cpu_util": cpu_util,
         "series": series,
         "final_psnr": final,
     }
@@ -238,10 +274,10 @@ def job_kornia(job: dict) -> dict:
 
     ev = _Evaluator(test, range(min(job["eval_views"], test.n)), bg)
     times = [t for t in EVAL_TIMES if t <= job["budget"]]
-    series, state = [], {"i": 0, "cpu": 0.0, "mark": _cpu_seconds()}
+    series, state, clock = [], {"i": 0}, LoopCpu()
 
     def callback(step, wall, loss):
-        state["cpu"] += _cpu_seconds() - state["mark"]
+        clock.step(wall)
         while state["i"] < len(times) and wall >= times[state["i"]]:
             p = ev.psnr(render)
             series.append({"t": times[state["i"]], "wall": wall, "step": step, "psnr": p})
@@ -249,7 +285,7 @@ def job_kornia(job: dict) -> dict:
                 f"[{job['scene']}/kornia] t={times[state['i']]}s step={step} psnr={p:.2f}", file=sys.stderr, flush=True
             )
             state["i"] += 1
-        state["mark"] = _cpu_seconds()
+        clock.resume()
 
     steps, wall = kr.train(job["budget"], callback)
     final = _Evaluator(test, range(test.n), bg).psnr(render)
@@ -261,7 +297,7 @@ def job_kornia(job: dict) -> dict:
         "rays_per_s": steps * kr.batch_size / wall,
         "samples_per_ray": float(kr.num_ray_points),
         "color_per_ray": float(kr.num_ray_points),
-        "cpu_util": state["cpu"] / wall,
+        "cpu_util": clock.utilisation(wall),
         "series": series,
         "final_psnr": final,
     }
