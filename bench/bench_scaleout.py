@@ -28,6 +28,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from bench_geometry import read_metrics
+
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
 MESHES = Path("/work/shared/data/meshes") if Path("/work/shared/data/meshes").is_dir() else ROOT / "tests/data/meshes"
@@ -119,8 +121,6 @@ def _timed_train(run: Path, data: Path, n: int, steps: int, rays: int) -> dict:
         launch = ["-m", "torch.distributed.run", "--nproc_per_node", 2, "--master_addr", "127.0.0.1"]
         sh(PY, *launch, "--master_port", free_port(), "-m", "nerf", "train", "--out", run, *common, "--threads", 1)
     launch_s = time.perf_counter() - t0
-    from bench_geometry import read_metrics
-
     last = [r for r in read_metrics(run) if "loss" in r][-1]
     sh(PY, "-m", "eval", "psnr", "--run", run, "--split", "test", "--save-images", "false")
     psnr = json.loads((run / "eval_test" / "metrics.json").read_text())["mean"]["psnr"]
@@ -149,8 +149,6 @@ def _matched_draw(tmp: Path, data: Path, quick: bool) -> dict:
         for key in outs[1]["state"]
         if outs[1]["state"][key].is_floating_point()
     )
-    from bench_geometry import read_metrics
-
     l1 = [r["loss"] for r in read_metrics(tmp / "mrun1")]
     l2 = [r["loss"] for r in read_metrics(tmp / "mrun2")]
     rel = max(abs(a - b) / abs(a) for a, b in zip(l1, l2))

@@ -45,6 +45,8 @@ for p in (ROOT, BENCH):
     if str(p) not in sys.path:
         sys.path.insert(0, str(p))
 
+from bench_geometry import read_metrics  # noqa: E402
+
 MESHES = ROOT / "tests" / "data" / "meshes"
 #: scene -> datagen make-scene arguments
 SCENES = {
@@ -136,7 +138,7 @@ class LoopCpu:
         now = self._now()
         if self._wall0 is None:
             self._wall0 = wall
-        elif self._mark is not None:
+        else:
             self.cpu += now - self._mark
         self._mark = now
 
@@ -233,8 +235,6 @@ def job_nerf(job: dict) -> dict:
 
 def _summary(job: dict, res, rays: int, run: Path, cpu_util: float, series: list, final: float) -> dict:
     """One table row: rates, evaluations per ray over the second half of the run, CPU use."""
-    from bench_geometry import read_metrics
-
     metrics = read_metrics(run)
     spr = [m for m in metrics if "samples_per_ray" in m]
     tail = spr[len(spr) // 2 :] or spr
